@@ -1,0 +1,339 @@
+"""Config loading and validation (pydantic).
+
+A top-level file (e.g. `config/sim.yaml`) may `include:` a base file (`cell.yaml`); the two are
+deep-merged, the including file winning. Every error names the file, the dotted key, and what
+is allowed, as a `ConfigError`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from cell.errors import ConfigError
+from cell.geometry import pose_matrix
+from cell.hal import Intrinsics, Pose
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Container(_Model):
+    """An open box (bin or tray): centre of its floor's top surface, inner size, walls."""
+
+    floor_center_m: tuple[float, float, float]
+    inner_size_m: tuple[float, float] = Field(description="inner length along x, y")
+    wall_height_m: float = Field(gt=0.0, le=0.5)
+    wall_thickness_m: float = Field(default=0.005, gt=0.0, le=0.05)
+
+    @field_validator("inner_size_m")
+    @classmethod
+    def _positive_size(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if min(v) <= 0.01 or max(v) > 2.0:
+            raise ValueError("each inner size must be in (0.01, 2.0] m")
+        return v
+
+    def contains_xy(self, x: float, y: float, margin_m: float = 0.0) -> bool:
+        cx, cy, _ = self.floor_center_m
+        hx, hy = self.inner_size_m[0] / 2 - margin_m, self.inner_size_m[1] / 2 - margin_m
+        return abs(x - cx) <= hx and abs(y - cy) <= hy
+
+
+class Geometry(_Model):
+    bin: Container
+    manipulation_tray: Container
+    placing_tray: Container
+    home_pose: tuple[float, float, float, float, float, float] = Field(
+        description="TCP pose [x, y, z, rx, ry, rz] the arm retreats to"
+    )
+
+
+class IntrinsicsConfig(_Model):
+    width: int = Field(gt=0, le=4096)
+    height: int = Field(gt=0, le=4096)
+    fx: float = Field(gt=0.0)
+    fy: float = Field(gt=0.0)
+    cx: float
+    cy: float
+
+    def to_intrinsics(self) -> Intrinsics:
+        return Intrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
+
+
+class CameraConfig(_Model):
+    """An RGB-D camera: intrinsics of the colour stream, extrinsics as the optical frame's pose."""
+
+    intrinsics: IntrinsicsConfig
+    pose_in_base: tuple[float, float, float, float, float, float] = Field(
+        description="optical frame (OpenCV: z forward, y down) in the base frame [x, y, z, rx, ry, rz]"
+    )
+    depth_range_m: tuple[float, float] = (0.1, 2.0)
+
+    @property
+    def t_base_cam(self) -> np.ndarray:
+        return pose_matrix(Pose.from_list(self.pose_in_base))
+
+
+class MotionConfig(_Model):
+    """Nominal speeds at 100 % (scaled by the run's speed fraction) and clearances."""
+
+    speed_mps: float = Field(gt=0.0, le=3.0)
+    accel_mps2: float = Field(gt=0.0, le=20.0)
+    approach_speed_mps: float = Field(gt=0.0, le=1.0, description="final descent / lift speed")
+    push_speed_mps: float = Field(gt=0.0, le=1.0)
+    approach_height_m: float = Field(gt=0.0, le=0.5, description="height above a surface to start descents")
+    transfer_height_m: float = Field(gt=0.0, le=1.0, description="TCP height for moves between stations")
+    settle_s: float = Field(default=0.05, ge=0.0, le=2.0, description="dwell after a move before acting")
+
+
+class SafetyLimits(_Model):
+    workspace_min_m: tuple[float, float, float]
+    workspace_max_m: tuple[float, float, float]
+    max_speed_mps: float = Field(gt=0.0, le=3.0)
+    max_accel_mps2: float = Field(gt=0.0, le=20.0)
+    max_joint_speed_radps: float = Field(default=3.14, gt=0.0, le=6.3)
+    max_tilt_deg: float = Field(default=5.0, ge=0.0, le=180.0)
+    pressure_min_kpa: float = Field(ge=-100.0, le=0.0)
+    pressure_max_kpa: float = Field(ge=0.0, le=200.0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SafetyLimits:
+        if any(lo >= hi for lo, hi in zip(self.workspace_min_m, self.workspace_max_m, strict=True)):
+            raise ValueError("workspace_min_m must be below workspace_max_m on every axis")
+        return self
+
+
+class GripperConfig(_Model):
+    """The soft gripper as the controller believes it: calibration and finger geometry."""
+
+    calibration: list[tuple[float, float]] = Field(
+        description="pairs [pressure_kpa, aperture_mm], aperture decreasing as pressure rises"
+    )
+    finger_thickness_m: float = Field(gt=0.0, le=0.02, description="finger size along the closing axis")
+    finger_width_m: float = Field(gt=0.0, le=0.05, description="finger size across the closing axis")
+    finger_length_m: float = Field(gt=0.0, le=0.1)
+    squeeze_m: float = Field(
+        default=0.004, ge=0.0, le=0.02, description="closing target below the part width"
+    )
+    settle_tolerance_kpa: float = Field(default=3.0, gt=0.0, le=50.0)
+    tcp_to_tip_m: float = Field(default=0.0, ge=0.0, le=0.3, description="TCP above the fingertips")
+
+    @field_validator("calibration")
+    @classmethod
+    def _monotonic(cls, v: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        if len(v) < 2:
+            raise ValueError("needs at least 2 [pressure_kpa, aperture_mm] pairs")
+        p = [a for a, _ in v]
+        w = [b for _, b in v]
+        if any(b <= a for a, b in zip(p, p[1:], strict=False)):
+            raise ValueError("pressures must increase strictly down the table")
+        if any(b >= a for a, b in zip(w, w[1:], strict=False)):
+            raise ValueError("apertures must decrease strictly as pressure rises")
+        return v
+
+
+class DeviceConfig(BaseModel):
+    """One device: `backend` picks the implementation, the other keys are its options."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+    backend: str
+
+    @property
+    def options(self) -> dict[str, Any]:
+        return dict(self.model_extra or {})
+
+
+class Devices(_Model):
+    arm: DeviceConfig
+    regulator: DeviceConfig
+    bin_camera: DeviceConfig
+    tray_camera: DeviceConfig
+
+
+class SimPhysics(_Model):
+    timestep_s: float = Field(default=0.002, gt=0.0, le=0.002, description="≤ 2 ms: larger is unstable")
+    iterations: int = Field(default=50, ge=1, le=200)
+    ls_iterations: int = Field(default=20, ge=1, le=100)
+    noslip_iterations: int = Field(default=5, ge=0, le=50)
+    sleep_tolerance: float = Field(default=1e-2, gt=0.0, le=1.0)
+    settle_max_s: float = Field(default=3.0, gt=0.0, le=30.0)
+
+
+class SimGripperTruth(_Model):
+    """What the simulated gripper really does (may differ from the controller's calibration)."""
+
+    calibration: list[tuple[float, float]] | None = Field(
+        default=None, description="pairs [pressure_kpa, aperture_mm]; default: the gripper's calibration"
+    )
+    lag_tau_s: float = Field(default=0.1, gt=0.0, le=5.0, description="first-order pneumatic lag")
+    finger_kp_npm: float = Field(default=400.0, gt=0.0)
+    finger_damping_nspm: float = Field(default=10.0, gt=0.0)
+
+
+class SimConfig(_Model):
+    seed: int = 0
+    bin_part: str = "m5_nut"
+    bin_count: int = Field(default=150, ge=0, le=400)
+    physics: SimPhysics = SimPhysics()
+    gripper: SimGripperTruth = SimGripperTruth()
+    tick_s: float = Field(default=0.02, gt=0.0, le=0.5, description="sim time advanced per tree tick")
+    render_depth_noise_m: float = Field(default=0.0, ge=0.0, le=0.01)
+    sensing_latency_s: float = Field(default=0.1, ge=0.0, le=2.0, description="sim time a capture takes")
+
+
+class TaskConfig(_Model):
+    target_count: int = Field(default=1, ge=1, le=20, description="parts to place per cycle")
+    max_rough_grabs: int = Field(default=3, ge=1, le=20)
+    singulation_budget: int = Field(default=8, ge=0, le=100)
+    max_fine_attempts: int = Field(default=4, ge=1, le=50)
+
+
+class CellConfig(_Model):
+    geometry: Geometry
+    cameras: dict[Literal["bin_camera", "tray_camera"], CameraConfig]
+    motion: MotionConfig
+    safety: SafetyLimits
+    gripper: GripperConfig
+    devices: Devices
+    parts_dir: str = "parts"
+    sim: SimConfig = SimConfig()
+    task: TaskConfig = TaskConfig()
+    models: dict[str, str] = Field(default_factory=dict, description="model checkpoints, e.g. density")
+
+    @model_validator(mode="after")
+    def _cameras_present(self) -> CellConfig:
+        missing = {"bin_camera", "tray_camera"} - set(self.cameras)
+        if missing:
+            raise ValueError(f"cameras: missing {sorted(missing)}")
+        return self
+
+
+class LoadedConfig:
+    """A validated config and where it came from (to resolve relative paths)."""
+
+    def __init__(self, config: CellConfig, path: Path, sources: dict[str, Path]) -> None:
+        self.config = config
+        self.path = path
+        self.sources = sources
+
+    def resolve(self, relative: str) -> Path:
+        """A path named in the config, relative to the file that named it (or the top file)."""
+        p = Path(relative)
+        return p if p.is_absolute() else (self.path.parent / p).resolve()
+
+
+def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError(f"{path}:{where}: not valid YAML ({getattr(exc, 'problem', exc)})") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of keys, got {type(data).__name__}")
+    return data
+
+
+def _model_at(model: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] | None:
+    """The pydantic model class that holds the last element of `loc`, if one can be found."""
+    current: Any = model
+    for part in loc[:-1]:
+        if not (isinstance(current, type) and issubclass(current, BaseModel)):
+            return None
+        field = current.model_fields.get(str(part))
+        if field is None:
+            return None
+        ann = field.annotation
+        args = getattr(ann, "__args__", ())
+        candidates = [ann, *args]
+        nxt = next((c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)), None)
+        if nxt is None:
+            # dict[str, Model]: skip the key level
+            nxt = next(
+                (
+                    a
+                    for c in candidates
+                    for a in getattr(c, "__args__", ())
+                    if isinstance(a, type) and issubclass(a, BaseModel)
+                ),
+                None,
+            )
+            if nxt is not None:
+                current = nxt
+                continue
+            return None
+        current = nxt
+    return current if isinstance(current, type) and issubclass(current, BaseModel) else None
+
+
+def format_validation_error(
+    exc: ValidationError, model: type[BaseModel], sources: dict[str, Path] | Path, key_prefix: str = ""
+) -> ConfigError:
+    lines = []
+    for err in exc.errors():
+        loc = tuple(err["loc"])
+        key = key_prefix + (".".join(str(p) for p in loc) or "(top level)")
+        src = sources if isinstance(sources, Path) else sources.get(str(loc[0]) if loc else "", None)
+        src_text = str(src) if src else "config"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            holder = _model_at(model, loc)
+            allowed = ", ".join(holder.model_fields) if holder else "see the documented keys"
+            msg = f"unknown key; allowed keys here: {allowed}"
+        elif err["type"] == "missing":
+            msg = "required key is missing"
+        else:
+            msg = f"{msg} (got {err.get('input')!r})"
+        lines.append(f"{src_text}: {key}: {msg}")
+    return ConfigError("invalid config:\n  " + "\n  ".join(lines))
+
+
+def load_config(path: str | Path) -> LoadedConfig:
+    """Load, merge (`include:`) and validate a cell config. Raises ConfigError."""
+    path = Path(path)
+    data = read_yaml(path)
+    sources: dict[str, Path] = {}
+    include = data.pop("include", None)
+    if include is not None:
+        if not isinstance(include, str):
+            raise ConfigError(f"{path}: include: must be a file name, got {include!r}")
+        base_path = (path.parent / include).resolve()
+        base = read_yaml(base_path)
+        if "include" in base:
+            raise ConfigError(f"{base_path}: include: nested includes are not supported")
+        sources.update({k: base_path for k in base})
+        data = _deep_merge(base, data)
+    sources.update({k: path for k in data if k not in sources or k in read_yaml(path)})
+    try:
+        config = CellConfig.model_validate(data)
+    except ValidationError as exc:
+        raise format_validation_error(exc, CellConfig, sources) from None
+    loaded = LoadedConfig(config, path.resolve(), sources)
+    # Backend names and options are checked at load time too, not when the device opens.
+    from cell.factory import validate_devices
+
+    validate_devices(loaded)
+    return loaded

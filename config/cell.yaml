@@ -1,0 +1,80 @@
+# The cell: geometry in the robot base frame (metres), cameras, motion, safety, gripper.
+# A device file (sim.yaml, hil.yaml) includes this one and names each device's backend.
+#
+# Layout (top view, +x away from the robot, +y to its left):
+#   bin (y -0.20 … -0.10)  |  manipulation tray (y -0.105 … 0.035, open towards the bin)
+#   placing tray (y 0.09 … 0.17)
+geometry:
+  bin:
+    floor_center_m: [0.45, -0.15, 0.0]
+    inner_size_m: [0.13, 0.10]
+    wall_height_m: 0.06
+    wall_thickness_m: 0.005
+  manipulation_tray:
+    # Its floor sits above the bin's rim and its -y edge (open, no wall) overhangs the bin,
+    # so reflow sweeps parts off that edge into the bin.
+    floor_center_m: [0.45, -0.035, 0.07]
+    inner_size_m: [0.13, 0.14]
+    wall_height_m: 0.015
+    wall_thickness_m: 0.005
+  placing_tray:
+    floor_center_m: [0.45, 0.13, 0.0]
+    inner_size_m: [0.10, 0.08]
+    wall_height_m: 0.02
+    wall_thickness_m: 0.005
+  home_pose: [0.45, -0.035, 0.25, 3.14159265, 0.0, 0.0]
+
+cameras:
+  # Overhead D415-like cameras looking straight down (optical z = base -z, image u = base +x,
+  # image v = base -y).
+  bin_camera:
+    intrinsics: {width: 640, height: 480, fx: 615.0, fy: 615.0, cx: 320.0, cy: 240.0}
+    pose_in_base: [0.45, -0.15, 0.36, 3.14159265, 0.0, 0.0]
+    depth_range_m: [0.15, 1.0]
+  tray_camera:
+    intrinsics: {width: 640, height: 480, fx: 615.0, fy: 615.0, cx: 320.0, cy: 240.0}
+    pose_in_base: [0.45, -0.035, 0.34, 3.14159265, 0.0, 0.0]
+    depth_range_m: [0.15, 1.0]
+
+motion:
+  # Speeds at 100 %; `cell run --speed 0.3` scales speed, acceleration and approach speed.
+  speed_mps: 1.0
+  accel_mps2: 3.0
+  approach_speed_mps: 0.25
+  push_speed_mps: 0.3
+  approach_height_m: 0.03
+  transfer_height_m: 0.14
+  settle_s: 0.05
+
+safety:
+  workspace_min_m: [0.25, -0.35, -0.005]
+  workspace_max_m: [0.70, 0.35, 0.50]
+  max_speed_mps: 1.5
+  max_accel_mps2: 6.0
+  max_tilt_deg: 5.0
+  pressure_min_kpa: -80.0
+  pressure_max_kpa: 60.0
+
+gripper:
+  # Aperture between the fingertips as a function of regulator pressure (measured on the bench
+  # for a real gripper). Negative pressure opens, positive closes; past 0 mm the fingers press.
+  calibration:
+    - [-80.0, 36.0]
+    - [-60.0, 30.0]
+    - [0.0, 12.0]
+    - [40.0, 0.0]
+    - [60.0, -6.0]
+  finger_thickness_m: 0.002
+  finger_width_m: 0.010
+  finger_length_m: 0.025
+  squeeze_m: 0.004
+  settle_tolerance_kpa: 3.0
+  tcp_to_tip_m: 0.0
+
+task:
+  target_count: 1
+  max_rough_grabs: 3
+  singulation_budget: 8
+  max_fine_attempts: 4
+
+parts_dir: parts

@@ -1,0 +1,57 @@
+"""Part library entries as MJCF: assets (hull meshes, materials) and free bodies."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from cell.parts import PartSpec
+
+
+def _fmt(values: Sequence[float]) -> str:
+    return " ".join(f"{v:.6g}" for v in values)
+
+
+def part_assets(spec: PartSpec) -> str:
+    """`<asset>` children for one part type: its hull meshes and its material."""
+    out = []
+    for k, prim in enumerate(spec.primitives()):
+        if prim.kind == "mesh":
+            verts = " ".join(_fmt(v) for v in prim.vertices_m)
+            out.append(f'<mesh name="{spec.name}_mesh{k}" vertex="{verts}"/>')
+    r, g, b, a = spec.rgba
+    out.append(
+        f'<material name="{spec.name}_mat" rgba="{r:.3g} {g:.3g} {b:.3g} {a:.3g}" '
+        f'specular="{spec.metallic:.3g}" shininess="{0.3 + 0.6 * spec.metallic:.3g}" reflectance="0"/>'
+    )
+    return "\n".join(out)
+
+
+def part_body(
+    spec: PartSpec,
+    body_name: str,
+    pos_m: Sequence[float],
+    quat_wxyz: Sequence[float] = (1.0, 0.0, 0.0, 0.0),
+    geom_class: str = "part",
+) -> str:
+    """A free `<body>` for one part. Geom mass is split by volume so the body mass is exact."""
+    geoms = []
+    prims = spec.primitives()
+    for k, prim in enumerate(prims):
+        common = f'class="{geom_class}" material="{spec.name}_mat" pos="{_fmt(prim.pos_m)}"'
+        if prim.kind == "mesh":
+            geoms.append(f'<geom name="{body_name}_g{k}" type="mesh" mesh="{spec.name}_mesh{k}" {common}/>')
+        else:
+            geoms.append(f'<geom name="{body_name}_g{k}" type="{prim.kind}" size="{_fmt(prim.size_m)}" {common}/>')
+    e = spec.extents_m
+    # Diagonal inertia of a box with the part's extents: close enough for gram-scale parts and
+    # independent of MuJoCo's mesh-inertia heuristics.
+    ixx = spec.mass_kg / 12.0 * (e[1] ** 2 + e[2] ** 2)
+    iyy = spec.mass_kg / 12.0 * (e[0] ** 2 + e[2] ** 2)
+    izz = spec.mass_kg / 12.0 * (e[0] ** 2 + e[1] ** 2)
+    return (
+        f'<body name="{body_name}" pos="{_fmt(pos_m)}" quat="{_fmt(quat_wxyz)}">'
+        f'<joint name="{body_name}_free" type="free" damping="0.0005" armature="1e-6"/>'
+        f'<inertial pos="0 0 0" mass="{spec.mass_kg:.6g}" diaginertia="{ixx:.4g} {iyy:.4g} {izz:.4g}"/>'
+        + "".join(geoms)
+        + "</body>"
+    )
