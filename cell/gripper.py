@@ -47,18 +47,18 @@ class SoftGripper:
 
     def open_to(self, aperture_m: float) -> float:
         """Open (or close) to `aperture_m`; returns the pressure setpoint sent."""
-        return self._send(self.pressure_for_aperture(aperture_m))
+        return self.set_pressure(self.pressure_for_aperture(aperture_m))
 
     def open_wide(self) -> float:
-        return self._send(float(self._pressure_kpa[0]))
+        return self.set_pressure(float(self._pressure_kpa[0]))
 
     def close_on(self, width_m: float) -> float:
         """Close on a part `width_m` wide, squeezing `squeeze_m` past its surface."""
         target = max(width_m - self.config.squeeze_m, self.min_aperture_m)
-        return self._send(self.pressure_for_aperture(target))
+        return self.set_pressure(self.pressure_for_aperture(target))
 
     def close_fully(self) -> float:
-        return self._send(float(self._pressure_kpa[-1]))
+        return self.set_pressure(float(self._pressure_kpa[-1]))
 
     def vent(self) -> None:
         self._setpoint_kpa = 0.0
@@ -76,7 +76,8 @@ class SoftGripper:
     def setpoint_kpa(self) -> float:
         return self._setpoint_kpa
 
-    def _send(self, pressure_kpa: float) -> float:
+    def set_pressure(self, pressure_kpa: float) -> float:
+        """Send a raw setpoint (kPa) and remember it for `settled()`."""
         self.regulator.set_pressure(pressure_kpa)
         self._setpoint_kpa = pressure_kpa
         return pressure_kpa
