@@ -3,7 +3,7 @@
 #
 # Layout (top view, +x away from the robot, +y to its left):
 #   bin (y -0.20 … -0.10)  |  manipulation tray (y -0.105 … 0.035, open towards the bin)
-#   placing tray (y 0.09 … 0.17)
+#   placing tray beside the manipulation tray in +x (x 0.54 … 0.61), both seen by tray_camera
 geometry:
   bin:
     floor_center_m: [0.45, -0.15, 0.0]
@@ -18,8 +18,8 @@ geometry:
     wall_height_m: 0.015
     wall_thickness_m: 0.005
   placing_tray:
-    floor_center_m: [0.45, 0.13, 0.0]
-    inner_size_m: [0.10, 0.08]
+    floor_center_m: [0.575, -0.035, 0.05]
+    inner_size_m: [0.07, 0.10]
     wall_height_m: 0.02
     wall_thickness_m: 0.005
   home_pose: [0.45, -0.035, 0.25, 3.14159265, 0.0, 0.0]
@@ -33,7 +33,7 @@ cameras:
     depth_range_m: [0.15, 1.0]
   tray_camera:
     intrinsics: {width: 640, height: 480, fx: 615.0, fy: 615.0, cx: 320.0, cy: 240.0}
-    pose_in_base: [0.45, -0.035, 0.34, 3.14159265, 0.0, 0.0]
+    pose_in_base: [0.48, -0.035, 0.34, 3.14159265, 0.0, 0.0]
     depth_range_m: [0.15, 1.0]
 
 motion:
