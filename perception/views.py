@@ -80,7 +80,7 @@ class ContainerView:
 
 
 def view_of(intrinsics: Intrinsics, t_base_cam: np.ndarray, container: object) -> ContainerView:
-    """Build a view from a `cell.config.Container`-like object (floor_center_m, inner_size_m, wall_height_m)."""
+    """A view from a `cell.config.Container`-like object (floor centre, inner size, wall height)."""
     return ContainerView(
         intrinsics=intrinsics,
         t_base_cam=np.asarray(t_base_cam, dtype=float),
