@@ -73,6 +73,10 @@ class CameraConfig(_Model):
         description="optical frame (OpenCV: z forward, y down) in the base frame [x, y, z, rx, ry, rz]"
     )
     depth_range_m: tuple[float, float] = (0.1, 2.0)
+    clear_pose_in_base: tuple[float, float, float, float, float, float] | None = Field(
+        default=None,
+        description="TCP pose out of this camera's view, used when the arm is in the way (default: home)",
+    )
 
     @property
     def t_base_cam(self) -> np.ndarray:

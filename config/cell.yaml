@@ -22,7 +22,8 @@ geometry:
     inner_size_m: [0.07, 0.10]
     wall_height_m: 0.02
     wall_thickness_m: 0.005
-  home_pose: [0.45, -0.035, 0.25, 3.14159265, 0.0, 0.0]
+  # Out of both cameras' views: the arm waits here while a camera looks.
+  home_pose: [0.33, 0.08, 0.20, 3.14159265, 0.0, 0.0]
 
 cameras:
   # Overhead D415-like cameras looking straight down (optical z = base -z, image u = base +x,
@@ -31,10 +32,15 @@ cameras:
     intrinsics: {width: 640, height: 480, fx: 615.0, fy: 615.0, cx: 320.0, cy: 240.0}
     pose_in_base: [0.45, -0.15, 0.36, 3.14159265, 0.0, 0.0]
     depth_range_m: [0.15, 1.0]
+    # Over the manipulation tray at transfer height: out of this camera's view, one short move
+    # from the bin.
+    clear_pose_in_base: [0.45, -0.035, 0.14, 3.14159265, 0.0, 0.0]
   tray_camera:
     intrinsics: {width: 640, height: 480, fx: 615.0, fy: 615.0, cx: 320.0, cy: 240.0}
     pose_in_base: [0.48, -0.035, 0.34, 3.14159265, 0.0, 0.0]
     depth_range_m: [0.15, 1.0]
+    # Over the bin at transfer height: out of this camera's view, where the next rough grab starts.
+    clear_pose_in_base: [0.45, -0.15, 0.14, 3.14159265, 0.0, 0.0]
 
 motion:
   # Speeds at 100 %; `cell run --speed 0.3` scales speed, acceleration and approach speed.

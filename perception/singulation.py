@@ -1,0 +1,654 @@
+"""Singulation planning: outsweep, break-off, the random-push baseline and Algorithm 1 (paper §III-D).
+
+Pure planning on the tray's top view: part centres (N×2, base frame, metres) and in-plane radii
+(N, the radius of a circle that covers each part) in, a `PushPlan` out. No devices, no images.
+
+Every policy moves the gripper with its closing axis perpendicular to the motion, the fingertips
+just above the tray floor:
+
+- **outsweep** approaches the midpoint C0 of the two closest parts C1, C2 along a line
+  perpendicular to C1C2, fingers nearly closed, stops at C0 and opens rapidly: the closing axis lies
+  along C1C2, so opening drives the fingers into C1 and C2 and spreads them apart;
+- **break-off** cuts through the cluster centre with the closed fingers edge-on (a blade), from a
+  free point P_i to a free point P_j on the other side;
+- **baseline** (modified from Danielczuk et al. 2018): the same blade through a random point of the
+  cluster, from a random direction, with a random start point and push distance.
+
+Geometry of the gripper footprint used everywhere: two fingers, each `finger_thickness_m` along
+the closing axis and `finger_width_m` across it. With the closing axis perpendicular to the motion,
+the footprint is a rectangle `aperture + 2 × thickness` wide (lateral) and `finger_width_m` long
+(along the motion).
+
+Algorithm 1 and the choice of k: parts are *touching* when the gap between their covering circles
+is too small for a fingertip (`touch_gap_m`, default one finger thickness plus 1 mm). k is the
+number of connected components of that touching graph — a data-driven count of the clusters a
+human would see — and k-means (scikit-learn, `n_init=1`) starts from the components' centroids, so
+it refines rather than invents the partition. Clusters of size 1 are only sampled when no larger
+cluster exists (a lone part is ungraspable only because of a wall, and pushes along the wall do
+not help it).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from cell.config import Container, GripperConfig
+from cell.errors import PerceptionError
+
+METHODS = ("baseline", "outsweep", "breakoff", "algorithm1")
+
+
+@dataclass(frozen=True)
+class GripperGeom:
+    """What singulation planning needs to know about the soft gripper (metres).
+
+    Attributes:
+        finger_thickness_m: one finger's size along the closing axis.
+        finger_width_m: one finger's size across the closing axis.
+        min_aperture_m: the narrowest aperture the fingers reach without pressing on each other.
+        max_aperture_m: the widest opening (outsweep spreads to it).
+        approach_aperture_m: aperture while pushing (fingers nearly closed).
+        tip_above_floor_m: fingertip height above the tray floor while pushing (the sim and real
+            fingers are vertically compliant, so 0 or slightly below is safe too).
+    """
+
+    finger_thickness_m: float
+    finger_width_m: float
+    min_aperture_m: float
+    max_aperture_m: float
+    approach_aperture_m: float = 0.003
+    tip_above_floor_m: float = 0.0005
+
+    def __post_init__(self) -> None:
+        if self.finger_thickness_m <= 0 or self.finger_width_m <= 0:
+            raise ValueError("finger_thickness_m and finger_width_m must be positive")
+        if not 0.0 <= self.min_aperture_m <= self.approach_aperture_m <= self.max_aperture_m:
+            raise ValueError(
+                "need 0 ≤ min_aperture_m ≤ approach_aperture_m ≤ max_aperture_m, got "
+                f"{self.min_aperture_m}, {self.approach_aperture_m}, {self.max_aperture_m}"
+            )
+
+    @classmethod
+    def from_config(cls, gripper: GripperConfig, *, approach_aperture_m: float = 0.003) -> GripperGeom:
+        """From the cell config's gripper (calibration table in mm, decreasing with pressure)."""
+        apertures_m = [a * 1e-3 for _, a in gripper.calibration]
+        lo = max(min(apertures_m), 0.0)
+        return cls(
+            finger_thickness_m=gripper.finger_thickness_m,
+            finger_width_m=gripper.finger_width_m,
+            min_aperture_m=lo,
+            max_aperture_m=max(apertures_m),
+            approach_aperture_m=max(approach_aperture_m, lo),
+        )
+
+    def lateral_half_m(self, aperture_m: float) -> float:
+        """Half the footprint's extent along the closing axis at `aperture_m`."""
+        return aperture_m / 2 + self.finger_thickness_m
+
+    @property
+    def along_half_m(self) -> float:
+        """Half the footprint's extent across the closing axis (along the push)."""
+        return self.finger_width_m / 2
+
+
+@dataclass(frozen=True)
+class PushPlan:
+    """One singulation action.
+
+    Attributes:
+        method: "outsweep", "breakoff" or "baseline".
+        start_xy_m: where the fingertips go down (free space).
+        end_xy_m: where the stroke stops.
+        yaw_rad: yaw of the closing axis in the base frame (`cell.geometry.pose_from_xyz_yaw`).
+        aperture_start_m: aperture during the approach and the stroke.
+        aperture_end_m: aperture commanded at the end (≠ start for outsweep: open rapidly).
+        tip_z_m: fingertip height during the stroke (base frame).
+        cluster: indices (into the input arrays) of the parts the plan works on.
+        reason: why this plan, in words.
+    """
+
+    method: str
+    start_xy_m: tuple[float, float]
+    end_xy_m: tuple[float, float]
+    yaw_rad: float
+    aperture_start_m: float
+    aperture_end_m: float
+    tip_z_m: float
+    cluster: tuple[int, ...]
+    reason: str
+
+    @property
+    def length_m(self) -> float:
+        return math.dist(self.start_xy_m, self.end_xy_m)
+
+    @property
+    def direction(self) -> np.ndarray:
+        """Unit vector of the stroke (start → end)."""
+        d = np.subtract(self.end_xy_m, self.start_xy_m)
+        n = float(np.linalg.norm(d))
+        return d / n if n > 0 else np.array([-math.sin(self.yaw_rad), math.cos(self.yaw_rad)])
+
+
+class SingulationError(PerceptionError):
+    """No singulation push fits the tray for this layout."""
+
+
+def _unit(angle_rad: float) -> np.ndarray:
+    return np.array([math.cos(angle_rad), math.sin(angle_rad)])
+
+
+def _perp(v: np.ndarray) -> np.ndarray:
+    return np.array([-v[1], v[0]])
+
+
+def footprint_corners(
+    centre_xy_m: Sequence[float], direction: np.ndarray, aperture_m: float, gripper: GripperGeom
+) -> np.ndarray:
+    """4×2 corners of the fingers' bounding rectangle at a point, moving along `direction`."""
+    d = np.asarray(direction, dtype=float)
+    lat = _perp(d) * gripper.lateral_half_m(aperture_m)
+    lon = d * gripper.along_half_m
+    c = np.asarray(centre_xy_m, dtype=float)
+    return np.array([c + lon + lat, c + lon - lat, c - lon - lat, c - lon + lat])
+
+
+def _inside_tray(points: np.ndarray, tray: Container, margin_m: float) -> bool:
+    return all(tray.contains_xy(float(x), float(y), margin_m) for x, y in np.atleast_2d(points))
+
+
+def check_push(
+    plan: PushPlan,
+    tray: Container,
+    margin_m: float,
+    *,
+    gripper: GripperGeom | None = None,
+    workspace_min_m: Sequence[float] | None = None,
+    workspace_max_m: Sequence[float] | None = None,
+    tcp_to_tip_m: float = 0.0,
+) -> str | None:
+    """Check a push before it runs. Returns None when it is safe, else the reason in words.
+
+    The fingers' footprint at the start and at the end (at the wider of the two apertures, since
+    outsweep opens there) must lie inside the tray walls less `margin_m`: what the fingers push
+    stays within about one part diameter of them, so a margin of one part diameter keeps the parts
+    on the tray. The tray's open reflow edge counts as a wall. The tips must not dive below the
+    floor, and the TCP path must lie in the workspace (reach) when one is given.
+    """
+    d = plan.direction
+    if gripper is not None:
+        for name, ap in (("start", plan.aperture_start_m), ("end", plan.aperture_end_m)):
+            if not gripper.min_aperture_m - 1e-9 <= ap <= gripper.max_aperture_m + 1e-9:
+                return f"{plan.method}: {name} aperture {ap * 1e3:.1f} mm outside the gripper's range"
+        start_corners = footprint_corners(plan.start_xy_m, d, plan.aperture_start_m, gripper)
+        end_ap = max(plan.aperture_start_m, plan.aperture_end_m)
+        end_corners = footprint_corners(plan.end_xy_m, d, end_ap, gripper)
+        if not _inside_tray(start_corners, tray, margin_m):
+            return f"{plan.method}: the fingers at the start leave the tray (margin {margin_m * 1e3:.0f} mm)"
+        if not _inside_tray(end_corners, tray, margin_m):
+            return f"{plan.method}: the fingers at the end leave the tray (margin {margin_m * 1e3:.0f} mm)"
+    else:
+        for name, p in (("start", plan.start_xy_m), ("end", plan.end_xy_m)):
+            if not tray.contains_xy(p[0], p[1], margin_m):
+                return (
+                    f"{plan.method}: the {name} point lies outside the tray (margin {margin_m * 1e3:.0f} mm)"
+                )
+    floor_z = tray.floor_center_m[2]
+    if plan.tip_z_m < floor_z - 0.002:
+        return f"{plan.method}: tip height {plan.tip_z_m:.4f} m is more than 2 mm below the tray floor"
+    if plan.tip_z_m > floor_z + tray.wall_height_m:
+        return f"{plan.method}: tip height {plan.tip_z_m:.4f} m is above the tray walls: the push would miss"
+    if workspace_min_m is not None and workspace_max_m is not None:
+        lo, hi = np.asarray(workspace_min_m), np.asarray(workspace_max_m)
+        for name, p in (("start", plan.start_xy_m), ("end", plan.end_xy_m)):
+            xyz = np.array([p[0], p[1], plan.tip_z_m + tcp_to_tip_m])
+            if np.any(xyz < lo) or np.any(xyz > hi):
+                return (
+                    f"{plan.method}: the {name} pose {np.round(xyz, 3).tolist()} is out of reach (workspace)"
+                )
+    return None
+
+
+def default_margin_m(radii_m: np.ndarray) -> float:
+    """Wall margin that keeps a part pushed ahead of (or spread by) the fingers on the tray."""
+    return 2.0 * float(np.max(radii_m)) if len(radii_m) else 0.0
+
+
+# --- geometry along a line -------------------------------------------------------------------
+
+
+def _line_coords(points: np.ndarray, origin: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(t, l): coordinates of `points` along `d` and to its left, relative to `origin`."""
+    rel = np.asarray(points, dtype=float) - origin
+    return rel @ d, rel @ _perp(d)
+
+
+def _blocked_intervals(
+    t: np.ndarray, lat: np.ndarray, radii: np.ndarray, half_lat: float, half_lon: float, clear: float
+) -> list[tuple[float, float, int]]:
+    """Intervals of footprint positions t (along the line) that touch part j, with j."""
+    out = []
+    for j, (tj, lj, rj) in enumerate(zip(t, lat, radii, strict=True)):
+        if abs(lj) < half_lat + rj + clear:
+            out.append((tj - rj - half_lon - clear, tj + rj + half_lon + clear, j))
+    return out
+
+
+def _tray_t_range(
+    origin: np.ndarray, d: np.ndarray, tray: Container, margin_m: float, half_lat: float, half_lon: float
+) -> tuple[float, float]:
+    """Range of t for which the footprint centred at origin + t·d lies inside the tray less margin."""
+    cx, cy, _ = tray.floor_center_m
+    hx, hy = tray.inner_size_m[0] / 2 - margin_m, tray.inner_size_m[1] / 2 - margin_m
+    # Extent of the rotated footprint along base x and y.
+    ex = abs(d[0]) * half_lon + abs(d[1]) * half_lat
+    ey = abs(d[1]) * half_lon + abs(d[0]) * half_lat
+    lo, hi = -math.inf, math.inf
+    for o, di, c, h, e in ((origin[0], d[0], cx, hx, ex), (origin[1], d[1], cy, hy, ey)):
+        a, b = c - h + e - o, c + h - e - o
+        if a > b:
+            return (math.inf, -math.inf)
+        if abs(di) < 1e-12:
+            if not a <= 0 <= b:
+                return (math.inf, -math.inf)
+            continue
+        t1, t2 = sorted((a / di, b / di))
+        lo, hi = max(lo, t1), min(hi, t2)
+    return lo, hi
+
+
+def _free_before(t_limit: float, intervals: list[tuple[float, float, int]]) -> float:
+    """The largest t ≤ t_limit outside every interval."""
+    t = t_limit
+    moved = True
+    while moved:
+        moved = False
+        for a, b, _ in intervals:
+            if a < t < b:
+                t, moved = a, True
+    return t
+
+
+def _free_after(t_limit: float, intervals: list[tuple[float, float, int]]) -> float:
+    """The smallest t ≥ t_limit outside every interval."""
+    t = t_limit
+    moved = True
+    while moved:
+        moved = False
+        for a, b, _ in intervals:
+            if a < t < b:
+                t, moved = b, True
+    return t
+
+
+def _cluster_indices(n: int, cluster: Sequence[int] | None) -> tuple[int, ...]:
+    idx = tuple(range(n)) if cluster is None else tuple(int(i) for i in cluster)
+    if not idx:
+        raise ValueError("the cluster is empty")
+    return idx
+
+
+def _tip_z(tray: Container, gripper: GripperGeom) -> float:
+    return tray.floor_center_m[2] + gripper.tip_above_floor_m
+
+
+# --- policies --------------------------------------------------------------------------------
+
+
+def closest_pair(centres_xy_m: np.ndarray, idx: Sequence[int]) -> tuple[int, int]:
+    """The two parts of `idx` whose centres are closest (paper: C1, C2)."""
+    pts = np.asarray(centres_xy_m, dtype=float)[list(idx)]
+    dist = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
+    np.fill_diagonal(dist, np.inf)
+    a, b = np.unravel_index(int(np.argmin(dist)), dist.shape)
+    return idx[int(a)], idx[int(b)]
+
+
+def plan_outsweep(
+    centres_xy_m: np.ndarray,
+    radii_m: np.ndarray,
+    tray: Container,
+    gripper_geom: GripperGeom,
+    rng: np.random.Generator,
+    *,
+    cluster: Sequence[int] | None = None,
+    margin_m: float | None = None,
+    clearance_m: float = 0.001,
+) -> PushPlan | None:
+    """Outsweep on the two closest parts of `cluster` (all parts when None); None if infeasible.
+
+    The approach comes from whichever side of C1C2 has fewer other parts in the fingers' corridor
+    (ties: the shorter approach, then at random) and starts at the first point behind them where
+    the fingers are clear of every part. The end aperture is the widest that keeps the opened
+    fingers inside the tray less the margin.
+    """
+    pts = np.asarray(centres_xy_m, dtype=float)
+    radii = np.asarray(radii_m, dtype=float)
+    idx = _cluster_indices(len(pts), cluster)
+    if len(idx) < 2:
+        return None
+    margin = default_margin_m(radii) if margin_m is None else margin_m
+    i1, i2 = closest_pair(pts, idx)
+    c1, c2 = pts[i1], pts[i2]
+    c0 = (c1 + c2) / 2
+    sep = c2 - c1
+    if np.linalg.norm(sep) < 1e-9:
+        return None
+    u = sep / np.linalg.norm(sep)
+    yaw = math.atan2(u[1], u[0])
+    g = gripper_geom
+    ap0 = g.approach_aperture_m
+    half_lat, half_lon = g.lateral_half_m(ap0), g.along_half_m
+    # Widest opening whose outer finger edges stay in the tray (less margin), along C1C2.
+    lo_t, hi_t = _tray_t_range(c0, u, tray, margin, g.along_half_m, 0.0)
+    room = min(-lo_t, hi_t)  # distance from C0 to the tray limit along ±u (finger edge)
+    ap_end = min(g.max_aperture_m, 2 * (room - g.finger_thickness_m))
+    min_spread = ap0 + 0.008
+    if ap_end < min_spread:
+        return None
+    candidates = []
+    for sign in (1.0, -1.0):
+        d = sign * _perp(u)  # approach direction: P_i → C0
+        t, lat = _line_coords(pts, c0, d)
+        intervals = _blocked_intervals(t, lat, radii, half_lat, half_lon, clearance_m)
+        in_way = [j for a, b, j in intervals if a + b < 0.0 and j not in (i1, i2)]
+        t_start = _free_before(-(half_lon + clearance_m), intervals)
+        t_lo, t_hi = _tray_t_range(c0, d, tray, margin, half_lat, half_lon)
+        if not (t_lo <= t_start <= 0.0 <= t_hi):
+            continue
+        candidates.append((len(in_way), -t_start, rng.random(), d, t_start))
+    if not candidates:
+        return None
+    n_way, _, _, d, t_start = min(candidates, key=lambda c: c[:3])
+    start = c0 + t_start * d
+    return PushPlan(
+        method="outsweep",
+        start_xy_m=(float(start[0]), float(start[1])),
+        end_xy_m=(float(c0[0]), float(c0[1])),
+        yaw_rad=yaw,
+        aperture_start_m=ap0,
+        aperture_end_m=float(ap_end),
+        tip_z_m=_tip_z(tray, g),
+        cluster=idx,
+        reason=(
+            f"outsweep parts {i1},{i2} (closest, {np.linalg.norm(sep) * 1e3:.1f} mm apart), approach "
+            f"{-t_start * 1e3:.0f} mm, {n_way} other part(s) in the way, open to {ap_end * 1e3:.0f} mm"
+        ),
+    )
+
+
+def _principal_angle(pts: np.ndarray) -> float:
+    if len(pts) < 2:
+        return 0.0
+    cov = np.cov((pts - pts.mean(axis=0)).T)
+    w, v = np.linalg.eigh(cov)
+    major = v[:, int(np.argmax(w))]
+    return math.atan2(major[1], major[0])
+
+
+def _stroke_through(
+    point: np.ndarray,
+    d: np.ndarray,
+    pts: np.ndarray,
+    radii: np.ndarray,
+    idx: Sequence[int],
+    tray: Container,
+    g: GripperGeom,
+    margin: float,
+    clearance: float,
+) -> tuple[float, float] | None:
+    """(t_start, t_end) of a blade stroke along d through `point`, from free space before the
+    cluster's parts in the corridor to free space after them; None if it does not fit."""
+    half_lat, half_lon = g.lateral_half_m(g.approach_aperture_m), g.along_half_m
+    t, lat = _line_coords(pts, point, d)
+    intervals = _blocked_intervals(t, lat, radii, half_lat, half_lon, clearance)
+    members = set(idx)
+    mine = [(a, b) for a, b, j in intervals if j in members]
+    first = min([a for a, _ in mine], default=-(half_lon + clearance))
+    last = max([b for _, b in mine], default=half_lon + clearance)
+    t_start = _free_before(min(first, -(half_lon + clearance)), intervals)
+    t_end = _free_after(max(last, half_lon + clearance), intervals)
+    t_lo, t_hi = _tray_t_range(point, d, tray, margin, half_lat, half_lon)
+    if not (t_lo <= t_start and t_end <= t_hi):
+        return None
+    return t_start, t_end
+
+
+def plan_breakoff(
+    centres_xy_m: np.ndarray,
+    radii_m: np.ndarray,
+    tray: Container,
+    gripper_geom: GripperGeom,
+    rng: np.random.Generator,
+    *,
+    cluster: Sequence[int] | None = None,
+    margin_m: float | None = None,
+    clearance_m: float = 0.001,
+    n_directions: int = 12,
+) -> PushPlan | None:
+    """Break-off through the centre C_i of `cluster` (all parts when None); None if infeasible.
+
+    Of `n_directions` lines through C_i (both senses each), those whose free end points P_i, P_j
+    keep the fingers in the tray are candidates; the one that splits the cluster's other parts
+    most evenly between its two sides wins (ties: shorter stroke, then at random), so each
+    stroke halves the cluster.
+    """
+    pts = np.asarray(centres_xy_m, dtype=float)
+    radii = np.asarray(radii_m, dtype=float)
+    idx = _cluster_indices(len(pts), cluster)
+    margin = default_margin_m(radii) if margin_m is None else margin_m
+    g = gripper_geom
+    ci = pts[list(idx)].mean(axis=0)
+    base = _principal_angle(pts[list(idx)])
+    half_lat = g.lateral_half_m(g.approach_aperture_m)
+    candidates = []
+    for k in range(2 * n_directions):
+        d = _unit(base + k * math.pi / n_directions)
+        stroke = _stroke_through(ci, d, pts, radii, idx, tray, g, margin, clearance_m)
+        if stroke is None:
+            continue
+        _, lat = _line_coords(pts[list(idx)], ci, d)
+        left = int(np.sum(lat > half_lat))
+        right = int(np.sum(lat < -half_lat))
+        candidates.append((abs(left - right), stroke[1] - stroke[0], rng.random(), d, stroke))
+    if not candidates:
+        return None
+    imbalance, length, _, d, (t0, t1) = min(candidates, key=lambda c: c[:3])
+    start, end = ci + t0 * d, ci + t1 * d
+    return PushPlan(
+        method="breakoff",
+        start_xy_m=(float(start[0]), float(start[1])),
+        end_xy_m=(float(end[0]), float(end[1])),
+        yaw_rad=math.atan2(d[1], d[0]) + math.pi / 2,
+        aperture_start_m=g.approach_aperture_m,
+        aperture_end_m=g.approach_aperture_m,
+        tip_z_m=_tip_z(tray, g),
+        cluster=idx,
+        reason=(
+            f"break-off through the centre of {len(idx)} part(s), {length * 1e3:.0f} mm stroke, "
+            f"split imbalance {imbalance}"
+        ),
+    )
+
+
+def plan_baseline(
+    centres_xy_m: np.ndarray,
+    radii_m: np.ndarray,
+    tray: Container,
+    gripper_geom: GripperGeom,
+    rng: np.random.Generator,
+    *,
+    cluster: Sequence[int] | None = None,
+    margin_m: float | None = None,
+    clearance_m: float = 0.001,
+    max_start_m: float = 0.04,
+    max_overshoot_m: float = 0.05,
+    tries: int = 200,
+) -> PushPlan | None:
+    """The random-push baseline: a blade through a random point of the cluster.
+
+    A random part of the cluster, a random point on it, a random direction; the start point a
+    random distance (up to `max_start_m`) before that point, the push a random distance (up to
+    `max_overshoot_m`) past it. Draws that put the start on a part or the fingers outside the tray
+    are drawn again (up to `tries`), so every returned plan is as checked as the others.
+    """
+    pts = np.asarray(centres_xy_m, dtype=float)
+    radii = np.asarray(radii_m, dtype=float)
+    idx = _cluster_indices(len(pts), cluster)
+    margin = default_margin_m(radii) if margin_m is None else margin_m
+    g = gripper_geom
+    half_lat, half_lon = g.lateral_half_m(g.approach_aperture_m), g.along_half_m
+    for _ in range(tries):
+        j = idx[int(rng.integers(len(idx)))]
+        rho, phi = radii[j] * math.sqrt(rng.random()), rng.uniform(0, 2 * math.pi)
+        point = pts[j] + rho * _unit(phi)
+        d = _unit(rng.uniform(0, 2 * math.pi))
+        t_start = -rng.uniform(half_lon + clearance_m, max_start_m)
+        t_end = rng.uniform(0.0, max_overshoot_m)
+        t, lat = _line_coords(pts, point, d)
+        intervals = _blocked_intervals(t, lat, radii, half_lat, half_lon, clearance_m)
+        if any(a < t_start < b for a, b, _ in intervals):
+            continue
+        t_lo, t_hi = _tray_t_range(point, d, tray, margin, half_lat, half_lon)
+        if not (t_lo <= t_start and t_end <= t_hi):
+            continue
+        start, end = point + t_start * d, point + t_end * d
+        return PushPlan(
+            method="baseline",
+            start_xy_m=(float(start[0]), float(start[1])),
+            end_xy_m=(float(end[0]), float(end[1])),
+            yaw_rad=math.atan2(d[1], d[0]) + math.pi / 2,
+            aperture_start_m=g.approach_aperture_m,
+            aperture_end_m=g.approach_aperture_m,
+            tip_z_m=_tip_z(tray, g),
+            cluster=idx,
+            reason=f"random push through part {j}, {(t_end - t_start) * 1e3:.0f} mm",
+        )
+    return None
+
+
+# --- Algorithm 1 -----------------------------------------------------------------------------
+
+
+def touching_components(centres_xy_m: np.ndarray, radii_m: np.ndarray, touch_gap_m: float) -> np.ndarray:
+    """Component label per part of the graph "gap between covering circles < touch_gap_m"."""
+    pts = np.asarray(centres_xy_m, dtype=float)
+    radii = np.asarray(radii_m, dtype=float)
+    n = len(pts)
+    dist = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
+    adj = dist - radii[:, None] - radii[None, :] < touch_gap_m
+    labels = np.full(n, -1)
+    k = 0
+    for s in range(n):
+        if labels[s] >= 0:
+            continue
+        stack = [s]
+        labels[s] = k
+        while stack:
+            i = stack.pop()
+            for j in np.flatnonzero(adj[i] & (labels < 0)):
+                labels[j] = k
+                stack.append(int(j))
+        k += 1
+    return labels
+
+
+def cluster_parts(
+    centres_xy_m: np.ndarray, radii_m: np.ndarray, gripper_geom: GripperGeom, touch_gap_m: float | None = None
+) -> np.ndarray:
+    """k-means labels over the part centres; k = number of touching components (module doc)."""
+    from sklearn.cluster import KMeans
+
+    pts = np.asarray(centres_xy_m, dtype=float)
+    gap = gripper_geom.finger_thickness_m + 0.001 if touch_gap_m is None else touch_gap_m
+    components = touching_components(pts, radii_m, gap)
+    k = int(components.max()) + 1
+    if k == len(pts) or k == 1:
+        return components
+    init = np.array([pts[components == c].mean(axis=0) for c in range(k)])
+    km = KMeans(n_clusters=k, init=init, n_init=1, random_state=0).fit(pts)
+    return km.labels_.astype(int)
+
+
+def algorithm1(
+    centres_xy_m: np.ndarray,
+    radii_m: np.ndarray,
+    tray: Container,
+    gripper_geom: GripperGeom,
+    rng: np.random.Generator,
+    threshold: int = 3,
+    *,
+    margin_m: float | None = None,
+) -> PushPlan:
+    """Algorithm 1: k-means clusters, sample one, size ≤ threshold → outsweep, else break-off.
+
+    When the chosen policy has no feasible push for the sampled cluster, the other policy is
+    tried on it, then both on the other clusters, and last the baseline's random push.
+
+    Raises:
+        SingulationError: no push fits the tray for any cluster.
+    """
+    pts = np.asarray(centres_xy_m, dtype=float)
+    radii = np.asarray(radii_m, dtype=float)
+    if len(pts) == 0:
+        raise SingulationError("no parts on the tray: nothing to singulate")
+    labels = cluster_parts(pts, radii, gripper_geom)
+    clusters = [tuple(int(i) for i in np.flatnonzero(labels == c)) for c in np.unique(labels)]
+    multi = [c for c in clusters if len(c) >= 2]
+    pool = multi or clusters
+    order = [pool[i] for i in rng.permutation(len(pool))]
+    kw = {"margin_m": margin_m}
+    for n, members in enumerate(order):
+        first, second = (
+            (plan_outsweep, plan_breakoff) if len(members) <= threshold else (plan_breakoff, plan_outsweep)
+        )
+        for policy in (first, second):
+            result = policy(pts, radii, tray, gripper_geom, rng, cluster=members, **kw)
+            if result is not None:
+                why = "sampled" if n == 0 and policy is first else "fallback"
+                head = f"algorithm1: {len(clusters)} clusters, {why} size {len(members)}"
+                return replace(result, reason=f"{head}; {result.reason}")
+    result = plan_baseline(pts, radii, tray, gripper_geom, rng, cluster=order[0], **kw)
+    if result is not None:
+        return replace(result, reason=f"algorithm1: no outsweep/break-off fits; {result.reason}")
+    raise SingulationError(f"no singulation push fits the tray for any of {len(clusters)} cluster(s)")
+
+
+def plan(
+    method: str,
+    centres_xy_m: np.ndarray,
+    radii_m: np.ndarray,
+    tray: Container,
+    gripper_geom: GripperGeom,
+    rng: np.random.Generator,
+    *,
+    margin_m: float | None = None,
+) -> PushPlan | None:
+    """Dispatch by method name ("baseline", "outsweep", "breakoff", "algorithm1").
+
+    The single-policy methods work on a cluster sampled as Algorithm 1 samples it, so the methods
+    differ only in the push.
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown singulation method '{method}'; known: {', '.join(METHODS)}")
+    if method == "algorithm1":
+        try:
+            return algorithm1(centres_xy_m, radii_m, tray, gripper_geom, rng, margin_m=margin_m)
+        except SingulationError:
+            return None
+    pts = np.asarray(centres_xy_m, dtype=float)
+    radii = np.asarray(radii_m, dtype=float)
+    if len(pts) == 0:
+        return None
+    labels = cluster_parts(pts, radii, gripper_geom)
+    clusters = [tuple(int(i) for i in np.flatnonzero(labels == c)) for c in np.unique(labels)]
+    pool = [c for c in clusters if len(c) >= 2] or clusters
+    policy = {"baseline": plan_baseline, "outsweep": plan_outsweep, "breakoff": plan_breakoff}[method]
+    for i in rng.permutation(len(pool)):
+        result = policy(pts, radii, tray, gripper_geom, rng, cluster=pool[int(i)], margin_m=margin_m)
+        if result is not None:
+            return result
+    return None

@@ -1,0 +1,180 @@
+"""Tree builders: the two-stage cycle of the paper and the traditional one-stage baseline.
+
+Both read like the cycle they run (see DESIGN.md):
+
+    two-stage: rough stage (sense bin → estimate → rough grab → place on tray → look), retried
+               at the next candidate when a grab brought nothing; fine stage (pick one with a
+               collision-free grasp, else Algorithm 1 and push; look again) until the target is
+               placed, the tray is empty or the singulation budget is spent; reflow leftovers
+               to the bin; the whole attempt repeated (bounded) until the target is placed.
+    one-stage: sense bin → detect grasps in the bin → pick one → place → verify, a few tries.
+
+Each root is `Selector[cycle, SafeState→FAILURE]`, so SafeState (vent, retreat) always runs
+when the cycle fails; the run loop runs `safe_state_tree` on interrupt.
+"""
+
+from __future__ import annotations
+
+import py_trees
+from py_trees.behaviour import Behaviour
+from py_trees.composites import Selector, Sequence
+
+from trees import behaviours as b
+from trees import keys
+from trees.decorators import RepeatUntil, SimTimeout
+
+STRATEGIES = ("two-stage", "one-stage")
+
+
+def _reader(name: str) -> py_trees.blackboard.Client:
+    client = py_trees.blackboard.Client(name=name)
+    for key in (keys.PLACED_COUNT, keys.TRAY_COUNT):
+        client.register_key(key=key, access=py_trees.common.Access.READ)
+    return client
+
+
+def _with_safe_state(name: str, cycle: Behaviour) -> Behaviour:
+    return Selector(
+        name=name,
+        memory=False,
+        children=[
+            cycle,
+            py_trees.decorators.SuccessIsFailure(name="ThenFail", child=b.SafeState("SafeState")),
+        ],
+    )
+
+
+def two_stage_tree(
+    *, target_count: int, max_rough_grabs: int, max_fine_iterations: int, cycle_timeout_s: float
+) -> Behaviour:
+    bb = _reader("two-stage conditions")
+
+    def placed() -> bool:
+        return int(bb.get(keys.PLACED_COUNT)) >= target_count
+
+    def tray_empty() -> bool:
+        return int(bb.get(keys.TRAY_COUNT)) == 0
+
+    rough_stage = py_trees.decorators.Retry(
+        name="RoughStage",
+        num_failures=max_rough_grabs,
+        child=Sequence(
+            name="RoughAttempt",
+            memory=True,
+            children=[
+                b.SenseBin(),
+                b.EstimateRoughGrasp("EstimateRoughGrasp"),
+                b.RoughGrab("RoughGrab"),
+                b.PlaceOnTray("PlaceOnTray"),
+                b.SenseTray("LookAtTray"),
+                b.DetectGrasps("DetectOnTray"),
+                b.TrayHasParts("GrabbedSomething?"),
+            ],
+        ),
+    )
+    pick = Sequence(
+        name="Pick",
+        memory=True,
+        children=[b.HasGrasp("HasGrasp?"), b.FinePick("FinePick"), b.PlaceInOutput("PlaceInOutput")],
+    )
+    singulate = Sequence(
+        name="Singulate",
+        memory=True,
+        children=[
+            b.TrayHasParts("PartsLeft?"),
+            b.SingulationBudgetLeft("BudgetLeft?"),
+            b.ChooseSingulation("ChooseSingulation"),
+            b.Push("Push"),
+        ],
+    )
+    fine_iteration = Sequence(
+        name="FineIteration",
+        memory=True,
+        children=[
+            Selector(name="PickOrSingulate", memory=True, children=[pick, singulate]),
+            b.SenseTray("SenseTray"),
+            b.DetectGrasps("DetectGrasps"),
+            b.VerifyPlaced("VerifyPlaced"),
+        ],
+    )
+    fine_stage = py_trees.decorators.FailureIsSuccess(
+        name="FineStageEnds",
+        child=RepeatUntil(
+            name="FineStage", child=fine_iteration, done=placed, max_iterations=max_fine_iterations
+        ),
+    )
+    reflow = RepeatUntil(
+        name="ReflowUntilEmpty",
+        child=Sequence(
+            name="ReflowPass",
+            memory=True,
+            children=[b.SenseTray("SenseLeftovers"), b.DetectGrasps("FindLeftovers"), b.Reflow("Reflow")],
+        ),
+        done=tray_empty,
+        max_iterations=3,
+    )
+    attempt = Sequence(name="Attempt", memory=True, children=[rough_stage, fine_stage, reflow])
+    cycle = SimTimeout(
+        name="CycleTimeout",
+        duration_s=cycle_timeout_s,
+        child=RepeatUntil(name="TwoStageCycle", child=attempt, done=placed, max_iterations=max_rough_grabs),
+    )
+    return _with_safe_state("TwoStage", cycle)
+
+
+def one_stage_tree(*, target_count: int, max_attempts: int, cycle_timeout_s: float) -> Behaviour:
+    bb = _reader("one-stage conditions")
+
+    def placed() -> bool:
+        return int(bb.get(keys.PLACED_COUNT)) >= target_count
+
+    attempt = Sequence(
+        name="OneStageAttempt",
+        memory=True,
+        children=[
+            b.SenseBin(),
+            b.DetectGrasps("DetectInBin", view_name="bin", frame_key=keys.BIN_FRAME, best_guess=True),
+            b.FinePick("PickFromBin"),
+            b.PlaceInOutput("PlaceInOutput"),
+            b.SenseTray("LookAtOutput"),
+            b.VerifyPlaced("VerifyPlaced"),
+        ],
+    )
+    cycle = SimTimeout(
+        name="CycleTimeout",
+        duration_s=cycle_timeout_s,
+        child=RepeatUntil(
+            name="OneStageCycle",
+            child=py_trees.decorators.FailureIsSuccess(name="TryAgain", child=attempt),
+            done=placed,
+            max_iterations=max_attempts,
+        ),
+    )
+    return _with_safe_state("OneStage", cycle)
+
+
+def safe_state_tree() -> Behaviour:
+    return b.SafeState("SafeState")
+
+
+def build_tree(
+    strategy: str,
+    *,
+    target_count: int,
+    max_rough_grabs: int,
+    singulation_budget: int,
+    max_fine_attempts: int,
+    cycle_timeout_s: float = 240.0,
+) -> Behaviour:
+    if strategy == "two-stage":
+        return two_stage_tree(
+            target_count=target_count,
+            max_rough_grabs=max_rough_grabs,
+            max_fine_iterations=max_fine_attempts + singulation_budget,
+            cycle_timeout_s=cycle_timeout_s,
+        )
+    if strategy == "one-stage":
+        return one_stage_tree(
+            target_count=target_count, max_attempts=max_fine_attempts, cycle_timeout_s=cycle_timeout_s
+        )
+    raise ValueError(f"unknown strategy '{strategy}'; choose one of {', '.join(STRATEGIES)}")

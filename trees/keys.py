@@ -1,0 +1,54 @@
+"""Every blackboard key the trees use, in one place. All live under the `/cycle` namespace and
+are cleared at the start of each cycle."""
+
+NAMESPACE = "/cycle"
+
+BIN_FRAME = "/cycle/bin_frame"  # RGBDFrame of the bin
+ROUGH_CANDIDATES = "/cycle/rough_candidates"  # list[RoughGrasp], best first
+ROUGH_ATTEMPT = "/cycle/rough_attempt"  # int: rough grabs tried this cycle
+TRAY_FRAME = "/cycle/tray_frame"  # RGBDFrame of the manipulation tray (and placing tray)
+TRAY_SEGMENTATION = "/cycle/tray_segmentation"  # perception.segmentation.Segmentation
+GRASPS = "/cycle/grasps"  # list[Grasp] on the tray (feasible first)
+SELECTED_GRASP = "/cycle/selected_grasp"  # Grasp | None
+PUSH_PLAN = "/cycle/push_plan"  # perception.singulation.PushPlan
+SINGULATIONS = "/cycle/singulations"  # int: pushes this cycle
+FINE_PICKS = "/cycle/fine_picks"  # int: fine picks attempted this cycle
+PLACED_COUNT = "/cycle/placed_count"  # int: parts VerifyPlaced saw in the placing tray
+TRAY_COUNT = "/cycle/tray_count"  # int: instances on the manipulation tray at the last look
+ROUGH_GRABS = "/cycle/rough_grabs"  # int: rough grabs executed
+STAGE = "/cycle/stage"  # str: what the cell is doing, for the operator
+FAULT = "/cycle/fault"  # str: the last device or planning fault ("" when none)
+GAVE_UP = "/cycle/gave_up"  # str: why the cycle stopped trying ("" when it did not)
+
+ALL = [
+    BIN_FRAME,
+    ROUGH_CANDIDATES,
+    ROUGH_ATTEMPT,
+    TRAY_FRAME,
+    TRAY_SEGMENTATION,
+    GRASPS,
+    SELECTED_GRASP,
+    PUSH_PLAN,
+    SINGULATIONS,
+    FINE_PICKS,
+    PLACED_COUNT,
+    TRAY_COUNT,
+    ROUGH_GRABS,
+    STAGE,
+    FAULT,
+    GAVE_UP,
+]
+
+# Initial values written at the start of every cycle.
+INITIAL = {
+    ROUGH_ATTEMPT: 0,
+    SINGULATIONS: 0,
+    FINE_PICKS: 0,
+    PLACED_COUNT: 0,
+    TRAY_COUNT: 0,
+    ROUGH_GRABS: 0,
+    STAGE: "start",
+    FAULT: "",
+    GAVE_UP: "",
+    SELECTED_GRASP: None,
+}
