@@ -1,0 +1,184 @@
+"""Contract tests: URArm on the real ur_rtde client against a protocol-level fake controller.
+
+The fake runs in a subprocess on the fixed UR ports, so these tests are `serial`.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from cell.config import SafetyLimits
+from cell.errors import DeviceNotConnectedError, DeviceTimeoutError, ProtectiveStopError, SafetyLimitError
+from cell.hal import ArmMode, Pose
+from cell.safety import SafeArm
+from drivers.ur_arm import URArm
+
+pytestmark = pytest.mark.serial
+HOME = Pose(0.45, -0.035, 0.25, np.pi, 0.0, 0.0)
+
+
+@pytest.fixture
+def arm(fake_ur) -> Iterator[URArm]:  # noqa: ANN001 - the FakeUR fixture
+    a = URArm("arm", URArm.Options(host="127.0.0.1", connect_timeout_s=5.0))
+    a.connect()
+    try:
+        yield a
+    finally:
+        a.close()
+
+
+def wait_still(arm: URArm, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while arm.is_moving():
+        assert time.monotonic() < deadline, "move did not finish"
+        time.sleep(0.01)
+
+
+def test_move_linear_ends_at_target(arm: URArm) -> None:
+    assert arm.status().mode is ArmMode.IDLE
+    assert np.allclose(arm.tcp_pose().as_list(), HOME.as_list(), atol=1e-6)
+    target = Pose(0.55, 0.05, 0.20, np.pi, 0.0, 0.0)
+    arm.move_linear(target, 0.5, 1.0)
+    assert arm.is_moving()
+    wait_still(arm)
+    assert np.allclose(arm.tcp_pose().as_list(), target.as_list(), atol=1e-6)
+    assert arm.status().mode is ArmMode.IDLE
+
+
+def test_move_joint_ends_at_target(arm: URArm) -> None:
+    q = [0.40, 0.10, 0.30, 3.0, 0.1, -0.1]
+    arm.move_joint(q, 1.0, 2.0)
+    wait_still(arm)
+    assert np.allclose(arm.joint_positions(), q, atol=1e-6)
+
+
+def test_stop_abandons_the_move_midway(arm: URArm) -> None:
+    arm.move_linear(Pose(0.65, -0.035, 0.25, np.pi, 0.0, 0.0), 0.1, 1.0)
+    time.sleep(0.3)
+    arm.stop(2.0)
+    assert not arm.is_moving()
+    x = arm.tcp_pose().x
+    assert 0.45 < x < 0.64
+    time.sleep(0.2)
+    assert arm.tcp_pose().x == pytest.approx(x, abs=1e-9)
+
+
+def test_protective_stop_mid_move_is_the_project_error(arm: URArm, fake_ur) -> None:  # noqa: ANN001
+    arm.move_linear(Pose(0.65, -0.035, 0.25, np.pi, 0.0, 0.0), 0.05, 1.0)
+    deadline = time.monotonic() + 10.0
+    while arm.tcp_pose().x < 0.46:
+        assert arm.is_moving() and time.monotonic() < deadline
+        time.sleep(0.01)
+    assert fake_ur.dashboard("fake protective stop").startswith("fake")
+    with pytest.raises(ProtectiveStopError, match="cell recover"):
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            arm.is_moving()
+            time.sleep(0.01)
+    status = arm.status()
+    assert status.mode is ArmMode.PROTECTIVE_STOP and status.protective_stop
+    stopped_at = arm.tcp_pose().x
+    assert 0.46 <= stopped_at < 0.64
+    with pytest.raises(ProtectiveStopError):
+        arm.move_linear(HOME, 0.5, 1.0)
+    # The operator's `cell recover`: unlock and restart the control script, then move again.
+    arm.recover()
+    assert arm.status().mode is ArmMode.IDLE
+    arm.move_linear(HOME, 0.5, 1.0)
+    wait_still(arm)
+    assert np.allclose(arm.tcp_pose().as_list(), HOME.as_list(), atol=1e-6)
+
+
+def test_killed_controller_is_detected_within_a_second(arm: URArm, fake_ur) -> None:  # noqa: ANN001
+    arm.move_linear(Pose(0.65, -0.035, 0.25, np.pi, 0.0, 0.0), 0.05, 1.0)
+    fake_ur.kill()
+    killed = time.monotonic()
+    detected = None
+    while time.monotonic() - killed < 5.0:
+        try:
+            arm.is_moving()
+            arm.tcp_pose()
+        except DeviceNotConnectedError:
+            detected = time.monotonic() - killed
+            break
+        time.sleep(0.005)
+    assert detected is not None, "a dead controller went unnoticed for 5 s"
+    assert detected < 1.0
+    assert arm.status().connected is False
+    assert arm.status().mode is ArmMode.DISCONNECTED
+
+
+def test_safety_limits_refuse_before_the_device(arm: URArm) -> None:
+    limits = SafetyLimits(
+        workspace_min_m=(0.25, -0.35, -0.005),
+        workspace_max_m=(0.70, 0.35, 0.50),
+        max_speed_mps=1.0,
+        max_accel_mps2=3.0,
+        pressure_min_kpa=-80.0,
+        pressure_max_kpa=60.0,
+    )
+    safe = SafeArm(arm, limits)
+    with pytest.raises(SafetyLimitError):
+        safe.move_linear(Pose(0.45, -0.035, 0.9, np.pi, 0.0, 0.0), 0.5, 1.0)
+    with pytest.raises(SafetyLimitError):
+        safe.move_linear(HOME, 2.0, 1.0)
+    time.sleep(0.1)
+    assert not arm.is_moving()
+    assert np.allclose(arm.tcp_pose().as_list(), HOME.as_list(), atol=1e-9)
+
+
+@pytest.fixture
+def silent_peer() -> Iterator[socket.socket]:
+    """Accepts on the RTDE port and never says a word (what hangs ur_rtde's constructor)."""
+    from tests.drivers.conftest import UR_PORTS, port_listening, wait_until
+
+    wait_until(lambda: not any(port_listening(p) for p in UR_PORTS), 15.0, "the UR ports to be free")
+    srv = socket.socket()
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    srv.bind(("127.0.0.1", 30004))
+    srv.listen(4)
+    held: list[socket.socket] = []
+    stop = threading.Event()
+
+    def accept() -> None:
+        srv.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                held.append(srv.accept()[0])
+            except (TimeoutError, OSError):
+                continue
+
+    t = threading.Thread(target=accept, daemon=True)
+    t.start()
+    try:
+        yield srv
+    finally:
+        stop.set()
+        t.join(5)
+        for c in held:
+            c.close()
+        srv.close()
+
+
+def test_silent_peer_does_not_hang_connect(silent_peer: socket.socket) -> None:
+    arm = URArm("arm", URArm.Options(host="127.0.0.1", connect_timeout_s=0.5))
+    t0 = time.monotonic()
+    with pytest.raises(DeviceTimeoutError, match="did not answer"):
+        arm.connect()
+    assert time.monotonic() - t0 < 10.0
+
+
+def test_nothing_listening_is_not_connected() -> None:
+    from tests.drivers.conftest import UR_PORTS, port_listening, wait_until
+
+    wait_until(lambda: not any(port_listening(p) for p in UR_PORTS), 15.0, "the UR ports to be free")
+    arm = URArm("arm", URArm.Options(host="127.0.0.1", connect_timeout_s=0.5))
+    with pytest.raises(DeviceNotConnectedError, match="cannot connect"):
+        arm.connect()
+    assert arm.status().mode is ArmMode.DISCONNECTED
