@@ -129,7 +129,9 @@ class URArm:
                     self.options.host, self.options.rtde_frequency_hz, RECEIVE_VARIABLES
                 )
             except RuntimeError as exc:
-                raise DeviceNotConnectedError(f"RTDE receive interface failed: {exc}", device=self.name) from None
+                raise DeviceNotConnectedError(
+                    f"RTDE receive interface failed: {exc}", device=self.name
+                ) from None
         self._last_ts, self._last_ts_change_s = -1.0, time.monotonic()
         self._wait_for_fresh_data()
         if self._protective_stopped():
@@ -137,11 +139,17 @@ class URArm:
                 "the arm is protective-stopped; clear the cause, then run `cell recover`", device=self.name
             )
         if self._rtde_c is None:
-            log.warning("%s: connecting RTDE control; this stops any program running on the controller", self.name)
+            log.warning(
+                "%s: connecting RTDE control; this stops any program running on the controller", self.name
+            )
             try:
-                self._rtde_c = rtde_control.RTDEControlInterface(self.options.host, self.options.rtde_frequency_hz)
+                self._rtde_c = rtde_control.RTDEControlInterface(
+                    self.options.host, self.options.rtde_frequency_hz
+                )
             except RuntimeError as exc:
-                raise DeviceNotConnectedError(f"RTDE control interface failed: {exc}", device=self.name) from None
+                raise DeviceNotConnectedError(
+                    f"RTDE control interface failed: {exc}", device=self.name
+                ) from None
         if not self._rtde_c.isProgramRunning():
             raise DeviceFaultError(
                 "the ur_rtde control script is not running on the controller (is the robot in remote "
@@ -256,7 +264,9 @@ class URArm:
         for v in (*target, speed, accel):
             if not math.isfinite(v):
                 raise DeviceFaultError(f"{kind} with a non-finite value {target} refused", device=self.name)
-        self._op_id_before = self._call("async status", self._rtde_c.getAsyncOperationProgressEx).operationId()
+        self._op_id_before = self._call(
+            "async status", self._rtde_c.getAsyncOperationProgressEx
+        ).operationId()
         fn = self._rtde_c.moveL if kind == "moveL" else self._rtde_c.moveJ
         if not self._call(kind, fn, target, speed, accel, True):
             raise self._refused(kind)
@@ -339,7 +349,11 @@ class URArm:
         )
         if self._protective_stopped():
             return ArmStatus(
-                ArmMode.PROTECTIVE_STOP, connected=True, protective_stop=True, fault="protective stop", detail=detail
+                ArmMode.PROTECTIVE_STOP,
+                connected=True,
+                protective_stop=True,
+                fault="protective stop",
+                detail=detail,
             )
         try:
             moving = self.is_moving()
@@ -369,7 +383,9 @@ class URArm:
                     self.options.host, self.options.rtde_frequency_hz, RECEIVE_VARIABLES
                 )
             except RuntimeError as exc:
-                raise DeviceNotConnectedError(f"RTDE receive interface failed: {exc}", device=self.name) from None
+                raise DeviceNotConnectedError(
+                    f"RTDE receive interface failed: {exc}", device=self.name
+                ) from None
         self._wait_for_fresh_data()
         answer = ""
         if self._protective_stopped():
@@ -394,7 +410,8 @@ class URArm:
         while not self._rtde_c.isProgramRunning():
             if time.monotonic() > deadline:
                 raise DeviceFaultError(
-                    f"the control script did not start within {self.options.unlock_timeout_s} s", device=self.name
+                    f"the control script did not start within {self.options.unlock_timeout_s} s",
+                    device=self.name,
                 )
             time.sleep(0.01)
         self._move_kind = ""

@@ -230,7 +230,9 @@ class Controller:
         else:
             dist = max(abs(a - b) for a, b in zip(self.pose, target, strict=True))
         duration = dist / max(speed, 1e-6)
-        log.info("%s to %s at %.3f (%.2f s)", "moveL" if cmd == CMD_MOVEL else "moveJ", target, speed, duration)
+        log.info(
+            "%s to %s at %.3f (%.2f s)", "moveL" if cmd == CMD_MOVEL else "moveJ", target, speed, duration
+        )
         self.motion = Motion(list(self.pose), target, self.now_s(), duration, asynchronous)
         if asynchronous:
             self.async_op_id = (self.async_op_id + 1) & 0x7F
@@ -319,7 +321,8 @@ class RTDEConnection:
             self.conn.close()
 
     def _handle(self, kind: str, payload: bytes) -> None:
-        log.debug("got %s %r", kind, payload[:80])
+        if kind != "U":
+            log.debug("got %s %r", kind, payload[:80])
         if kind == "V":
             self.send(package("V", b"\x01"))
         elif kind == "v":
@@ -374,7 +377,11 @@ class RTDEConnection:
             with self.ctl.lock:
                 self.ctl.step()
                 packets = [
-                    package("U", bytes([rid]) + b"".join(pack(t, self.ctl.value(n)) for n, t in zip(*spec, strict=True)))
+                    package(
+                        "U",
+                        bytes([rid])
+                        + b"".join(pack(t, self.ctl.value(n)) for n, t in zip(*spec, strict=True)),
+                    )
                     for rid, spec in self.outputs.items()
                 ]
             try:
@@ -470,7 +477,9 @@ def main() -> None:
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--verbose", action="store_true")
     args = parser.parse_args()
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="fake_ur %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING, format="fake_ur %(message)s"
+    )
     ctl = Controller()
 
     def on_usr1(*_: object) -> None:
