@@ -56,7 +56,8 @@ def _cycle_line(r: CycleRecord) -> str:
 def _summary_lines(s: RunSummary) -> str:
     return (
         f"{len(s.cycles)} cycles: success {s.success_rate * 100:.1f} %, "
-        f"mean cycle {s.mean_cycle_s:.1f} s (sim), {s.picks_per_hour:.0f} picks/h (sim), wall {s.wall_s:.1f} s"
+        f"mean cycle {s.mean_cycle_s:.1f} s (sim), {s.picks_per_hour:.0f} picks/h (sim), "
+        f"wall {s.wall_s:.1f} s"
     )
 
 

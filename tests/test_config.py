@@ -1,0 +1,95 @@
+"""Config validation: every bad input is a ConfigError naming the file, the key and what is allowed."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+
+from cell.config import load_config
+from cell.errors import ConfigError
+from cell.parts import load_library
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
+
+
+@pytest.fixture
+def cfg_dir(tmp_path: Path) -> Path:
+    dst = tmp_path / "config"
+    shutil.copytree(CONFIG_DIR, dst)
+    return dst
+
+
+def _edit(path: Path, mutate) -> None:
+    data = yaml.safe_load(path.read_text())
+    mutate(data)
+    path.write_text(yaml.safe_dump(data))
+
+
+def test_shipped_configs_load() -> None:
+    loaded = load_config(CONFIG_DIR / "sim.yaml")
+    assert loaded.config.devices.arm.backend == "sim"
+    assert loaded.config.geometry.bin.inner_size_m == (0.13, 0.10)
+    library = load_library(loaded.resolve(loaded.config.parts_dir))
+    assert len(library) >= 8
+    sizes_mm = [p.size_m * 1e3 for p in library.values()]
+    assert min(sizes_mm) >= 4.0 and max(sizes_mm) <= 25.0
+
+
+def test_unknown_key_names_file_key_and_allowed(cfg_dir: Path) -> None:
+    _edit(cfg_dir / "cell.yaml", lambda d: d["motion"].update(sped_mps=1.0))
+    with pytest.raises(ConfigError) as err:
+        load_config(cfg_dir / "sim.yaml")
+    text = str(err.value)
+    assert "cell.yaml" in text and "motion.sped_mps" in text
+    assert "speed_mps" in text  # the allowed keys are listed
+
+
+def test_wrong_type_names_key(cfg_dir: Path) -> None:
+    _edit(cfg_dir / "cell.yaml", lambda d: d["safety"].update(max_speed_mps="fast"))
+    with pytest.raises(ConfigError, match=r"cell.yaml: safety.max_speed_mps: .*'fast'"):
+        load_config(cfg_dir / "sim.yaml")
+
+
+def test_out_of_range_names_limit(cfg_dir: Path) -> None:
+    _edit(cfg_dir / "sim.yaml", lambda d: d.setdefault("sim", {}).update(bin_count=5000))
+    with pytest.raises(ConfigError, match=r"sim.yaml: sim.bin_count: .*less than or equal to 400"):
+        load_config(cfg_dir / "sim.yaml")
+
+
+def test_unknown_backend_lists_known(cfg_dir: Path) -> None:
+    _edit(cfg_dir / "sim.yaml", lambda d: d["devices"]["arm"].update(backend="kuka"))
+    with pytest.raises(ConfigError, match=r"devices.arm.backend: unknown backend 'kuka'; known backends: sim, ur_rtde"):
+        load_config(cfg_dir / "sim.yaml")
+
+
+def test_non_monotonic_calibration_rejected(cfg_dir: Path) -> None:
+    _edit(cfg_dir / "cell.yaml", lambda d: d["gripper"].update(calibration=[[-60, 30], [0, 40]]))
+    with pytest.raises(ConfigError, match=r"gripper.calibration: .*apertures must decrease"):
+        load_config(cfg_dir / "sim.yaml")
+
+
+def test_malformed_yaml_names_line(cfg_dir: Path) -> None:
+    (cfg_dir / "sim.yaml").write_text("include: cell.yaml\ndevices: {arm: [\n")
+    with pytest.raises(ConfigError, match=r"sim.yaml: line \d+.*not valid YAML"):
+        load_config(cfg_dir / "sim.yaml")
+
+
+def test_missing_include(cfg_dir: Path) -> None:
+    (cfg_dir / "cell.yaml").unlink()
+    with pytest.raises(ConfigError, match=r"cell.yaml: file not found"):
+        load_config(cfg_dir / "sim.yaml")
+
+
+def test_bad_part_names_part_file(cfg_dir: Path) -> None:
+    _edit(cfg_dir / "parts" / "m5_nut.yaml", lambda d: d["dimensions_mm"].update(hole_diameter=12.0))
+    with pytest.raises(ConfigError, match=r"m5_nut.yaml: .*hole_diameter must be below"):
+        load_library(cfg_dir / "parts")
+
+
+def test_part_with_unknown_shape(cfg_dir: Path) -> None:
+    _edit(cfg_dir / "parts" / "pin_4x16.yaml", lambda d: d["dimensions_mm"].update(shape="sphere"))
+    with pytest.raises(ConfigError, match=r"pin_4x16.yaml: dimensions_mm"):
+        load_library(cfg_dir / "parts")
