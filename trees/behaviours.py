@@ -272,6 +272,7 @@ class DetectGrasps(CellBehaviour):
 
     def update(self) -> Status:
         from perception.grasps import best_feasible, detect_grasps
+
         from perception.segmentation import segment
 
         self.stage(f"detect grasps ({self.view_name})")
@@ -377,7 +378,8 @@ def instance_centres(seg: Any) -> tuple[np.ndarray, np.ndarray]:
     if not seg.instances:
         return np.zeros((0, 2)), np.zeros(0)
     centres = np.array([inst.centre_base_m[:2] for inst in seg.instances], dtype=float)
-    radii = np.array([getattr(inst, "radius_m", 0.0) for inst in seg.instances], dtype=float)
+    # Half the silhouette's length: a circle that holds the part in any yaw.
+    radii = np.array([inst.descriptor.length_mm / 2e3 for inst in seg.instances], dtype=float)
     return centres, radii
 
 
@@ -385,7 +387,7 @@ class ChooseSingulation(CellBehaviour):
     """Algorithm 1: k-means over instance centres, sample a cluster, outsweep if ≤ 3, else break-off."""
 
     def update(self) -> Status:
-        from perception.singulation import plan_for_method
+        from perception.singulation import GripperGeom, plan
 
         self.stage("choose singulation")
         seg = self.get(keys.TRAY_SEGMENTATION)
@@ -393,14 +395,17 @@ class ChooseSingulation(CellBehaviour):
         if len(centres) == 0:
             return self.fail("nothing on the tray to singulate")
         ctx = self.ctx
+        geom = GripperGeom.from_config(ctx.cell.config.gripper)
+        tray = ctx.cell.config.geometry.manipulation_tray
         try:
-            plan = plan_for_method(ctx.singulation_method, centres, radii, ctx.cell, ctx.rng)
+            push = plan(ctx.singulation_method, centres, radii, tray, geom, ctx.rng)
         except CellError as exc:
             return self.fail(str(exc))
-        if plan is None:
-            return self.fail("no collision-free push found")
-        self.set(keys.PUSH_PLAN, plan)
-        self.feedback_message = f"{plan.method} on a cluster of {len(plan.cluster)}"
+        if push is None:
+            self.set(keys.GAVE_UP, "no push fits the tray")
+            return self.fail("no collision-free push fits the tray")
+        self.set(keys.PUSH_PLAN, push)
+        self.feedback_message = f"{push.method} on a cluster of {len(push.cluster)}"
         return Status.SUCCESS
 
 
