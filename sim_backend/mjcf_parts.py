@@ -32,8 +32,11 @@ def part_body(
     pos_m: Sequence[float],
     quat_wxyz: Sequence[float] = (1.0, 0.0, 0.0, 0.0),
     geom_class: str = "part",
+    sleep: str = "auto",
 ) -> str:
-    """A free `<body>` for one part. Geom mass is split by volume so the body mass is exact."""
+    """A free `<body>` for one part. Geom mass is split by volume so the body mass is exact.
+
+    `sleep` is MuJoCo's body sleep policy ("init" starts the body asleep, e.g. when parked)."""
     geoms = []
     prims = spec.primitives()
     for k, prim in enumerate(prims):
@@ -41,7 +44,8 @@ def part_body(
         if prim.kind == "mesh":
             geoms.append(f'<geom name="{body_name}_g{k}" type="mesh" mesh="{spec.name}_mesh{k}" {common}/>')
         else:
-            geoms.append(f'<geom name="{body_name}_g{k}" type="{prim.kind}" size="{_fmt(prim.size_m)}" {common}/>')
+            size = _fmt(prim.size_m)
+            geoms.append(f'<geom name="{body_name}_g{k}" type="{prim.kind}" size="{size}" {common}/>')
     e = spec.extents_m
     # Diagonal inertia of a box with the part's extents: close enough for gram-scale parts and
     # independent of MuJoCo's mesh-inertia heuristics.
@@ -49,7 +53,7 @@ def part_body(
     iyy = spec.mass_kg / 12.0 * (e[0] ** 2 + e[2] ** 2)
     izz = spec.mass_kg / 12.0 * (e[0] ** 2 + e[1] ** 2)
     return (
-        f'<body name="{body_name}" pos="{_fmt(pos_m)}" quat="{_fmt(quat_wxyz)}">'
+        f'<body name="{body_name}" pos="{_fmt(pos_m)}" quat="{_fmt(quat_wxyz)}" sleep="{sleep}">'
         f'<joint name="{body_name}_free" type="free" damping="0.0005" armature="1e-6"/>'
         f'<inertial pos="0 0 0" mass="{spec.mass_kg:.6g}" diaginertia="{ixx:.4g} {iyy:.4g} {izz:.4g}"/>'
         + "".join(geoms)

@@ -1,0 +1,230 @@
+"""The HAL's sim backends: arm, pressure regulator and RGB-D cameras on one shared `SimWorld`.
+
+Each device is thin: the physics and the controllers live in the world (so one lock-step clock
+drives them all and `save_state` captures them); a device adds the connect/close lifecycle,
+the HAL's units and the project's errors.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from cell.errors import DeviceNotConnectedError, ProtectiveStopError, SafetyLimitError
+from cell.geometry import tool_tilt_rad, yaw_of_pose
+from cell.hal import ArmMode, ArmStatus, CameraStatus, Intrinsics, Pose, RegulatorStatus, RGBDFrame
+
+if TYPE_CHECKING:
+    from cell.factory import BuildContext
+    from sim_backend.world import SimWorld
+
+_TILT_TOL_RAD = math.radians(0.5)
+
+
+class _Device:
+    def __init__(self, name: str, world: SimWorld) -> None:
+        self.name = name
+        self.world = world
+        self._connected = False
+
+    def connect(self) -> None:
+        self._connected = True
+
+    def close(self) -> None:
+        self._connected = False
+
+    def __enter__(self) -> _Device:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _require(self) -> None:
+        if not self._connected:
+            raise DeviceNotConnectedError("not connected; call connect() first", device=self.name)
+
+
+class SimArm(_Device):
+    """The carriage arm (see `sim_backend.world`). Joints are the carriage axes
+    [x, y, z, yaw, 0, 0]; the last two exist only to keep UR's six-joint shape and must be 0."""
+
+    class Options(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        max_yaw_rate_radps: float | None = Field(
+            default=None,
+            gt=0.0,
+            le=6.3,
+            description="tool rotation cap in moveL (default: safety joint speed)",
+        )
+
+    @classmethod
+    def create(cls, name: str, options: SimArm.Options, ctx: BuildContext) -> SimArm:
+        arm = cls(name, ctx.world())
+        if options.max_yaw_rate_radps is not None:
+            arm.world.carriage.max_yaw_rate_radps = options.max_yaw_rate_radps
+            arm.world.carriage.max_yaw_accel_radps2 = 4.0 * options.max_yaw_rate_radps
+        return arm
+
+    def close(self) -> None:
+        if self._connected:
+            self.world.carriage.stop(4.0, self.world.time_s)
+        super().close()
+
+    def _ready(self) -> None:
+        self._require()
+        if self.world.carriage.state.protective_stop:
+            raise ProtectiveStopError(self.world.carriage.state.fault, device=self.name)
+
+    def move_linear(self, pose: Pose, speed_mps: float, accel_mps2: float) -> None:
+        self._ready()
+        if tool_tilt_rad(pose) > _TILT_TOL_RAD:
+            raise SafetyLimitError(
+                f"{self.name}: the sim carriage holds the tool straight down; pose tilt "
+                f"{math.degrees(tool_tilt_rad(pose)):.2f}° cannot be reached"
+            )
+        _positive(self.name, speed_mps, accel_mps2)
+        goal = np.array([pose.x, pose.y, pose.z, yaw_of_pose(pose)])
+        self.world.carriage.move_linear(goal, speed_mps, accel_mps2, self.world.time_s)
+
+    def move_joint(self, q_rad: Sequence[float], speed_radps: float, accel_radps2: float) -> None:
+        """Move the carriage axes to q = [x, y, z, yaw, 0, 0]: one synchronised trapezoid whose
+        leading axis runs at `speed`/`accel` (m/s for x, y, z; rad/s for yaw)."""
+        self._ready()
+        q = [float(v) for v in q_rad]
+        if len(q) != 6 or abs(q[4]) > 1e-9 or abs(q[5]) > 1e-9:
+            raise SafetyLimitError(f"{self.name}: carriage joints are [x, y, z, yaw, 0, 0], got {q}")
+        _positive(self.name, speed_radps, accel_radps2)
+        self.world.carriage.move_joint(np.array(q[:4]), speed_radps, accel_radps2, self.world.time_s)
+
+    def stop(self, decel_mps2: float = 2.0) -> None:
+        self._require()
+        self.world.carriage.stop(max(decel_mps2, 1e-3), self.world.time_s)
+
+    def is_moving(self) -> bool:
+        self._ready()
+        return self.world.carriage.moving
+
+    def tcp_pose(self) -> Pose:
+        self._require()
+        return self.world.tcp_pose()
+
+    def joint_positions(self) -> list[float]:
+        self._require()
+        x, y, z, yaw = self.world.carriage_point()
+        return [float(x), float(y), float(z), float(yaw), 0.0, 0.0]
+
+    def unlock_protective_stop(self) -> None:
+        """Clear a protective stop (as the UR dashboard's unlock does); the arm holds where it is."""
+        self._require()
+        st = self.world.carriage.state
+        st.protective_stop = False
+        st.pstop_since_s = None
+        st.fault = ""
+        self.world.carriage.hold(self.world.carriage_point(), self.world.time_s)
+
+    def status(self) -> ArmStatus:
+        if not self._connected:
+            return ArmStatus(ArmMode.DISCONNECTED, connected=False)
+        st = self.world.carriage.state
+        if st.protective_stop:
+            mode = ArmMode.PROTECTIVE_STOP
+        else:
+            mode = ArmMode.MOVING if self.world.carriage.moving else ArmMode.IDLE
+        return ArmStatus(
+            mode,
+            connected=True,
+            protective_stop=st.protective_stop,
+            fault=st.fault,
+            detail={"blocked": st.blocked, "target": st.target.tolist()},
+        )
+
+
+class SimRegulator(_Device):
+    """The pressure regulator: its measured pressure follows the setpoint through the world's
+    first-order pneumatic lag (`sim.gripper.lag_tau_s`)."""
+
+    class Options(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+
+    @classmethod
+    def create(cls, name: str, options: SimRegulator.Options, ctx: BuildContext) -> SimRegulator:
+        return cls(name, ctx.world())
+
+    def close(self) -> None:
+        if self._connected:
+            self.world.pneumatics.state.setpoint_kpa = 0.0
+        super().close()
+
+    def set_pressure(self, pressure_kpa: float) -> None:
+        self._require()
+        if not math.isfinite(pressure_kpa):
+            raise SafetyLimitError(f"{self.name}: pressure setpoint must be finite, got {pressure_kpa}")
+        self.world.pneumatics.state.setpoint_kpa = float(pressure_kpa)
+
+    def pressure(self) -> float:
+        self._require()
+        return float(self.world.pneumatics.state.pressure_kpa)
+
+    def vent(self) -> None:
+        self._require()
+        self.world.pneumatics.state.setpoint_kpa = 0.0
+
+    def status(self) -> RegulatorStatus:
+        st = self.world.pneumatics.state
+        return RegulatorStatus(self._connected, setpoint_kpa=st.setpoint_kpa, pressure_kpa=st.pressure_kpa)
+
+
+class SimCamera(_Device):
+    """An overhead RGB-D camera rendered by MuJoCo with the config's intrinsics and extrinsics.
+
+    A capture renders colour and depth with one reused renderer and stamps the frame with the
+    sim time; it does not step the world (the caller owns time). Depth outside the camera's
+    `depth_range_m` reads 0 (invalid); optional Gaussian noise from `sim.render_depth_noise_m`."""
+
+    class Options(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+
+    @classmethod
+    def create(cls, name: str, options: SimCamera.Options, ctx: BuildContext) -> SimCamera:
+        return cls(name, ctx.world())
+
+    def __init__(self, name: str, world: SimWorld) -> None:
+        super().__init__(name, world)
+        cfg = world.config.cameras[name]  # type: ignore[index]
+        self._intrinsics = cfg.intrinsics.to_intrinsics()
+        self._range_m = cfg.depth_range_m
+        self._frames = 0
+        self._rng = np.random.default_rng((world.config.sim.seed, zlib.crc32(name.encode())))
+
+    def connect(self) -> None:
+        self.world.renderer(self.name)
+        super().connect()
+
+    def capture(self) -> RGBDFrame:
+        self._require()
+        stamp = self.world.time_s
+        rgb, depth = self.world.render_rgbd(self.name)
+        noise = self.world.config.sim.render_depth_noise_m
+        if noise > 0:
+            depth = depth + self._rng.normal(0.0, noise, depth.shape).astype(np.float32)
+        lo, hi = self._range_m
+        depth = np.where((depth >= lo) & (depth <= hi), depth, 0.0).astype(np.float32)
+        self._frames += 1
+        return RGBDFrame(rgb, depth, self._intrinsics, stamp, camera=self.name, frame_number=self._frames)
+
+    def intrinsics(self) -> Intrinsics:
+        return self._intrinsics
+
+    def status(self) -> CameraStatus:
+        return CameraStatus(self._connected, frames=self._frames)
+
+
+def _positive(name: str, speed: float, accel: float) -> None:
+    if not (speed > 0 and accel > 0 and math.isfinite(speed) and math.isfinite(accel)):
+        raise SafetyLimitError(f"{name}: speed and acceleration must be positive, got {speed}, {accel}")

@@ -1,0 +1,295 @@
+"""MJCF generation for the work cell: containers, cameras, the soft gripper on a carriage, and
+a fixed pool of part bodies.
+
+The pool: every part type gets `pool[type]` free bodies, created once at build time (MuJoCo
+cannot add bodies to a compiled model). A body not in use is *parked*: it rests flat in its own
+slot on a shelf far below the floor (z = `PARK_Z_M`), out of every camera's view (the ground is a slab,
+not a plane: a MuJoCo plane is a half-space that would throw them out) and touching nothing
+but the shelf, so it is its own sleeping island and costs nothing. Parked bodies start
+asleep (`sleep="init"`). Scene control in `world.py` moves bodies between the shelf and the
+cell by writing their free-joint `qpos` (which wakes them, as MuJoCo's sleep rules say).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cell.config import CellConfig, Container
+from cell.geometry import rot_z
+from cell.parts import PartSpec
+from sim_backend.mjcf_parts import _fmt, part_assets, part_body
+
+PARK_Z_M = -2.0
+PARK_SPACING_M = 0.06
+GROUND_Z_M = -0.005
+FLOOR_THICKNESS_M = 0.005
+CARRIAGE_MASS_KG = 0.5
+FINGER_MASS_KG = 0.005
+LIFT_RANGE_M = 0.004
+LIFT_STIFFNESS_NPM = 400.0
+LIFT_PRELOAD_N = 0.8
+HOUSING_HALF_M = (0.024, 0.012, 0.015)
+
+
+@dataclass(frozen=True)
+class PoolEntry:
+    """One part body of the pool."""
+
+    index: int
+    part: str
+    body_name: str
+    park_pos_m: tuple[float, float, float]
+    park_quat_wxyz: tuple[float, float, float, float]
+
+
+@dataclass
+class SceneLayout:
+    """What `build_mjcf` created, by name, so the world can find the ids after compiling."""
+
+    pool: list[PoolEntry] = field(default_factory=list)
+    finger_bodies: tuple[str, str] = ("finger_l", "finger_r")
+    neutral_aperture_m: float = 0.012
+
+
+def flat_rotation(spec: PartSpec) -> np.ndarray:
+    """Rotation (part → world) that lays a part in its most stable pose: the part-frame axis of
+    least extent points up and the longest points along world x, so a yaw about z turns the
+    part's long footprint axis."""
+    ext = part_frame_extents_m(spec)
+    order = np.argsort(-ext, kind="stable")  # long, mid, short part axes
+    rot = np.zeros((3, 3))
+    for world_axis, part_axis in enumerate(order):
+        rot[world_axis, part_axis] = 1.0
+    if np.linalg.det(rot) < 0:
+        rot[1] *= -1.0
+    return rot
+
+
+def part_frame_extents_m(spec: PartSpec) -> np.ndarray:
+    """Axis-aligned extents (x, y, z) of a part in its own frame, from its primitives."""
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for prim in spec.primitives():
+        pos = np.array(prim.pos_m)
+        if prim.kind == "mesh":
+            v = np.array(prim.vertices_m)
+            lo, hi = np.minimum(lo, v.min(axis=0)), np.maximum(hi, v.max(axis=0))
+            continue
+        if prim.kind == "box":
+            half = np.array(prim.size_m[:3])
+        elif prim.kind == "cylinder":
+            half = np.array([prim.size_m[0], prim.size_m[0], prim.size_m[1]])
+        else:  # capsule
+            half = np.array([prim.size_m[0], prim.size_m[0], prim.size_m[1] + prim.size_m[0]])
+        lo, hi = np.minimum(lo, pos - half), np.maximum(hi, pos + half)
+    return hi - lo
+
+
+def quat_from_matrix(rot: np.ndarray) -> tuple[float, float, float, float]:
+    import mujoco
+
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(rot, dtype=float).reshape(9))
+    return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+
+
+def _box(
+    name: str, center: tuple[float, float, float], half: tuple[float, float, float], material: str
+) -> str:
+    return (
+        f'<geom name="{name}" type="box" class="static" material="{material}" '
+        f'pos="{_fmt(center)}" size="{_fmt(half)}"/>'
+    )
+
+
+def _container(name: str, c: Container, material: str, open_minus_y: bool = False) -> str:
+    """Floor slab (top at floor_center z) and four walls; `open_minus_y` leaves the -y wall out."""
+    cx, cy, cz = c.floor_center_m
+    hx, hy = c.inner_size_m[0] / 2, c.inner_size_m[1] / 2
+    t, h = c.wall_thickness_m, c.wall_height_m
+    out = [
+        _box(
+            f"{name}_floor",
+            (cx, cy, cz - FLOOR_THICKNESS_M / 2),
+            (hx + t, hy + t, FLOOR_THICKNESS_M / 2),
+            material,
+        )
+    ]
+    wz = cz + h / 2
+    out.append(_box(f"{name}_wall_px", (cx + hx + t / 2, cy, wz), (t / 2, hy + t, h / 2), material))
+    out.append(_box(f"{name}_wall_nx", (cx - hx - t / 2, cy, wz), (t / 2, hy + t, h / 2), material))
+    out.append(_box(f"{name}_wall_py", (cx, cy + hy + t / 2, wz), (hx, t / 2, h / 2), material))
+    if not open_minus_y:
+        out.append(_box(f"{name}_wall_ny", (cx, cy - hy - t / 2, wz), (hx, t / 2, h / 2), material))
+    return "\n".join(out)
+
+
+def _camera(name: str, config: CellConfig) -> str:
+    cam = config.cameras[name]  # type: ignore[index]
+    intr = cam.intrinsics
+    t = cam.t_base_cam
+    # MuJoCo cameras look along their -z with y up; the OpenCV optical frame has z forward and
+    # y down: the two differ by a half turn about x.
+    rot = t[:3, :3] @ np.diag([1.0, -1.0, -1.0])
+    quat = quat_from_matrix(rot)
+    # principalpixel: MuJoCo's offset between the image centre and the principal point, in
+    # the sense measured by tests/test_sim_camera.py (centre minus principal on both axes). The
+    # image centre in OpenCV pixel coordinates (pixel centres at integers) is (W-1)/2, (H-1)/2.
+    px = (intr.width - 1) / 2.0 - intr.cx
+    py = (intr.height - 1) / 2.0 - intr.cy
+    return (
+        f'<camera name="{name}" pos="{_fmt(t[:3, 3])}" quat="{_fmt(quat)}" '
+        f'resolution="{intr.width} {intr.height}" focalpixel="{intr.fx:.6g} {intr.fy:.6g}" '
+        f'principalpixel="{px:.6g} {py:.6g}" sensorsize="{intr.width * 1e-5:.6g} {intr.height * 1e-5:.6g}"/>'
+    )
+
+
+def _gripper(config: CellConfig, home: np.ndarray, home_yaw_rad: float, neutral_aperture_m: float) -> str:
+    g = config.gripper
+    sim = config.sim.gripper
+    tt, tw, tl = g.finger_thickness_m / 2, g.finger_width_m / 2, g.finger_length_m / 2
+    x0 = neutral_aperture_m / 2 + tt
+    quat = quat_from_matrix(rot_z(home_yaw_rad))
+    hx, hy, hz = HOUSING_HALF_M
+    lift_ref = -LIFT_PRELOAD_N / LIFT_STIFFNESS_NPM
+    fingers = []
+    for side, sign in (("l", -1.0), ("r", 1.0)):
+        fingers.append(
+            f'<body name="finger_{side}" pos="{sign * x0:.6g} 0 0" gravcomp="1">'
+            f'<joint name="finger_{side}_lift" type="slide" axis="0 0 1" range="0 {LIFT_RANGE_M}" '
+            f'stiffness="{LIFT_STIFFNESS_NPM}" springref="{lift_ref:.6g}" damping="5" armature="1e-4"/>'
+            f'<joint name="finger_{side}_slide" type="slide" axis="{sign:.0f} 0 0" range="-0.02 0.03" '
+            f'damping="{sim.finger_damping_nspm}" armature="1e-4"/>'
+            f'<geom name="finger_{side}_pad" class="finger" type="box" size="{tt:.6g} {tw:.6g} {tl:.6g}" '
+            f'pos="0 0 {tl:.6g}" mass="{FINGER_MASS_KG}"/>'
+            "</body>"
+        )
+    return (
+        f'<body name="tcp_target" mocap="true" pos="{_fmt(home)}" quat="{_fmt(quat)}">'
+        '<site name="tcp_target_site" size="0.002" rgba="1 0 0 0.4" group="4"/></body>'
+        f'<body name="carriage" pos="{_fmt(home)}" quat="{_fmt(quat)}" gravcomp="1" sleep="never">'
+        '<joint name="carriage_free" type="free"/>'
+        f'<inertial pos="0 0 {g.finger_length_m + hz:.6g}" mass="{CARRIAGE_MASS_KG}" '
+        'diaginertia="2e-4 2e-4 2e-4"/>'
+        f'<geom name="housing" type="box" class="housing" size="{hx} {hy} {hz}" '
+        f'pos="0 0 {g.finger_length_m + hz:.6g}"/>'
+        f'<geom name="flange" type="cylinder" class="visual" size="0.02 0.04" '
+        f'pos="0 0 {g.finger_length_m + 2 * hz + 0.04:.6g}" material="housing_mat"/>'
+        '<site name="tcp" size="0.0015" rgba="0 1 0 1" group="4"/>' + "".join(fingers) + "</body>"
+    )
+
+
+def build_mjcf(
+    config: CellConfig, library: dict[str, PartSpec], pool: dict[str, int]
+) -> tuple[str, SceneLayout]:
+    """The whole cell as an MJCF string, with `pool[type]` parked bodies per part type."""
+    from cell.geometry import yaw_of_pose
+    from cell.hal import Pose
+
+    phys = config.sim.physics
+    geo = config.geometry
+    layout = SceneLayout()
+    truth_cal = config.sim.gripper.calibration or config.gripper.calibration
+    layout.neutral_aperture_m = (
+        float(np.interp(0.0, [p for p, _ in truth_cal], [a for _, a in truth_cal])) * 1e-3
+    )
+
+    home_pose = Pose.from_list(geo.home_pose)
+    home = home_pose.position_m
+    home_yaw = yaw_of_pose(home_pose)
+
+    assets = [part_assets(library[name]) for name in sorted(pool) if pool[name] > 0]
+    bodies = []
+    n_total = sum(pool.values())
+    per_row = max(1, math.ceil(math.sqrt(max(n_total, 1))))
+    k = 0
+    for name in sorted(pool):
+        spec = library[name]
+        rot = flat_rotation(spec)
+        quat = quat_from_matrix(rot)
+        half_h = float(np.sort(part_frame_extents_m(spec))[0]) / 2
+        for _ in range(pool[name]):
+            row, col = divmod(k, per_row)
+            pos = (col * PARK_SPACING_M, row * PARK_SPACING_M, PARK_Z_M + half_h + 1e-4)
+            body_name = f"part{k:03d}_{name}"
+            layout.pool.append(PoolEntry(k, name, body_name, pos, quat))
+            bodies.append(part_body(spec, body_name, pos, quat, sleep="init"))
+            k += 1
+
+    shelf_half = per_row * PARK_SPACING_M / 2 + 0.05
+    shelf = (
+        f'<geom name="park_shelf" type="box" class="static" material="shelf_mat" '
+        f'pos="{shelf_half - 0.05:.4g} {shelf_half - 0.05:.4g} {PARK_Z_M - 0.01}" '
+        f'size="{shelf_half:.4g} {shelf_half:.4g} 0.01"/>'
+    )
+    w_max = max(c.intrinsics.width for c in config.cameras.values())
+    h_max = max(c.intrinsics.height for c in config.cameras.values())
+    memory_mb = 32 + n_total // 4
+    kp = config.sim.gripper.finger_kp_npm
+
+    xml = f"""<mujoco model="bin_picking_cell">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{phys.timestep_s}" integrator="implicitfast" solver="Newton"
+          iterations="{phys.iterations}" ls_iterations="{phys.ls_iterations}" cone="elliptic"
+          impratio="1" noslip_iterations="{phys.noslip_iterations}" sleep_tolerance="{phys.sleep_tolerance}">
+    <flag sleep="enable"/>
+  </option>
+  <size memory="{memory_mb}M"/>
+  <statistic extent="1" center="0.45 0 0"/>
+  <visual>
+    <global offwidth="{w_max}" offheight="{h_max}"/>
+    <map znear="0.01" zfar="4"/>
+    <quality shadowsize="0"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0.1 0.1 0.1"/>
+  </visual>
+  <default>
+    <geom condim="3" friction="0.4 0.005 0.0001"/>
+    <default class="static"><geom condim="3" friction="0.4 0.005 0.0001"/></default>
+    <default class="part"><geom condim="3" friction="0.4 0.005 0.0001"/></default>
+    <default class="finger">
+      <geom condim="4" friction="1.0 0.02 0.0002" priority="1" solref="0.004 1"
+            solimp="0.99 0.999 0.0005" margin="0" material="finger_mat"/>
+    </default>
+    <default class="housing"><geom material="housing_mat" mass="0"/></default>
+    <default class="visual"><geom contype="0" conaffinity="0" mass="0"/></default>
+  </default>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" width="256" height="256"
+             rgb1="0.32 0.33 0.35" rgb2="0.28 0.29 0.31"/>
+    <material name="ground_mat" texture="grid" texrepeat="8 8" reflectance="0"/>
+    <material name="bin_mat" rgba="0.16 0.30 0.52 1"/>
+    <material name="tray_mat" rgba="0.86 0.86 0.84 1"/>
+    <material name="place_mat" rgba="0.25 0.55 0.30 1"/>
+    <material name="shelf_mat" rgba="0.2 0.2 0.2 1"/>
+    <material name="finger_mat" rgba="0.95 0.45 0.12 1"/>
+    <material name="housing_mat" rgba="0.35 0.35 0.38 1"/>
+    {"".join(assets)}
+  </asset>
+  <worldbody>
+    <light name="top" directional="true" pos="0.45 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6"
+           castshadow="false"/>
+    <geom name="ground" type="box" class="static" pos="0.45 0 {GROUND_Z_M - 0.05}" size="1 1 0.05"
+          material="ground_mat"/>
+    {_container("bin", geo.bin, "bin_mat")}
+    {_container("tray", geo.manipulation_tray, "tray_mat", open_minus_y=True)}
+    {_container("place", geo.placing_tray, "place_mat")}
+    {shelf}
+    {_camera("bin_camera", config)}
+    {_camera("tray_camera", config)}
+    {_gripper(config, home, home_yaw, layout.neutral_aperture_m)}
+    {"".join(bodies)}
+  </worldbody>
+  <contact><exclude body1="finger_l" body2="finger_r"/></contact>
+  <equality>
+    <weld name="carriage_weld" body1="carriage" body2="tcp_target" solref="0.004 1" relpose="0 0 0 1 0 0 0"/>
+  </equality>
+  <actuator>
+    <position name="finger_l_act" joint="finger_l_slide" kp="{kp}" ctrlrange="-0.02 0.03"/>
+    <position name="finger_r_act" joint="finger_r_slide" kp="{kp}" ctrlrange="-0.02 0.03"/>
+  </actuator>
+</mujoco>
+"""
+    return xml, layout

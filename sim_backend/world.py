@@ -1,0 +1,633 @@
+"""The MuJoCo work cell: one shared world that every sim device drives, stepped lock-step.
+
+`SimWorld.build` generates the MJCF from the cell config (see `scene.py`), drops a settled
+pile into the bin and returns the world. Between ticks the clock calls `step_for(dt)`; inside,
+every controller (carriage trajectory, pneumatic lag, finger actuators) updates once per
+physics step, so a run is deterministic for a seed.
+
+Arm model: a carriage (a free body welded to a mocap target) that executes UR-style moves.
+The mocap target follows the commanded path exactly; the weld (solref 4 ms) makes the body
+lag it by ~v × 8 ms and lets contacts push back, so the arm is stiff but never teleports.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from cell.config import CellConfig
+from cell.errors import ConfigError
+from cell.geometry import pose_from_xyz_yaw, wrap_angle, yaw_of_pose
+from cell.hal import Pose
+from cell.parts import PartSpec, part_from_library
+from sim_backend import truth
+from sim_backend.scene import SceneLayout, build_mjcf, flat_rotation, part_frame_extents_m, quat_from_matrix
+
+log = logging.getLogger(__name__)
+
+SETTLE_POS_TOL_M = 5e-4
+SETTLE_YAW_TOL_RAD = 5e-3
+SETTLE_SPEED_TOL_MPS = 5e-3
+BLOCKED_AFTER_S = 0.25
+PSTOP_ERROR_M = 0.012
+PSTOP_AFTER_S = 0.1
+
+
+# --------------------------------------------------------------------------- trajectories
+
+
+@dataclass
+class Profile:
+    """A 1-D motion s(t) of piecewise-constant acceleration, from (t0, s0, v0)."""
+
+    t0_s: float
+    s0: float
+    v0: float
+    phases: list[tuple[float, float]]  # (duration_s, accel)
+
+    @property
+    def end_s(self) -> float:
+        return self.t0_s + sum(d for d, _ in self.phases)
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        """(s, ds/dt) at time `t_s` (held at the end value after the last phase)."""
+        s, v, t = self.s0, self.v0, t_s - self.t0_s
+        if t <= 0.0:
+            return s, v
+        for dur, acc in self.phases:
+            if t <= dur:
+                return s + v * t + 0.5 * acc * t * t, v + acc * t
+            s += v * dur + 0.5 * acc * dur * dur
+            v += acc * dur
+            t -= dur
+        return s, 0.0
+
+    @classmethod
+    def trapezoid(cls, t0_s: float, speed: float, accel: float) -> Profile:
+        """Rest-to-rest over s ∈ [0, 1] with peak speed `speed` and acceleration `accel`."""
+        ta = speed / accel
+        if accel * ta * ta >= 1.0:
+            ta = math.sqrt(1.0 / accel)
+            return cls(t0_s, 0.0, 0.0, [(ta, accel), (ta, -accel)])
+        cruise = (1.0 - accel * ta * ta) / speed
+        return cls(t0_s, 0.0, 0.0, [(ta, accel), (cruise, 0.0), (ta, -accel)])
+
+
+@dataclass
+class Segment:
+    """A straight line in carriage space [x, y, z, yaw] between two points, timed by a profile."""
+
+    start: np.ndarray
+    end: np.ndarray
+    profile: Profile
+    kind: str  # "linear" | "joint" | "stop"
+    accel_per_s: float  # the profile's |d²s/dt²| bound, to plan a stop
+
+    def point(self, t_s: float) -> tuple[np.ndarray, float]:
+        s, v = self.profile.at(t_s)
+        return self.start + s * (self.end - self.start), v
+
+
+@dataclass
+class CarriageState:
+    """The arm controller's state (copied by save_state)."""
+
+    target: np.ndarray  # commanded [x, y, z, yaw] right now
+    segment: Segment | None = None
+    traj_end_s: float = 0.0
+    settled: bool = True
+    blocked: bool = False
+    protective_stop: bool = False
+    pstop_since_s: float | None = None
+    fault: str = ""
+
+
+class CarriageController:
+    """UR-style moves for the carriage: moveL (straight TCP line + yaw), moveJ (per-axis
+    synchronised trapezoid), stop (decelerate along the path)."""
+
+    def __init__(self, start: np.ndarray, *, max_yaw_rate_radps: float, max_yaw_accel_radps2: float) -> None:
+        self.state = CarriageState(target=np.array(start, dtype=float))
+        self.max_yaw_rate_radps = max_yaw_rate_radps
+        self.max_yaw_accel_radps2 = max_yaw_accel_radps2
+
+    @property
+    def moving(self) -> bool:
+        return self.state.segment is not None or not self.state.settled
+
+    def move_linear(self, goal: np.ndarray, speed_mps: float, accel_mps2: float, now_s: float) -> None:
+        start = self.state.target.copy()
+        goal = np.array(goal, dtype=float)
+        goal[3] = start[3] + wrap_angle(goal[3] - start[3])
+        dist_m = float(np.linalg.norm(goal[:3] - start[:3]))
+        dyaw = abs(goal[3] - start[3])
+        # Normalised path speed: the tighter of the linear and the tool-rotation limits.
+        v_s, a_s = math.inf, math.inf
+        if dist_m > 1e-9:
+            v_s, a_s = speed_mps / dist_m, accel_mps2 / dist_m
+        if dyaw > 1e-9:
+            v_s = min(v_s, self.max_yaw_rate_radps / dyaw)
+            a_s = min(a_s, self.max_yaw_accel_radps2 / dyaw)
+        self._start(start, goal, v_s, a_s, "linear", now_s)
+
+    def move_joint(self, goal: np.ndarray, speed: float, accel: float, now_s: float) -> None:
+        start = self.state.target.copy()
+        goal = np.array(goal, dtype=float)
+        # The leading axis runs its own trapezoid at (speed, accel); the others are scaled to
+        # arrive together, as UR's moveJ does.
+        delta = float(np.max(np.abs(goal - start)))
+        v_s = speed / delta if delta > 1e-9 else math.inf
+        a_s = accel / delta if delta > 1e-9 else math.inf
+        self._start(start, goal, v_s, a_s, "joint", now_s)
+
+    def _start(
+        self, start: np.ndarray, goal: np.ndarray, v_s: float, a_s: float, kind: str, now_s: float
+    ) -> None:
+        st = self.state
+        st.blocked = False
+        if not math.isfinite(v_s):
+            st.target = goal
+            st.segment = None
+            st.settled = False
+            st.traj_end_s = now_s
+            return
+        seg = Segment(start, goal, Profile.trapezoid(now_s, v_s, a_s), kind, a_s)
+        st.segment = seg
+        st.settled = False
+        st.traj_end_s = seg.profile.end_s
+
+    def stop(self, decel: float, now_s: float) -> None:
+        """Decelerate along the current path at `decel` (m/s², or rad/s² for pure rotation)."""
+        st = self.state
+        seg = st.segment
+        if seg is None:
+            return
+        s, v = seg.profile.at(now_s)
+        span = seg.end - seg.start
+        dist_m = float(np.linalg.norm(span[:3]))
+        a_s = decel / dist_m if dist_m > 1e-9 else decel / max(abs(float(span[3])), 1e-9)
+        a_s = max(a_s, seg.accel_per_s)
+        if v <= 1e-12:
+            st.segment = None
+            st.traj_end_s = now_s
+            return
+        seg.profile = Profile(now_s, s, v, [(v / a_s, -a_s)])
+        seg.kind = "stop"
+        st.traj_end_s = seg.profile.end_s
+
+    def hold(self, point: np.ndarray, now_s: float) -> None:
+        """Abandon any move and hold `point` (after a protective stop)."""
+        self.state.segment = None
+        self.state.target = np.array(point, dtype=float)
+        self.state.traj_end_s = now_s
+
+    def update(self, now_s: float) -> np.ndarray:
+        """The commanded carriage point at `now_s`."""
+        st = self.state
+        if st.segment is not None:
+            point, _ = st.segment.point(now_s)
+            st.target = point
+            if now_s >= st.traj_end_s:
+                st.segment = None
+        return st.target
+
+
+# --------------------------------------------------------------------------- pneumatics
+
+
+@dataclass
+class PneumaticState:
+    setpoint_kpa: float = 0.0
+    pressure_kpa: float = 0.0
+
+
+class PneumaticFingers:
+    """First-order pneumatic lag on the regulator's pressure, and the sim's *true* pressure →
+    aperture calibration driving the two finger position actuators."""
+
+    def __init__(
+        self, calibration: list[tuple[float, float]], lag_tau_s: float, neutral_aperture_m: float
+    ) -> None:
+        table = np.array(calibration, dtype=float)
+        self.cal_kpa = table[:, 0]
+        self.cal_aperture_m = table[:, 1] * 1e-3
+        self.lag_tau_s = lag_tau_s
+        self.neutral_aperture_m = neutral_aperture_m
+        self.state = PneumaticState()
+
+    def aperture_for(self, pressure_kpa: float) -> float:
+        return float(np.interp(pressure_kpa, self.cal_kpa, self.cal_aperture_m))
+
+    def update(self, dt_s: float) -> float:
+        """Advance the lag by `dt_s`; returns the finger actuator target (m, per finger)."""
+        st = self.state
+        st.pressure_kpa += (st.setpoint_kpa - st.pressure_kpa) * (1.0 - math.exp(-dt_s / self.lag_tau_s))
+        return (self.aperture_for(st.pressure_kpa) - self.neutral_aperture_m) / 2.0
+
+
+# --------------------------------------------------------------------------- the world
+
+
+@dataclass
+class SimState:
+    """A snapshot of the whole world (physics and controllers) for cheap repeated trials."""
+
+    data: mujoco.MjData
+    carriage: CarriageState
+    pneumatics: PneumaticState
+    in_use: np.ndarray
+    time_debt_s: float
+
+
+@dataclass
+class _Ids:
+    carriage_body: int
+    mocap: int
+    finger_bodies: tuple[int, int]
+    finger_geoms: tuple[int, int]
+    finger_slide_qpos: tuple[int, int]
+    finger_act: tuple[int, int]
+    part_bodies: np.ndarray  # pool index -> body id
+    part_qpos: np.ndarray  # pool index -> qpos address of the free joint
+    part_qvel: np.ndarray
+    part_tree: np.ndarray
+    geom_part: np.ndarray  # geom id -> pool index, -1 if not a part
+    static_geoms: np.ndarray  # bool per geom: belongs to the world body
+    cameras: dict[str, int] = field(default_factory=dict)
+
+
+class SimWorld:
+    """The simulated cell. Build with `SimWorld.build`; see the module docstring."""
+
+    def __init__(
+        self,
+        config: CellConfig,
+        library: dict[str, PartSpec],
+        model: mujoco.MjModel,
+        layout: SceneLayout,
+        pool: dict[str, int],
+    ) -> None:
+        self.config = config
+        self.library = library
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.layout = layout
+        self.pool = dict(pool)
+        self.timestep_s = float(model.opt.timestep)
+        self._time_debt_s = 0.0
+        self._renderers: dict[str, mujoco.Renderer] = {}
+        self._ids = self._lookup_ids()
+        self.in_use = np.zeros(len(layout.pool), dtype=bool)
+        home = Pose.from_list(config.geometry.home_pose)
+        self.carriage = CarriageController(
+            np.array([home.x, home.y, home.z, yaw_of_pose(home)]),
+            max_yaw_rate_radps=config.safety.max_joint_speed_radps,
+            max_yaw_accel_radps2=4.0 * config.safety.max_joint_speed_radps,
+        )
+        cal = config.sim.gripper.calibration or config.gripper.calibration
+        self.pneumatics = PneumaticFingers(cal, config.sim.gripper.lag_tau_s, layout.neutral_aperture_m)
+        mujoco.mj_forward(self.model, self.data)
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def build(
+        cls,
+        config: CellConfig,
+        library: dict[str, PartSpec],
+        *,
+        seed: int,
+        bin_part: str,
+        bin_count: int,
+        tray_pool: dict[str, int] | None = None,
+        bin_pool: dict[str, int] | None = None,
+    ) -> SimWorld:
+        """Generate the cell, drop `bin_count` parts of `bin_part` into the bin and settle them.
+
+        Args:
+            tray_pool: extra bodies per part type for `place_on_tray` scenes (default: 6 of
+                every library part).
+            bin_pool: bodies per part type reserved for piles (default: `bin_count` of
+                `bin_part`); `reset_bin(part, count)` can use `bin_pool + tray_pool` bodies.
+        """
+        part_from_library(library, bin_part)
+        tray = {name: 6 for name in library} if tray_pool is None else dict(tray_pool)
+        bins = {bin_part: bin_count} if bin_pool is None else dict(bin_pool)
+        for name in (*tray, *bins):
+            part_from_library(library, name)
+        pool = {name: tray.get(name, 0) + bins.get(name, 0) for name in {*tray, *bins}}
+        pool = {k: v for k, v in pool.items() if v > 0}
+        xml, layout = build_mjcf(config, library, pool)
+        model = mujoco.MjModel.from_xml_string(xml)
+        world = cls(config, library, model, layout, pool)
+        if bin_count > 0:
+            world.reset_bin(bin_part, bin_count, seed)
+        return world
+
+    def _lookup_ids(self) -> _Ids:
+        m = self.model
+
+        def bid(name: str) -> int:
+            return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+
+        part_bodies = np.array([bid(e.body_name) for e in self.layout.pool], dtype=int)
+        jnt = np.array([m.body_jntadr[b] for b in part_bodies], dtype=int)
+        geom_part = np.full(m.ngeom, -1, dtype=int)
+        body_to_index = {int(b): k for k, b in enumerate(part_bodies)}
+        for g in range(m.ngeom):
+            geom_part[g] = body_to_index.get(int(m.geom_bodyid[g]), -1)
+        fl, fr = bid("finger_l"), bid("finger_r")
+        slide = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"finger_{s}_slide") for s in "lr"]
+        act = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"finger_{s}_act") for s in "lr"]
+        geoms = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"finger_{s}_pad") for s in "lr"]
+        cams = {name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, name) for name in self.config.cameras}
+        return _Ids(
+            carriage_body=bid("carriage"),
+            mocap=int(m.body_mocapid[bid("tcp_target")]),
+            finger_bodies=(fl, fr),
+            finger_geoms=(geoms[0], geoms[1]),
+            finger_slide_qpos=(int(m.jnt_qposadr[slide[0]]), int(m.jnt_qposadr[slide[1]])),
+            finger_act=(act[0], act[1]),
+            part_bodies=part_bodies,
+            part_qpos=np.array([m.jnt_qposadr[j] for j in jnt], dtype=int),
+            part_qvel=np.array([m.jnt_dofadr[j] for j in jnt], dtype=int),
+            part_tree=np.array([m.body_treeid[b] for b in part_bodies], dtype=int),
+            geom_part=geom_part,
+            static_geoms=np.asarray(m.geom_bodyid) == 0,
+            cameras=cams,
+        )
+
+    # ------------------------------------------------------------------ time
+
+    @property
+    def time_s(self) -> float:
+        return float(self.data.time)
+
+    def step_for(self, dt_s: float) -> None:
+        """Advance physics by `dt_s` of sim time (fractions of a step carry over)."""
+        if dt_s < 0:
+            raise ValueError("step_for needs dt_s >= 0")
+        self._time_debt_s += dt_s
+        n = int(self._time_debt_s / self.timestep_s + 1e-9)
+        self._time_debt_s -= n * self.timestep_s
+        self.step(n)
+
+    def step(self, n: int = 1) -> None:
+        """`n` physics steps, each preceded by one update of every controller."""
+        m, d, ids = self.model, self.data, self._ids
+        ts = self.timestep_s
+        ctrl_l, ctrl_r = ids.finger_act
+        mocap = ids.mocap
+        for _ in range(n):
+            now = d.time
+            target = self.carriage.update(now)
+            d.mocap_pos[mocap, 0] = target[0]
+            d.mocap_pos[mocap, 1] = target[1]
+            d.mocap_pos[mocap, 2] = target[2]
+            half = 0.5 * target[3]
+            d.mocap_quat[mocap, 0] = math.cos(half)
+            d.mocap_quat[mocap, 1] = 0.0
+            d.mocap_quat[mocap, 2] = 0.0
+            d.mocap_quat[mocap, 3] = math.sin(half)
+            finger = self.pneumatics.update(ts)
+            d.ctrl[ctrl_l] = finger
+            d.ctrl[ctrl_r] = finger
+            mujoco.mj_step(m, d)
+            if self.carriage.moving:
+                self._monitor_carriage()
+
+    def _monitor_carriage(self) -> None:
+        """Settling (is_moving stays True until the body reaches the target) and protective
+        stops (the body held far from the target, e.g. driven into a wall)."""
+        st = self.carriage.state
+        now = self.time_s
+        actual = self.carriage_point()
+        err_m = float(np.linalg.norm(actual[:3] - st.target[:3]))
+        if err_m > PSTOP_ERROR_M:
+            if st.pstop_since_s is None:
+                st.pstop_since_s = now
+            elif now - st.pstop_since_s > PSTOP_AFTER_S:
+                st.protective_stop = True
+                st.fault = f"protective stop: TCP held {err_m * 1e3:.1f} mm from its target (collision)"
+                log.warning("sim arm %s", st.fault)
+                self.carriage.hold(actual, now)
+                st.settled = True
+                return
+        else:
+            st.pstop_since_s = None
+        if st.segment is not None:
+            return
+        yaw_err = abs(wrap_angle(actual[3] - st.target[3]))
+        speed = float(np.linalg.norm(self.data.cvel[self._ids.carriage_body, 3:]))
+        if err_m < SETTLE_POS_TOL_M and yaw_err < SETTLE_YAW_TOL_RAD and speed < SETTLE_SPEED_TOL_MPS:
+            st.settled = True
+        elif now - st.traj_end_s > BLOCKED_AFTER_S:
+            # Pressed against something (tips on the tray): the move is over even if the body
+            # cannot reach the commanded point.
+            st.settled = True
+            st.blocked = True
+
+    # ------------------------------------------------------------------ arm / gripper state
+
+    def carriage_point(self) -> np.ndarray:
+        """The carriage body's actual [x, y, z, yaw]."""
+        b = self._ids.carriage_body
+        pos = self.data.xpos[b]
+        rot = self.data.xmat[b].reshape(3, 3)
+        return np.array([pos[0], pos[1], pos[2], math.atan2(rot[1, 0], rot[0, 0])])
+
+    def tcp_pose(self) -> Pose:
+        p = self.carriage_point()
+        return pose_from_xyz_yaw(p[0], p[1], p[2], p[3])
+
+    def finger_aperture_m(self) -> float:
+        """The true gap between the fingertips' inner faces."""
+        ql, qr = self._ids.finger_slide_qpos
+        return self.layout.neutral_aperture_m + float(self.data.qpos[ql] + self.data.qpos[qr])
+
+    # ------------------------------------------------------------------ scene control
+
+    def _indices_of(self, part: str) -> np.ndarray:
+        return np.array([e.index for e in self.layout.pool if e.part == part], dtype=int)
+
+    def _park(self, indices: np.ndarray) -> None:
+        d = self.data
+        for k in indices:
+            e = self.layout.pool[int(k)]
+            qa, va = self._ids.part_qpos[k], self._ids.part_qvel[k]
+            d.qpos[qa : qa + 3] = e.park_pos_m
+            d.qpos[qa + 3 : qa + 7] = e.park_quat_wxyz
+            d.qvel[va : va + 6] = 0.0
+        self.in_use[indices] = False
+
+    def _set_part_pose(self, k: int, pos: np.ndarray, quat: np.ndarray) -> None:
+        qa, va = self._ids.part_qpos[k], self._ids.part_qvel[k]
+        self.data.qpos[qa : qa + 3] = pos
+        self.data.qpos[qa + 3 : qa + 7] = quat
+        self.data.qvel[va : va + 6] = 0.0
+        self.in_use[k] = True
+
+    def _settle(self, indices: np.ndarray, max_s: float) -> float:
+        """Step until the given parts are asleep (or `max_s`); returns the sim time spent."""
+        t0 = self.time_s
+        trees = self._ids.part_tree[indices]
+        chunk = 25
+        while self.time_s - t0 < max_s:
+            self.step(chunk)
+            if len(trees) == 0 or bool(np.all(self.data.tree_asleep[trees] >= 0)):
+                break
+        return self.time_s - t0
+
+    def reset_bin(self, part: str, count: int, seed: int) -> float:
+        """A new settled pile of `count` parts of `part` in the bin; every other part (tray,
+        placing tray, gripper, floor) goes back to the shelf. Deterministic per seed.
+
+        Returns the sim seconds the pile took to settle."""
+        spec = part_from_library(self.library, part)
+        indices = self._indices_of(part)
+        if count > len(indices):
+            raise ConfigError(
+                f"reset_bin: {count} × {part} requested but the world's pool holds {len(indices)}; "
+                "build the world with a larger bin_pool"
+            )
+        self._park(np.arange(len(self.layout.pool)))
+        rng = np.random.default_rng(seed)
+        chosen = indices[:count]
+        geo = self.config.geometry.bin
+        cx, cy, cz = geo.floor_center_m
+        size = float(np.linalg.norm(part_frame_extents_m(spec)))  # any orientation fits a cell
+        cell_m = size * 1.05
+        nx = max(1, int(geo.inner_size_m[0] // cell_m))
+        ny = max(1, int(geo.inner_size_m[1] // cell_m))
+        layers = math.ceil(count / (nx * ny))
+        cells = rng.permutation(nx * ny * layers)[:count]
+        jitter = (cell_m - size) / 2
+        for k, c in zip(chosen, cells, strict=True):
+            layer, rem = divmod(int(c), nx * ny)
+            ix, iy = divmod(rem, ny)
+            pos = np.array(
+                [
+                    cx + (ix - (nx - 1) / 2) * cell_m + rng.uniform(-jitter, jitter),
+                    cy + (iy - (ny - 1) / 2) * cell_m + rng.uniform(-jitter, jitter),
+                    cz + (layer + 0.5) * cell_m + 0.002,
+                ]
+            )
+            quat = rng.normal(size=4)
+            self._set_part_pose(int(k), pos, quat / np.linalg.norm(quat))
+        mujoco.mj_forward(self.model, self.data)
+        return self._settle(chosen, self.config.sim.physics.settle_max_s)
+
+    def place_on_tray(self, layout: list[tuple[str, float, float, float]], *, clear: bool = True) -> float:
+        """Lay parts flat on the manipulation tray at (x, y, yaw) in the base frame and settle them.
+
+        `yaw` turns the part's longest footprint axis from base +x. With `clear` (default) the
+        tray is emptied first. Parts come from the parked pool. Returns the settle sim time."""
+        if clear:
+            self.clear_tray()
+        floor_z = self.config.geometry.manipulation_tray.floor_center_m[2]
+        placed = []
+        for name, x, y, yaw in layout:
+            spec = part_from_library(self.library, name)
+            free = [k for k in self._indices_of(name) if not self.in_use[k]]
+            if not free:
+                raise ConfigError(
+                    f"place_on_tray: no parked {name} left (pool {self.pool.get(name, 0)}); "
+                    "build the world with a larger tray_pool"
+                )
+            k = int(free[0])
+            c, s = math.cos(yaw), math.sin(yaw)
+            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ flat_rotation(spec)
+            half_h = float(np.sort(part_frame_extents_m(spec))[0]) / 2
+            pos = np.array([x, y, floor_z + half_h + 3e-4])
+            self._set_part_pose(k, pos, np.array(quat_from_matrix(rot)))
+            placed.append(k)
+        mujoco.mj_forward(self.model, self.data)
+        return self._settle(np.array(placed, dtype=int), 1.0)
+
+    def clear_tray(self) -> int:
+        """Park every part on the manipulation tray; returns how many."""
+        on_tray = [s.index for s in self.part_states() if s.container == "tray"]
+        self._park(np.array(on_tray, dtype=int))
+        mujoco.mj_forward(self.model, self.data)
+        return len(on_tray)
+
+    def save_state(self) -> SimState:
+        snap = mujoco.MjData(self.model)
+        mujoco.mj_copyData(snap, self.model, self.data)
+        return SimState(
+            data=snap,
+            carriage=copy.deepcopy(self.carriage.state),
+            pneumatics=copy.deepcopy(self.pneumatics.state),
+            in_use=self.in_use.copy(),
+            time_debt_s=self._time_debt_s,
+        )
+
+    def restore_state(self, state: SimState) -> None:
+        """Back to a snapshot, sim time included."""
+        mujoco.mj_copyData(self.data, self.model, state.data)
+        self.carriage.state = copy.deepcopy(state.carriage)
+        self.pneumatics.state = copy.deepcopy(state.pneumatics)
+        self.in_use = state.in_use.copy()
+        self._time_debt_s = state.time_debt_s
+
+    # ------------------------------------------------------------------ rendering
+
+    def renderer(self, camera_name: str) -> mujoco.Renderer:
+        """The one renderer of a camera (creating a renderer is slow; reuse it)."""
+        if camera_name not in self._ids.cameras:
+            raise ConfigError(f"unknown camera '{camera_name}'; known: {', '.join(self._ids.cameras)}")
+        r = self._renderers.get(camera_name)
+        if r is None:
+            intr = self.config.cameras[camera_name].intrinsics  # type: ignore[index]
+            r = mujoco.Renderer(self.model, height=intr.height, width=intr.width)
+            self._renderers[camera_name] = r
+        return r
+
+    def render_rgbd(self, camera_name: str) -> tuple[np.ndarray, np.ndarray]:
+        """Colour (uint8 RGB) and z-depth (float32 m) from a camera."""
+        r = self.renderer(camera_name)
+        r.update_scene(self.data, camera=camera_name)
+        rgb = r.render()
+        r.enable_depth_rendering()
+        try:
+            depth = r.render()
+        finally:
+            r.disable_depth_rendering()
+        return rgb, depth
+
+    def render_segmentation(self, camera_name: str) -> np.ndarray:
+        """H×W×2 int32 (object id, object type) from MuJoCo's segmentation rendering."""
+        r = self.renderer(camera_name)
+        r.update_scene(self.data, camera=camera_name)
+        r.enable_segmentation_rendering()
+        try:
+            return r.render()
+        finally:
+            r.disable_segmentation_rendering()
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    # ------------------------------------------------------------------ ground truth
+
+    def part_states(self) -> list[truth.PartState]:
+        return truth.part_states(self)
+
+    def count_in(self, container: str) -> int:
+        return truth.count_in(self, container)
+
+    def instance_masks(self, camera_name: str) -> np.ndarray:
+        return truth.instance_masks(self, camera_name)
+
+    def dot_map(self, camera_name: str) -> tuple[np.ndarray, list[tuple[float, float]]]:
+        return truth.dot_map(self, camera_name)
+
+    def camera_t_base_cam(self, camera_name: str) -> np.ndarray:
+        return truth.camera_t_base_cam(self, camera_name)
