@@ -40,6 +40,8 @@ from cell.config import Container, GripperConfig
 from cell.errors import PerceptionError
 
 METHODS = ("baseline", "outsweep", "breakoff", "algorithm1")
+MIN_WALL_MARGIN_M = 0.0005
+"""The fingers' closest approach to a tray wall in Algorithm 1's last-resort pushes."""
 
 
 @dataclass(frozen=True)
@@ -345,7 +347,7 @@ def plan_outsweep(
     # Widest opening whose outer finger edges stay in the tray (less margin), along C1C2.
     lo_t, hi_t = _tray_t_range(c0, u, tray, margin, g.along_half_m, 0.0)
     room = min(-lo_t, hi_t)  # distance from C0 to the tray limit along ±u (finger edge)
-    ap_end = min(g.max_aperture_m, 2 * (room - g.finger_thickness_m))
+    ap_end = min(g.max_aperture_m, 2 * (room - g.finger_thickness_m) - 1e-6)
     min_spread = ap0 + 0.008
     if ap_end < min_spread:
         return None
@@ -586,7 +588,9 @@ def algorithm1(
     """Algorithm 1: k-means clusters, sample one, size ≤ threshold → outsweep, else break-off.
 
     When the chosen policy has no feasible push for the sampled cluster, the other policy is
-    tried on it, then both on the other clusters, and last the baseline's random push.
+    tried on it, then both on the other clusters; then all of that again with the wall margin
+    halved and cut to `MIN_WALL_MARGIN_M` (parts pressed against a wall leave no room for the
+    default margin, and the walls themselves keep them in), and last the baseline's random push.
 
     Raises:
         SingulationError: no push fits the tray for any cluster.
@@ -600,18 +604,20 @@ def algorithm1(
     multi = [c for c in clusters if len(c) >= 2]
     pool = multi or clusters
     order = [pool[i] for i in rng.permutation(len(pool))]
-    kw = {"margin_m": margin_m}
-    for n, members in enumerate(order):
-        first, second = (
-            (plan_outsweep, plan_breakoff) if len(members) <= threshold else (plan_breakoff, plan_outsweep)
-        )
-        for policy in (first, second):
-            result = policy(pts, radii, tray, gripper_geom, rng, cluster=members, **kw)
-            if result is not None:
-                why = "sampled" if n == 0 and policy is first else "fallback"
-                head = f"algorithm1: {len(clusters)} clusters, {why} size {len(members)}"
-                return replace(result, reason=f"{head}; {result.reason}")
-    result = plan_baseline(pts, radii, tray, gripper_geom, rng, cluster=order[0], **kw)
+    margin = default_margin_m(radii) if margin_m is None else margin_m
+    for rung, m in enumerate((margin, margin / 2, MIN_WALL_MARGIN_M)):
+        for n, members in enumerate(order):
+            small = len(members) <= threshold
+            first, second = (plan_outsweep, plan_breakoff) if small else (plan_breakoff, plan_outsweep)
+            for policy in (first, second):
+                result = policy(pts, radii, tray, gripper_geom, rng, cluster=members, margin_m=m)
+                if result is not None:
+                    why = "sampled" if n == 0 and policy is first else "fallback"
+                    head = f"algorithm1: {len(clusters)} clusters, {why} size {len(members)}"
+                    if rung:
+                        head += f", wall margin cut to {m * 1e3:.1f} mm"
+                    return replace(result, reason=f"{head}; {result.reason}")
+    result = plan_baseline(pts, radii, tray, gripper_geom, rng, cluster=order[0], margin_m=MIN_WALL_MARGIN_M)
     if result is not None:
         return replace(result, reason=f"algorithm1: no outsweep/break-off fits; {result.reason}")
     raise SingulationError(f"no singulation push fits the tray for any of {len(clusters)} cluster(s)")

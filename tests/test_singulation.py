@@ -1,0 +1,269 @@
+"""Singulation planning (outsweep, break-off, baseline, Algorithm 1) and one sim push."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cell.config import Container, GripperConfig, read_yaml
+from perception.singulation import (
+    METHODS,
+    MIN_WALL_MARGIN_M,
+    GripperGeom,
+    PushPlan,
+    algorithm1,
+    check_push,
+    cluster_parts,
+    default_margin_m,
+    footprint_corners,
+    plan,
+    plan_baseline,
+    plan_breakoff,
+    plan_outsweep,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+_CELL = read_yaml(ROOT / "config" / "cell.yaml")
+TRAY = Container(**_CELL["geometry"]["manipulation_tray"])
+GRIPPER = GripperGeom.from_config(GripperConfig(**_CELL["gripper"]))
+CX, CY, FLOOR_Z = TRAY.floor_center_m
+R_NUT = 0.010 / math.sqrt(3.0)  # M6 nut: circumradius of a 10 mm across-flats hexagon
+
+
+def _rng(seed: int = 0) -> np.random.Generator:
+    return np.random.default_rng(seed)
+
+
+def _rect_hits_circles(corners: np.ndarray, pts: np.ndarray, radii: np.ndarray) -> bool:
+    """True if the convex quadrilateral `corners` overlaps any circle."""
+    c0 = corners.mean(axis=0)
+    ax = corners[0] - corners[1]
+    ay = corners[0] - corners[3]
+    hx, hy = np.linalg.norm(ax) / 2, np.linalg.norm(ay) / 2
+    ux, uy = ax / np.linalg.norm(ax), ay / np.linalg.norm(ay)
+    for p, r in zip(pts, radii, strict=True):
+        rel = p - c0
+        qx = np.clip(rel @ ux, -hx, hx)
+        qy = np.clip(rel @ uy, -hy, hy)
+        if np.linalg.norm(rel - qx * ux - qy * uy) < r:
+            return True
+    return False
+
+
+def _distance_to_line(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    d = (b - a) / np.linalg.norm(b - a)
+    rel = p - a
+    return float(abs(rel[0] * d[1] - rel[1] * d[0]))
+
+
+def test_gripper_geom_from_config() -> None:
+    assert GRIPPER.max_aperture_m == pytest.approx(0.036)
+    assert GRIPPER.min_aperture_m == 0.0  # the table's -6 mm (fingers pressing) is clipped
+    assert GRIPPER.finger_thickness_m == pytest.approx(0.002)
+
+
+def test_outsweep_approaches_perpendicular_to_the_pair_and_stops_at_the_midpoint() -> None:
+    # Two touching nuts side by side in x, a third one far away.
+    pts = np.array([[CX - R_NUT, CY], [CX + R_NUT, CY], [CX + 0.04, CY + 0.04]])
+    radii = np.full(3, R_NUT)
+    p = plan_outsweep(pts, radii, TRAY, GRIPPER, _rng())
+    assert p is not None and p.method == "outsweep"
+    c0 = (pts[0] + pts[1]) / 2
+    np.testing.assert_allclose(p.end_xy_m, c0, atol=1e-9)
+    approach = np.subtract(p.end_xy_m, p.start_xy_m)
+    c1c2 = pts[1] - pts[0]
+    assert abs(approach @ c1c2) < 1e-9 * np.linalg.norm(approach)
+    # The closing axis lies along C1C2, so opening pushes C1 and C2 apart.
+    assert abs(math.sin(p.yaw_rad - math.atan2(c1c2[1], c1c2[0]))) < 1e-9
+    assert p.aperture_end_m > p.aperture_start_m + 0.005
+    assert p.aperture_start_m <= 0.004
+    corners = footprint_corners(p.start_xy_m, p.direction, p.aperture_start_m, GRIPPER)
+    assert not _rect_hits_circles(corners, pts, radii)
+    assert p.tip_z_m == pytest.approx(FLOOR_Z, abs=0.001)
+    assert check_push(p, TRAY, default_margin_m(radii), gripper=GRIPPER) is None
+
+
+def test_outsweep_takes_the_two_closest_parts_and_the_free_side() -> None:
+    # A row of three: gaps 0 and 3 mm; a fourth part blocks the -y approach to the close pair.
+    pts = np.array(
+        [[CX - 2 * R_NUT, CY], [CX, CY], [CX + 2 * R_NUT + 0.003, CY], [CX - R_NUT, CY - 2.2 * R_NUT]]
+    )
+    radii = np.full(4, R_NUT)
+    p = plan_outsweep(pts, radii, TRAY, GRIPPER, _rng(), cluster=[0, 1, 2])
+    assert p is not None
+    np.testing.assert_allclose(p.end_xy_m, (pts[0] + pts[1]) / 2, atol=1e-9)
+    assert p.start_xy_m[1] > p.end_xy_m[1]  # came from +y, the side without the fourth part
+    assert "0,1" in p.reason
+
+
+def test_outsweep_needs_two_parts() -> None:
+    assert plan_outsweep(np.array([[CX, CY]]), np.array([R_NUT]), TRAY, GRIPPER, _rng()) is None
+
+
+def test_outsweep_opening_is_limited_by_the_wall() -> None:
+    # The pair lies along x close to the +x wall: the opened fingers must stay inside.
+    x_wall = CX + TRAY.inner_size_m[0] / 2
+    pts = np.array([[x_wall - 0.030, CY], [x_wall - 0.030 + 2 * R_NUT, CY]])
+    radii = np.full(2, R_NUT)
+    margin = default_margin_m(radii)
+    p = plan_outsweep(pts, radii, TRAY, GRIPPER, _rng())
+    assert p is not None
+    assert p.aperture_end_m < GRIPPER.max_aperture_m
+    assert check_push(p, TRAY, margin, gripper=GRIPPER) is None
+
+
+def _blob(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """n touching nuts in a hexagonal patch around the tray centre."""
+    rng = np.random.default_rng(seed)
+    pitch = 2 * R_NUT
+    grid = [
+        (i + 0.5 * (j % 2)) * np.array([pitch, 0.0]) + j * np.array([0.0, pitch * math.sqrt(3) / 2])
+        for j in range(-3, 4)
+        for i in range(-3, 4)
+    ]
+    grid_arr = np.array(grid)
+    order = np.argsort(np.linalg.norm(grid_arr, axis=1) + rng.uniform(0, 1e-4, len(grid_arr)))
+    pts = grid_arr[order[:n]] + np.array([CX, CY])
+    return pts, np.full(n, R_NUT)
+
+
+def test_breakoff_cuts_through_the_cluster_centre_from_free_space() -> None:
+    pts, radii = _blob(7, seed=1)
+    p = plan_breakoff(pts, radii, TRAY, GRIPPER, _rng())
+    assert p is not None and p.method == "breakoff"
+    a, b = np.array(p.start_xy_m), np.array(p.end_xy_m)
+    centre = pts.mean(axis=0)
+    assert _distance_to_line(centre, a, b) < 1e-9
+    s = (centre - a) @ (b - a) / np.linalg.norm(b - a) ** 2
+    assert 0.0 < s < 1.0  # the centre lies between P_i and P_j
+    for xy, ap in ((p.start_xy_m, p.aperture_start_m), (p.end_xy_m, p.aperture_end_m)):
+        assert not _rect_hits_circles(footprint_corners(xy, p.direction, ap, GRIPPER), pts, radii)
+    # The fingers form a blade: the closing axis is perpendicular to the motion.
+    axis = np.array([math.cos(p.yaw_rad), math.sin(p.yaw_rad)])
+    assert abs(axis @ p.direction) < 1e-9
+    assert p.aperture_start_m == p.aperture_end_m <= 0.004
+    assert check_push(p, TRAY, default_margin_m(radii), gripper=GRIPPER) is None
+
+
+def test_breakoff_splits_an_elongated_cluster_evenly() -> None:
+    # A row of 6 touching nuts along x: cutting across it at the middle puts 3 on each side.
+    pts = np.array([[CX + (i - 2.5) * 2 * R_NUT, CY] for i in range(6)])
+    radii = np.full(6, R_NUT)
+    p = plan_breakoff(pts, radii, TRAY, GRIPPER, _rng())
+    assert p is not None
+    assert abs(p.direction[0]) < 1e-6  # moves along ±y, across the row
+    assert "imbalance 0" in p.reason
+
+
+def test_baseline_passes_through_the_cluster_and_starts_free() -> None:
+    pts, radii = _blob(5, seed=2)
+    for seed in range(20):
+        p = plan_baseline(pts, radii, TRAY, GRIPPER, _rng(seed))
+        assert p is not None and p.method == "baseline"
+        a, b = np.array(p.start_xy_m), np.array(p.end_xy_m)
+        dist = [_distance_to_line(c, a, b) for c in pts]
+        assert min(dist) <= R_NUT + 1e-9
+        assert not _rect_hits_circles(
+            footprint_corners(p.start_xy_m, p.direction, p.aperture_start_m, GRIPPER), pts, radii
+        )
+        assert check_push(p, TRAY, default_margin_m(radii), gripper=GRIPPER) is None
+
+
+def test_baseline_is_random() -> None:
+    pts, radii = _blob(5, seed=2)
+    starts = {plan_baseline(pts, radii, TRAY, GRIPPER, _rng(s)).start_xy_m for s in range(5)}  # type: ignore[union-attr]
+    assert len(starts) == 5
+
+
+def test_kmeans_k_is_the_number_of_touching_groups() -> None:
+    a, _ = _blob(4, seed=3)
+    b = a + np.array([0.045, 0.0])
+    c = np.array([[CX - 0.045, CY + 0.045]])
+    pts = np.vstack([a, b, c])
+    labels = cluster_parts(pts, np.full(len(pts), R_NUT), GRIPPER)
+    assert len(set(labels[:4])) == 1 and len(set(labels[4:8])) == 1
+    assert len({labels[0], labels[4], labels[8]}) == 3
+
+
+def test_algorithm1_picks_outsweep_for_small_and_breakoff_for_large_clusters() -> None:
+    pair = np.array([[CX - R_NUT, CY], [CX + R_NUT, CY]])
+    p = algorithm1(pair, np.full(2, R_NUT), TRAY, GRIPPER, _rng())
+    assert p.method == "outsweep" and p.cluster == (0, 1)
+    big, radii = _blob(6, seed=4)
+    p = algorithm1(big, radii, TRAY, GRIPPER, _rng())
+    assert p.method == "breakoff" and len(p.cluster) == 6
+    # A lone part next to a two-part cluster: the pair is sampled, never the singleton.
+    layout = np.vstack([pair, [[CX + 0.04, CY + 0.04]]])
+    for seed in range(5):
+        assert algorithm1(layout, np.full(3, R_NUT), TRAY, GRIPPER, _rng(seed)).cluster == (0, 1)
+
+
+def test_algorithm1_falls_back_when_the_policy_does_not_fit() -> None:
+    # A pair pressed against the +y wall: the default wall margin leaves no outsweep or break-off,
+    # so Algorithm 1 cuts the margin and sweeps the pair apart from the free side.
+    y_wall = CY + TRAY.inner_size_m[1] / 2
+    pts = np.array([[CX - R_NUT, y_wall - R_NUT], [CX + R_NUT, y_wall - R_NUT]])
+    radii = np.full(2, R_NUT)
+    assert plan_outsweep(pts, radii, TRAY, GRIPPER, _rng()) is None
+    p = algorithm1(pts, radii, TRAY, GRIPPER, _rng())
+    assert p.method == "outsweep" and "margin cut" in p.reason
+    assert p.start_xy_m[1] < p.end_xy_m[1]
+    assert check_push(p, TRAY, MIN_WALL_MARGIN_M, gripper=GRIPPER) is None
+
+
+def test_check_push_refuses_pushes_off_the_tray_below_the_floor_and_out_of_reach() -> None:
+    good = PushPlan("breakoff", (CX, CY - 0.02), (CX, CY + 0.02), 0.0, 0.003, 0.003, FLOOR_Z, (0,), "")
+    assert check_push(good, TRAY, 0.01, gripper=GRIPPER) is None
+    off = PushPlan("breakoff", (CX, CY), (CX, CY - 0.07), 0.0, 0.003, 0.003, FLOOR_Z, (0,), "")
+    assert "end" in (check_push(off, TRAY, 0.01, gripper=GRIPPER) or "")
+    low = PushPlan("breakoff", (CX, CY - 0.02), (CX, CY + 0.02), 0.0, 0.003, 0.003, FLOOR_Z - 0.01, (0,), "")
+    assert "below" in (check_push(low, TRAY, 0.01, gripper=GRIPPER) or "")
+    wide = PushPlan("outsweep", (CX, CY - 0.02), (CX, CY), 0.0, 0.003, 0.05, FLOOR_Z, (0, 1), "")
+    assert "aperture" in (check_push(wide, TRAY, 0.01, gripper=GRIPPER) or "")
+    reach = check_push(
+        good, TRAY, 0.01, gripper=GRIPPER, workspace_min_m=(0.5, -1, 0), workspace_max_m=(1, 1, 1)
+    )
+    assert "reach" in (reach or "")
+
+
+def test_plan_dispatches_by_name() -> None:
+    pts, radii = _blob(4, seed=5)
+    for method in METHODS:
+        p = plan(method, pts, radii, TRAY, GRIPPER, _rng())
+        assert p is not None
+        assert p.method == ("breakoff" if method == "algorithm1" else method)
+    with pytest.raises(ValueError, match="unknown"):
+        plan("shove", pts, radii, TRAY, GRIPPER, _rng())
+
+
+@st.composite
+def _layouts(draw: st.DrawFn) -> tuple[np.ndarray, np.ndarray, int]:
+    n = draw(st.integers(2, 20))
+    hx, hy = TRAY.inner_size_m[0] / 2 - 0.004, TRAY.inner_size_m[1] / 2 - 0.004
+    xs = draw(st.lists(st.floats(-hx, hx), min_size=n, max_size=n))
+    ys = draw(st.lists(st.floats(-hy, hy), min_size=n, max_size=n))
+    rs = draw(st.lists(st.floats(0.003, 0.008), min_size=n, max_size=n))
+    seed = draw(st.integers(0, 2**16))
+    return np.column_stack([np.array(xs) + CX, np.array(ys) + CY]), np.array(rs), seed
+
+
+@settings(max_examples=40, deadline=None)
+@given(_layouts())
+def test_no_plan_leaves_the_tray(layout: tuple[np.ndarray, np.ndarray, int]) -> None:
+    pts, radii, seed = layout
+    for method in METHODS:
+        p = plan(method, pts, radii, TRAY, GRIPPER, _rng(seed))
+        if p is None:
+            continue
+        # Algorithm 1 may cut the wall margin as a last resort; the fingers still stay inside.
+        margin = MIN_WALL_MARGIN_M if method == "algorithm1" else default_margin_m(radii)
+        assert check_push(p, TRAY, margin, gripper=GRIPPER) is None
+        widest = max(p.aperture_start_m, p.aperture_end_m)
+        for xy, ap in ((p.start_xy_m, p.aperture_start_m), (p.end_xy_m, widest)):
+            for x, y in footprint_corners(xy, p.direction, ap, GRIPPER):
+                assert TRAY.contains_xy(x, y, margin - 1e-9)
