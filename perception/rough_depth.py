@@ -4,8 +4,8 @@ The height map above the bin floor is averaged over the open gripper's footprint
 the fingers) at several yaw angles; the score is the mean height inside the gap minus the mean
 height under the two finger landing zones (a finger landing on a tall heap jams or tilts the
 part). Candidates are score maxima kept at least a footprint apart, away from the walls. The
-expected count is the part area the gap covers (pixels higher than half a part's thickness)
-divided by one part's flat footprint — a crude estimate that the density U-Net replaces.
+expected count is the pile area inside the gap (pixels higher than 0.3 × the part size) divided
+by one part's footprint (0.7 × size²) — a crude estimate that the density U-Net replaces.
 """
 
 from __future__ import annotations
@@ -75,7 +75,8 @@ class DepthPeakEstimator:
         gap_px = open_aperture_m / mpp
         best = np.full(height.shape, -np.inf, np.float32)
         best_angle = np.zeros(height.shape, np.float32)
-        gap_mean = np.zeros(height.shape, np.float32)
+        coverage = np.zeros(height.shape, np.float32)
+        pile = (height > 0.3 * part_size_m).astype(np.float32)
         for deg in self.angles_deg:
             k_gap, k_fing = footprint_kernels(
                 gap_px, self.finger_thickness_m / mpp, self.finger_width_m / mpp, math.radians(deg)
@@ -86,7 +87,8 @@ class DepthPeakEstimator:
             better = score > best
             best = np.where(better, score, best)
             best_angle = np.where(better, math.radians(deg), best_angle)
-            gap_mean = np.where(better, g, gap_mean)
+            cov = cv2.filter2D(pile, -1, k_gap.astype(np.float32), borderType=cv2.BORDER_CONSTANT)
+            coverage = np.where(better, cov, coverage)
         best = np.where(reach, best, -np.inf)
         # Anything not clearly above the floor is no pile.
         occupied = cv2.filter2D(
@@ -107,7 +109,7 @@ class DepthPeakEstimator:
             tip_z = view.floor_z_m + max(0.001, surface_m - part_size_m)
             xyz = pixel_to_plane(u, v, view.floor_z_m, view.intrinsics, view.t_base_cam)
             angle = float(best_angle[v, u])
-            expected = float(gap_mean[v, u] / max(part_size_m * 0.4, 1e-4)) * gap_area_px / part_area_px
+            expected = float(coverage[v, u]) * gap_area_px / part_area_px
             candidates.append(
                 RoughGrasp(
                     x_m=float(xyz[0]),
