@@ -86,6 +86,38 @@ class RunSummary:
         }
 
 
+def read_cycle_log(path: Path) -> list[CycleRecord]:
+    """The cycles already recorded in a cycle log (a line cut short by a kill is dropped)."""
+    if not path.exists():
+        return []
+    records = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            logger.warning("%s: dropping a cut-short line (the cycle in flight when the run died)", path)
+            continue
+        rec.pop("type", None)
+        records.append(CycleRecord(**rec))
+    return records
+
+
+def resume_options(log_dir: Path, cycles: int | None = None) -> tuple[Path, RunOptions]:
+    """The config path and options of the run recorded in `log_dir` (run.json), to continue it."""
+    meta_path = log_dir / "run.json"
+    if not meta_path.exists():
+        raise CellError(f"{log_dir}: no run.json; is this a --log-dir of `cell run`?")
+    meta = json.loads(meta_path.read_text())
+    config = Path(meta.pop("config"))
+    meta.pop("rough_estimator", None)
+    meta["log_dir"] = log_dir
+    meta["resume"] = True
+    opts = RunOptions(**meta)
+    if cycles is not None:
+        opts.cycles = cycles
+    return config, opts
+
+
 class RunInterrupted(CellError):
     def __init__(self, summary: RunSummary) -> None:
         super().__init__("interrupted by the operator: SafeState ran, logs written")
@@ -124,6 +156,7 @@ class RunOptions:
     rough: str = "auto"
     log_dir: Path | None = None
     cycle_timeout_s: float = 240.0
+    resume: bool = False
 
 
 class CellRun:
@@ -133,6 +166,14 @@ class CellRun:
         self.loaded = loaded
         self.options = options
         cfg = loaded.config
+        self.previous: list[CycleRecord] = []
+        if options.log_dir is not None and (options.log_dir / "cycles.jsonl").exists():
+            if not options.resume:
+                raise CellError(
+                    f"{options.log_dir} already holds a run: continue it with "
+                    f"`cell run --resume {options.log_dir}` or choose another --log-dir"
+                )
+            self.previous = read_cycle_log(options.log_dir / "cycles.jsonl")
         self.cell = build_cell(loaded, seed=options.seed, bin_part=options.part, bin_count=options.bin_count)
         part_name = options.part or cfg.sim.bin_part
         rough = options.rough
@@ -171,15 +212,9 @@ class CellRun:
             self.tick_log = TickLog(options.log_dir / "ticks.jsonl", self.root)
             self.tree.visitors.append(self.tick_log.recorder)
             self.cycle_log = JsonlWriter(options.log_dir / "cycles.jsonl")
+            meta = {**asdict(options), "log_dir": str(options.log_dir), "config": str(loaded.path)}
             (options.log_dir / "run.json").write_text(
-                json.dumps(
-                    {
-                        "config": str(loaded.path),
-                        **{k: str(v) for k, v in asdict(options).items()},
-                        "rough_estimator": rough,
-                    },
-                    indent=2,
-                )
+                json.dumps({**meta, "rough_estimator": rough}, indent=2)
             )
 
     def _reset_cycle(self) -> None:
@@ -274,11 +309,12 @@ class CellRun:
         on_cycle: Callable[[CycleRecord], None] | None = None,
     ) -> RunSummary:
         t0 = time.perf_counter()
-        records: list[CycleRecord] = []
+        records = list(self.previous)
         self.cell.connect()
         try:
             self.tree.setup(ctx=self.ctx)
-            for cycle in range(self.options.cycles):
+            for cycle in range(len(self.previous), self.options.cycles):
+                self.ctx.rng = np.random.default_rng([self.options.seed, cycle])
                 record = self.run_cycle(cycle, on_tick)
                 records.append(record)
                 if on_cycle is not None:

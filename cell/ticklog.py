@@ -106,11 +106,15 @@ class TickLog:
     """Writes the tick log of one run. Call `tick_done` after every tree tick."""
 
     def __init__(self, path: Path, root: Behaviour) -> None:
+        # A resumed run appends; its ticks continue the numbering.
+        start = (
+            sum(1 for line in path.open(encoding="utf-8") if '"type":"tick"' in line) if path.exists() else 0
+        )
         self.writer = JsonlWriter(path)
         self.recorder = TickRecorder()
         self.writer.write({"type": "tree", "root": root.name, "nodes": tree_structure(root)})
         py_trees.blackboard.Blackboard.enable_activity_stream(maximum_size=10000)
-        self.tick = 0
+        self.tick = start
 
     def tick_done(self, *, cycle: int, time_s: float, duration_s: float) -> None:
         stream = py_trees.blackboard.Blackboard.activity_stream

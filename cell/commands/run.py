@@ -16,7 +16,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from cell.cli import app, console
 from cell.config import load_config
 from cell.errors import CellError
-from cell.runner import CellRun, CycleRecord, RunInterrupted, RunOptions, RunSummary
+from cell.runner import CellRun, CycleRecord, RunInterrupted, RunOptions, RunSummary, resume_options
 from cell.ticklog import replay as replay_log
 from trees.builders import build_tree
 
@@ -64,7 +64,7 @@ def _summary_lines(s: RunSummary) -> str:
 @app.command()
 def run(
     config: ConfigOpt = Path("config/sim.yaml"),
-    cycles: Annotated[int, typer.Option(min=1, help="cycles to run")] = 1,
+    cycles: Annotated[int | None, typer.Option(min=1, help="cycles in the run (default 1)")] = None,
     seed: Annotated[int, typer.Option(help="seed of the pile and of every random choice")] = 0,
     strategy: Annotated[
         Strategy, typer.Option(help="two-stage (the paper) or one-stage (baseline)")
@@ -79,10 +79,33 @@ def run(
     rough: Annotated[Rough, typer.Option(help="rough-grasp estimator")] = Rough.auto,
     log_dir: Annotated[Path | None, typer.Option(help="write ticks.jsonl and cycles.jsonl here")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object on stdout")] = False,
+    resume: Annotated[
+        Path | None, typer.Option(help="continue the run logged in this --log-dir (its totals and settings)")
+    ] = None,
 ) -> None:
     """Run pick cycles and report each one; Ctrl-C runs SafeState and keeps the logs."""
-    loaded = load_config(config)
-    options = RunOptions(
+    if resume is not None:
+        config, options = resume_options(resume, cycles)
+        runner = CellRun(load_config(config), options)
+        console.print(f"resuming {resume}: {len(runner.previous)} of {options.cycles} cycles already done")
+    else:
+        runner = CellRun(
+            load_config(config), _options(strategy, cycles or 1, seed, part, bin_count, speed, rough, log_dir)
+        )
+    _run_and_report(runner, json_out)
+
+
+def _options(
+    strategy: Strategy,
+    cycles: int,
+    seed: int,
+    part: str | None,
+    bin_count: int | None,
+    speed: float,
+    rough: Rough,
+    log_dir: Path | None,
+) -> RunOptions:
+    return RunOptions(
         strategy=strategy.value,
         cycles=cycles,
         seed=seed,
@@ -92,9 +115,13 @@ def run(
         rough=rough.value,
         log_dir=log_dir,
     )
-    runner = CellRun(loaded, options)
-    successes = 0
-    placed = 0
+
+
+def _run_and_report(runner: CellRun, json_out: bool) -> None:
+    options = runner.options
+    log_dir = options.log_dir
+    successes = sum(r.outcome == "success" for r in runner.previous)
+    placed = sum((r.placed_truth if r.placed_truth is not None else r.placed_camera) for r in runner.previous)
     progress = Progress(
         TextColumn("[bold]{task.description}"),
         BarColumn(),
@@ -104,7 +131,9 @@ def run(
         console=console,
         transient=True,
     )
-    task = progress.add_task(f"{strategy.value}", total=cycles, status="")
+    task = progress.add_task(
+        options.strategy, total=options.cycles, completed=len(runner.previous), status=""
+    )
 
     def on_tick(stage: str, cycle: int) -> None:
         progress.update(
@@ -121,7 +150,7 @@ def run(
         progress.console.print(_cycle_line(record), highlight=False)
 
     console.print(
-        f"[bold]{strategy.value}[/] on {runner.ctx.part.name} (rough: {runner.rough_name}), "
+        f"[bold]{options.strategy}[/] on {runner.ctx.part.name} (rough: {runner.rough_name}), "
         f"backends {runner.cell.backends}",
         highlight=False,
     )
