@@ -413,10 +413,9 @@ class Push(MotionBehaviour):
     stage_name = "singulate"
 
     def plan(self) -> list[Step] | str:
-        from cell.motions import push_plan_steps
+        from cell.motions import singulation_steps
 
-        plan = self.get(keys.PUSH_PLAN)
-        return push_plan_steps(self.ctx.cell, plan, self.ctx.speeds)
+        return singulation_steps(self.ctx.cell, self.get(keys.PUSH_PLAN), speeds=self.ctx.speeds)
 
     def on_start(self) -> None:
         self.set(keys.SINGULATIONS, int(self.get(keys.SINGULATIONS)) + 1)
