@@ -551,10 +551,18 @@ class SimWorld:
 
     def clear_tray(self) -> int:
         """Park every part on the manipulation tray; returns how many."""
-        on_tray = [s.index for s in self.part_states() if s.container == "tray"]
-        self._park(np.array(on_tray, dtype=int))
+        return self.clear_container("tray")
+
+    def clear_placing_tray(self) -> int:
+        """Park every part in the placing tray (the output taken away between cycles)."""
+        return self.clear_container("placing_tray")
+
+    def clear_container(self, container: str) -> int:
+        """Park every part whose ground-truth container is `container`; returns how many."""
+        inside = [s.index for s in self.part_states() if s.container == container]
+        self._park(np.array(inside, dtype=int))
         mujoco.mj_forward(self.model, self.data)
-        return len(on_tray)
+        return len(inside)
 
     def save_state(self) -> SimState:
         snap = mujoco.MjData(self.model)

@@ -261,18 +261,26 @@ class PlaceOnTray(MotionBehaviour):
 
 
 class DetectGrasps(CellBehaviour):
-    """Segment the manipulation tray and find collision-free two-finger grasps (paper §III-C)."""
+    """Segment a container and find collision-free two-finger grasps (paper §III-C).
+
+    With `best_guess` (the one-stage baseline, which has no way to singulate) the best-scored
+    grasp is selected even when none is collision-free, as a traditional pipeline would try it.
+    """
 
     def __init__(
-        self, name: str = "DetectGrasps", view_name: str = "tray", frame_key: str = keys.TRAY_FRAME
+        self,
+        name: str = "DetectGrasps",
+        view_name: str = "tray",
+        frame_key: str = keys.TRAY_FRAME,
+        best_guess: bool = False,
     ) -> None:
         super().__init__(name)
         self.view_name = view_name
         self.frame_key = frame_key
+        self.best_guess = best_guess
 
     def update(self) -> Status:
         from perception.grasps import best_feasible, detect_grasps
-
         from perception.segmentation import segment
 
         self.stage(f"detect grasps ({self.view_name})")
