@@ -1,0 +1,244 @@
+"""The HAL Camera on an Intel RealSense (pyrealsense2): colour + depth, depth aligned to colour.
+
+The same pipeline code runs a live camera (chosen by serial number) or a `.db3` recording
+(`playback_file`), which is how the tests drive it without hardware: frames synthesised on an
+`rs.software_device` are recorded and played back through this pipeline.
+"""
+
+from __future__ import annotations
+
+import datetime
+import logging
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from cell.errors import ConfigError, DeviceFaultError, DeviceNotConnectedError, DeviceTimeoutError
+from cell.hal import CameraStatus, Intrinsics, RGBDFrame
+
+if TYPE_CHECKING:
+    from cell.factory import BuildContext
+
+log = logging.getLogger(__name__)
+
+
+def _import_rs() -> Any:
+    try:
+        import pyrealsense2 as rs
+    except ImportError as exc:
+        raise ConfigError(
+            f"the realsense backend needs pyrealsense2 ({exc}; on Debian it also needs libusb-1.0-0); "
+            "install the hardware extras: pip install -e '.[hardware]'"
+        ) from None
+    return rs
+
+
+class RealSenseCamera:
+    """An RGB-D RealSense (D400-like). `capture()` returns colour RGB uint8 and depth in metres."""
+
+    class Options(BaseModel):
+        model_config = ConfigDict(extra="forbid", frozen=True)
+
+        serial: str | None = Field(
+            default=None, min_length=1, description="pick this camera; default: the only one"
+        )
+        playback_file: str | None = Field(
+            default=None, min_length=1, description="play a .db3 recording instead of a live camera"
+        )
+        repeat_playback: bool = False
+        width: int = Field(default=640, gt=0, le=4096)
+        height: int = Field(default=480, gt=0, le=4096)
+        fps: int = Field(default=30, ge=1, le=300)
+        warmup_frames: int = Field(default=15, ge=0, le=300, description="dropped at start (auto-exposure)")
+        frame_timeout_s: float = Field(default=1.0, gt=0.0, le=30.0)
+
+    def __init__(
+        self, name: str, options: RealSenseCamera.Options, playback_path: Path | None = None
+    ) -> None:
+        self.name = name
+        self.options = options
+        self.playback_path = playback_path
+        self._pipe: Any = None
+        self._align: Any = None
+        self._depth_scale_m = 0.0
+        self._intrinsics: Intrinsics | None = None
+        self._frames = 0
+        self._info: dict[str, str] = {}
+        self._fault = ""
+
+    @classmethod
+    def create(cls, name: str, options: RealSenseCamera.Options, ctx: BuildContext) -> RealSenseCamera:
+        path = ctx.loaded.resolve(options.playback_file) if options.playback_file else None
+        return cls(name, options, path)
+
+    @property
+    def depth_scale_m(self) -> float:
+        """Metres per depth unit, as the device reports it."""
+        return self._depth_scale_m
+
+    def connect(self) -> None:
+        rs = _import_rs()
+        o = self.options
+        cfg = rs.config()
+        if self.playback_path is not None or o.playback_file:
+            path = self.playback_path or Path(o.playback_file or "")
+            if not path.is_file():
+                raise DeviceNotConnectedError(f"playback file {path} not found", device=self.name)
+            cfg.enable_device_from_file(str(path), repeat_playback=o.repeat_playback)
+        else:
+            serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
+            if not serials:
+                raise DeviceNotConnectedError(
+                    "no RealSense camera found (USB 3 cable? udev rules?)", device=self.name
+                )
+            if o.serial is None and len(serials) > 1:
+                raise ConfigError(
+                    f"devices.{self.name}: several RealSense cameras are connected ({', '.join(serials)}); "
+                    "set `serial` to choose one"
+                )
+            serial = o.serial or serials[0]
+            if serial not in serials:
+                raise DeviceNotConnectedError(
+                    f"RealSense {serial} not found; connected: {', '.join(serials)}", device=self.name
+                )
+            cfg.enable_device(serial)
+            cfg.enable_stream(rs.stream.depth, o.width, o.height, rs.format.z16, o.fps)
+            cfg.enable_stream(rs.stream.color, o.width, o.height, rs.format.rgb8, o.fps)
+        pipe = rs.pipeline()
+        try:
+            profile = pipe.start(cfg)
+        except RuntimeError as exc:
+            raise DeviceNotConnectedError(
+                f"cannot start the RealSense pipeline: {exc}", device=self.name
+            ) from None
+        try:
+            device = profile.get_device()
+            if self.playback_path is not None or o.playback_file:
+                # Playback starts in real time with pipe.start; rewind once it waits for the reader.
+                playback = device.as_playback()
+                playback.pause()
+                playback.set_real_time(False)
+                playback.seek(datetime.timedelta(0))
+                playback.resume()
+            self._info = {
+                key: device.get_info(info) if device.supports(info) else ""
+                for key, info in (
+                    ("name", rs.camera_info.name),
+                    ("serial", rs.camera_info.serial_number),
+                    ("firmware", rs.camera_info.firmware_version),
+                )
+            }
+            if o.serial is not None and self._info["serial"] != o.serial:
+                raise DeviceNotConnectedError(
+                    f"RealSense {o.serial} not found; the source holds {self._info['serial'] or 'no serial'}",
+                    device=self.name,
+                )
+            self._depth_scale_m = float(device.first_depth_sensor().get_depth_scale())
+            ci = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
+            self._intrinsics = Intrinsics(ci.width, ci.height, ci.fx, ci.fy, ci.ppx, ci.ppy)
+        except RuntimeError as exc:
+            pipe.stop()
+            raise DeviceFaultError(
+                f"RealSense without usable depth + colour streams: {exc}", device=self.name
+            ) from None
+        except DeviceNotConnectedError:
+            pipe.stop()
+            raise
+        self._pipe = pipe
+        self._align = rs.align(rs.stream.color)
+        self._frames = 0
+        for _ in range(o.warmup_frames):
+            self._wait()
+        log.info(
+            "%s: %s %s (firmware %s) streaming",
+            self.name,
+            self._info["name"],
+            self._info["serial"],
+            self._info["firmware"] or "?",
+        )
+
+    def close(self) -> None:
+        pipe, self._pipe = self._pipe, None
+        if pipe is not None:
+            try:
+                pipe.stop()
+            except RuntimeError as exc:
+                log.warning("%s: stopping the pipeline: %s", self.name, exc)
+
+    def __enter__(self) -> RealSenseCamera:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _wait(self) -> Any:
+        if self._pipe is None:
+            raise DeviceNotConnectedError("not connected; call connect() first", device=self.name)
+        timeout_ms = int(self.options.frame_timeout_s * 1000)
+        try:
+            ok, frames = self._pipe.try_wait_for_frames(timeout_ms)
+        except RuntimeError as exc:
+            self._fault = str(exc)
+            raise DeviceNotConnectedError(f"RealSense stream failed: {exc}", device=self.name) from None
+        if not ok:
+            self._fault = "frame timeout"
+            raise DeviceTimeoutError(
+                f"no frame within {self.options.frame_timeout_s} s (camera unplugged, or recording ended)",
+                device=self.name,
+            )
+        return frames
+
+    def capture(self) -> RGBDFrame:
+        frames = self._wait()
+        aligned = self._align.process(frames)
+        depth = aligned.get_depth_frame()
+        color = aligned.get_color_frame()
+        if not depth or not color:
+            self._fault = "incomplete frameset"
+            raise DeviceFaultError("frameset without both depth and colour", device=self.name)
+        depth_m = np.asanyarray(depth.get_data()).astype(np.float32) * np.float32(self._depth_scale_m)
+        rgb = np.array(color.get_data(), dtype=np.uint8, copy=True)
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise DeviceFaultError(
+                f"colour frame of shape {rgb.shape}, expected H×W×3 rgb8", device=self.name
+            )
+        self._frames += 1
+        self._fault = ""
+        assert self._intrinsics is not None
+        return RGBDFrame(
+            color=rgb,
+            depth_m=depth_m,
+            intrinsics=self._intrinsics,
+            timestamp_s=time.monotonic(),
+            camera=self.name,
+            frame_number=int(color.get_frame_number()),
+        )
+
+    def intrinsics(self) -> Intrinsics:
+        if self._intrinsics is None:
+            raise DeviceNotConnectedError("not connected; call connect() first", device=self.name)
+        return self._intrinsics
+
+    def status(self) -> CameraStatus:
+        return CameraStatus(
+            connected=self._pipe is not None,
+            frames=self._frames,
+            fault=self._fault,
+            detail={**self._info, "depth_scale_m": self._depth_scale_m},
+        )
+
+    def version(self) -> str:
+        i = self._info
+        return " ".join(
+            p
+            for p in (
+                i.get("name", ""),
+                i.get("serial", ""),
+                f"fw {i['firmware']}" if i.get("firmware") else "",
+            )
+            if p
+        )

@@ -1,0 +1,107 @@
+"""Synthetic RealSense recordings: frames built on `rs.software_device`, recorded to `.db3`.
+
+pyrealsense2 2.59 cannot put a software device into a pipeline, but it can record one; the
+recording then plays back through the driver's own pipeline code path.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyrealsense2 as rs
+
+DEPTH_UNITS_M = 0.001
+
+
+@dataclass(frozen=True)
+class SyntheticScene:
+    """What goes into the recording: colour (RGB), depth (device units) and shared intrinsics."""
+
+    color: np.ndarray
+    depth_units: np.ndarray
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    serial: str = "SW0001"
+    firmware: str = "5.16.0.1"
+
+    @property
+    def height(self) -> int:
+        return int(self.depth_units.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.depth_units.shape[1])
+
+
+def step_scene(width: int = 64, height: int = 48) -> SyntheticScene:
+    """A 0.6 m floor with a 0.5 m box on it, and a colour ramp to tell pixels apart."""
+    depth = np.full((height, width), 600, np.uint16)
+    depth[height // 4 : height // 2, width // 4 : width // 2] = 500
+    color = np.zeros((height, width, 3), np.uint8)
+    color[..., 0] = np.linspace(0, 255, width, dtype=np.uint8)[None, :]
+    color[..., 1] = np.linspace(0, 255, height, dtype=np.uint8)[:, None]
+    color[..., 2] = 77
+    return SyntheticScene(color, depth, fx=52.0, fy=51.0, cx=31.5, cy=23.25)
+
+
+def _intrinsics(scene: SyntheticScene) -> rs.intrinsics:
+    i = rs.intrinsics()
+    i.width, i.height = scene.width, scene.height
+    i.fx, i.fy, i.ppx, i.ppy = scene.fx, scene.fy, scene.cx, scene.cy
+    i.model = rs.distortion.none
+    i.coeffs = [0.0] * 5
+    return i
+
+
+def record(scene: SyntheticScene, path: Path, frames: int = 4) -> Path:
+    """Record `frames` identical depth + colour pairs of `scene` to `path` (.db3)."""
+    dev = rs.software_device()
+    depth_sensor = dev.add_sensor("Depth")
+    color_sensor = dev.add_sensor("Color")
+    streams = []
+    for sensor, kind, uid, bpp, fmt in (
+        (depth_sensor, rs.stream.depth, 0, 2, rs.format.z16),
+        (color_sensor, rs.stream.color, 1, 3, rs.format.rgb8),
+    ):
+        vs = rs.video_stream()
+        vs.type, vs.index, vs.uid = kind, 0, uid
+        vs.width, vs.height, vs.fps, vs.bpp, vs.fmt = scene.width, scene.height, 30, bpp, fmt
+        vs.intrinsics = _intrinsics(scene)
+        streams.append(sensor.add_video_stream(vs))
+    depth_sensor.add_read_only_option(rs.option.depth_units, DEPTH_UNITS_M)
+    identity = rs.extrinsics()
+    identity.rotation = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    identity.translation = [0.0, 0.0, 0.0]
+    streams[0].register_extrinsics_to(streams[1], identity)
+    dev.create_matcher(rs.matchers.dlr_c)
+    dev.register_info(rs.camera_info.name, "Software D415")
+    dev.register_info(rs.camera_info.serial_number, scene.serial)
+    dev.register_info(rs.camera_info.firmware_version, scene.firmware)
+    recorder = rs.recorder(str(path), dev)
+    sensors = recorder.query_sensors()
+    for s in sensors:
+        s.open(s.get_stream_profiles()[0])
+        s.start(lambda f: None)
+    pixels = (np.ascontiguousarray(scene.depth_units), np.ascontiguousarray(scene.color))
+    for n in range(frames):
+        for sensor, profile, data, bpp in zip(
+            (depth_sensor, color_sensor), streams, pixels, (2, 3), strict=True
+        ):
+            f = rs.software_video_frame()
+            f.pixels, f.bpp, f.stride = data, bpp, scene.width * bpp
+            f.timestamp, f.domain, f.frame_number = n * 33.3, rs.timestamp_domain.hardware_clock, n
+            f.profile = profile.as_video_stream_profile()
+            if bpp == 2:
+                f.depth_units = DEPTH_UNITS_M
+            sensor.on_video_frame(f)
+        time.sleep(0.02)
+    for s in sensors:
+        s.stop()
+        s.close()
+    del recorder  # flushes and closes the file
+    return path

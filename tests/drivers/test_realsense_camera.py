@@ -1,0 +1,72 @@
+"""RealSenseCamera: synthetic frames → .db3 recording → the driver's own pipeline (playback)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cell.errors import DeviceNotConnectedError, DeviceTimeoutError
+from drivers.realsense_camera import RealSenseCamera
+from tests.drivers.synthetic_realsense import DEPTH_UNITS_M, record, step_scene
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return record(step_scene(), tmp_path_factory.mktemp("rs") / "scene.db3", frames=4)
+
+
+def camera(path: Path, **kw: object) -> RealSenseCamera:
+    settings: dict[str, object] = {"warmup_frames": 1, "frame_timeout_s": 2.0, **kw}
+    opts = RealSenseCamera.Options(playback_file=str(path), **settings)  # type: ignore[arg-type]
+    return RealSenseCamera("bin_camera", opts, path)
+
+
+def test_the_frame_carries_the_depth_and_intrinsics_that_went_in(recording: Path) -> None:
+    scene = step_scene()
+    with camera(recording) as cam:
+        assert cam.depth_scale_m == pytest.approx(DEPTH_UNITS_M)
+        frame = cam.capture()
+    k = frame.intrinsics
+    assert (k.width, k.height) == (scene.width, scene.height)
+    assert (k.fx, k.fy, k.cx, k.cy) == pytest.approx((scene.fx, scene.fy, scene.cx, scene.cy))
+    assert frame.camera == "bin_camera"
+    assert frame.color.dtype == np.uint8 and frame.color.shape == (scene.height, scene.width, 3)
+    assert np.array_equal(frame.color, scene.color)
+    assert frame.depth_m.dtype == np.float32 and frame.depth_m.shape == (scene.height, scene.width)
+    expected_m = scene.depth_units.astype(np.float32) * DEPTH_UNITS_M
+    valid = frame.depth_m > 0
+    # librealsense's align leaves rounding holes and may shift a depth edge by a pixel.
+    assert valid.mean() > 0.9
+    same = np.isclose(frame.depth_m, expected_m, atol=1e-6) & valid
+    assert same.sum() / valid.sum() > 0.95
+    box = (slice(14, 22), slice(18, 30))
+    assert np.median(frame.depth_m[box][valid[box]]) == pytest.approx(0.5, abs=1e-6)
+    assert np.median(frame.depth_m[40:, 40:][valid[40:, 40:]]) == pytest.approx(0.6, abs=1e-6)
+
+
+def test_warmup_and_frame_timeout(recording: Path) -> None:
+    with camera(recording, warmup_frames=2, frame_timeout_s=0.5) as cam:
+        numbers = [cam.capture().frame_number, cam.capture().frame_number]
+        assert numbers == [2, 3], "the warm-up frames are dropped, the rest come in order"
+        with pytest.raises(DeviceTimeoutError, match="no frame within"):
+            cam.capture()
+        assert cam.status().fault == "frame timeout"
+        assert cam.status().frames == 2
+
+
+def test_serial_selection(recording: Path) -> None:
+    with camera(recording, serial="SW0001") as cam:
+        assert cam.status().detail["serial"] == "SW0001"
+        assert "fw 5.16.0.1" in cam.version()
+    with pytest.raises(DeviceNotConnectedError, match="RealSense WRONG not found"):
+        camera(recording, serial="WRONG").connect()
+
+
+def test_no_camera_and_no_file_are_not_connected(tmp_path: Path) -> None:
+    with pytest.raises(DeviceNotConnectedError, match="not found"):
+        camera(tmp_path / "missing.db3").connect()
+    live = RealSenseCamera("tray_camera", RealSenseCamera.Options(serial="123456789"))
+    with pytest.raises(DeviceNotConnectedError, match="RealSense"):
+        live.connect()  # no camera on this machine (or not that one)
