@@ -7,7 +7,7 @@ recording then plays back through the driver's own pipeline code path.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -105,3 +105,19 @@ def record(scene: SyntheticScene, path: Path, frames: int = 4) -> Path:
         s.close()
     del recorder  # flushes and closes the file
     return path
+
+
+def main() -> None:
+    """Write a synthetic recording for a by-hand `cell check` (`playback_file:` in the config)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("path", type=Path, help="output .db3 file")
+    parser.add_argument("--frames", type=int, default=60, help="framesets (warm-up frames count too)")
+    parser.add_argument("--serial", default="SW0001")
+    args = parser.parse_args()
+    record(replace(step_scene(), serial=args.serial), args.path, frames=args.frames)
+
+
+if __name__ == "__main__":
+    main()
