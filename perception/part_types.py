@@ -17,7 +17,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cell.hal import RGBDFrame
 from cell.parts import Bolt, HexNut, PartSpec, Pin, Screw, Spacer, Washer
+from perception.views import ContainerView
 
 # One standard deviation of the measurement, in mm: a silhouette edge is good to about ±1 px
 # (0.43 mm at the tray) on each side, plus perspective growth of tall parts away from the centre.
@@ -28,7 +30,7 @@ _RELATIVE_SIGMA = 0.05
 
 # Squared distance above which an instance matches no library part in any pose (it is likely
 # several parts merged, a part resting on another, or something foreign).
-UNRECOGNISED_D2 = 16.0
+UNRECOGNISED_D2 = 9.0
 
 
 @dataclass(frozen=True)
@@ -69,7 +71,9 @@ def expected_descriptors(spec: PartSpec) -> list[Descriptor]:
         across_corners = d.across_flats * 2.0 / math.sqrt(3.0)
         return [Descriptor(across_corners, d.across_flats, d.thickness, _hex_area_mm2(d.across_flats))]
     if isinstance(d, Washer):
-        return [Descriptor(d.outer_diameter, d.outer_diameter, d.thickness, math.pi / 4 * d.outer_diameter**2)]
+        return [
+            Descriptor(d.outer_diameter, d.outer_diameter, d.thickness, math.pi / 4 * d.outer_diameter**2)
+        ]
     if isinstance(d, Pin):
         return [Descriptor(d.length, d.diameter, d.diameter, d.length * d.diameter)]
     if isinstance(d, Spacer):
@@ -113,25 +117,128 @@ class PartClassifier:
     """Nearest-descriptor classifier over a part library (built once, reused per frame)."""
 
     def __init__(self, library: dict[str, PartSpec]) -> None:
-        self._entries = [(name, desc) for name, spec in library.items() for desc in expected_descriptors(spec)]
+        entries = [(name, desc) for name, spec in library.items() for desc in expected_descriptors(spec)]
         self._names = sorted(library)
+        self._entry_type = np.array([self._names.index(name) for name, _ in entries])
+        self._entry_desc = [desc for _, desc in entries]
+        e = np.array(
+            [[d.length_mm, d.width_mm, d.height_mm, math.sqrt(d.area_mm2)] for d in self._entry_desc]
+        )
+        sigma0 = np.array([_SIGMA_LENGTH_MM, _SIGMA_LENGTH_MM, _SIGMA_HEIGHT_MM, _SIGMA_SQRT_AREA_MM])
+        self._expected = e
+        self._sigma = sigma0 + _RELATIVE_SIGMA * e
 
     @property
     def names(self) -> list[str]:
         return list(self._names)
 
     def min_width_mm(self) -> float:
-        return min(desc.width_mm for _, desc in self._entries)
+        return min(desc.width_mm for desc in self._entry_desc)
+
+    def min_area_mm2(self) -> float:
+        return min(desc.area_mm2 for desc in self._entry_desc)
 
     def classify(self, measured: Descriptor) -> TypeMatch:
-        best_per_type: dict[str, tuple[float, Descriptor]] = {}
-        for name, desc in self._entries:
-            d2 = descriptor_distance2(measured, desc)
-            if name not in best_per_type or d2 < best_per_type[name][0]:
-                best_per_type[name] = (d2, desc)
-        name, (d2, desc) = min(best_per_type.items(), key=lambda item: item[1][0])
-        weights = np.array([math.exp(-0.5 * (v[0] - d2)) for v in best_per_type.values()])
-        confidence = float(1.0 / weights.sum())
-        if d2 > UNRECOGNISED_D2:
-            return TypeMatch(None, 0.0, d2, None)
-        return TypeMatch(name, confidence, d2, desc)
+        m = np.array(
+            [measured.length_mm, measured.width_mm, measured.height_mm, math.sqrt(measured.area_mm2)]
+        )
+        d2 = (((m - self._expected) / self._sigma) ** 2).sum(axis=1)
+        per_type = np.full(len(self._names), np.inf)
+        np.minimum.at(per_type, self._entry_type, d2)
+        best_entry = int(np.argmin(d2))
+        best = float(d2[best_entry])
+        if best > UNRECOGNISED_D2:
+            return TypeMatch(None, 0.0, best, None)
+        confidence = float(1.0 / np.exp(-0.5 * (per_type - best)).sum())
+        return TypeMatch(
+            self._names[self._entry_type[best_entry]], confidence, best, self._entry_desc[best_entry]
+        )
+
+
+def top_view_height_m(spec: PartSpec, a_m: np.ndarray, b_m: np.ndarray) -> np.ndarray:
+    """Height above the floor of `spec` lying in its resting pose, at part-frame points.
+
+    `a_m` runs along the part's length (its first extent), `b_m` across it, both from the
+    silhouette's centre. The forward model of this classifier: it draws synthetic tray frames
+    for tests and benchmarks (bores included, which the sim's solid hulls do not have).
+    """
+    d = spec.dimensions_mm
+    mm = 1e-3
+    zero = np.zeros(np.broadcast(a_m, b_m).shape, np.float32)
+    r = np.hypot(a_m, b_m)
+    if isinstance(d, HexNut):
+        half = d.across_flats / 2 * mm
+        inside = np.ones_like(zero, bool)
+        for k in range(3):
+            ang = k * math.pi / 3
+            inside &= np.abs(a_m * math.cos(ang) + b_m * math.sin(ang)) <= half
+        return np.where(inside & (r > d.hole_diameter / 2 * mm), d.thickness * mm, zero)
+    if isinstance(d, Washer):
+        ring = (r <= d.outer_diameter / 2 * mm) & (r > d.inner_diameter / 2 * mm)
+        return np.where(ring, d.thickness * mm, zero)
+    if isinstance(d, Spacer):
+        if d.length < d.outer_diameter:
+            ring = (r <= d.outer_diameter / 2 * mm) & (r > d.inner_diameter / 2 * mm)
+            return np.where(ring, d.length * mm, zero)
+        radius = d.outer_diameter / 2 * mm
+        inside = (np.abs(a_m) <= d.length / 2 * mm) & (np.abs(b_m) <= radius)
+        return np.where(inside, radius + np.sqrt(np.clip(radius**2 - b_m**2, 0, None)), zero)
+    if isinstance(d, Pin):
+        radius = d.diameter / 2 * mm
+        inside = (np.abs(a_m) <= d.length / 2 * mm) & (np.abs(b_m) <= radius)
+        return np.where(inside, radius + np.sqrt(np.clip(radius**2 - b_m**2, 0, None)), zero)
+    if isinstance(d, Bolt | Screw):
+        head_w = d.head_across_flats if isinstance(d, Bolt) else d.head_diameter
+        axis_z = head_w / 2 * mm
+        total = (d.head_height + d.length) * mm
+        a0 = a_m + total / 2
+        head = (a0 >= 0) & (a0 <= d.head_height * mm) & (np.abs(b_m) <= head_w / 2 * mm)
+        shank_r = d.shank_diameter / 2 * mm
+        shank = (a0 > d.head_height * mm) & (a0 <= total) & (np.abs(b_m) <= shank_r)
+        head_h = axis_z + np.sqrt(np.clip(axis_z**2 - b_m**2, 0, None))
+        shank_h = axis_z + np.sqrt(np.clip(shank_r**2 - b_m**2, 0, None))
+        return np.where(head, head_h, np.where(shank, shank_h, zero)).astype(np.float32)
+    raise TypeError(f"no top view for shape {type(d).__name__}")
+
+
+def synthetic_tray_frame(
+    view: ContainerView, placements: list[tuple[PartSpec, float, float, float]], timestamp_s: float = 0.0
+) -> tuple[RGBDFrame, np.ndarray]:
+    """A depth frame of parts lying on the tray, drawn from `top_view_height_m`.
+
+    Args:
+        view: the camera's view of the tray (its floor plane is where the parts lie).
+        placements: (part, x_m, y_m, yaw_rad) in the base frame; yaw turns the part's length.
+
+    Returns:
+        The frame (grey colour, depth in metres) and the int32 ground-truth label image
+        (−1 background, else the placement's index where it is the topmost part).
+    """
+    intr = view.intrinsics
+    rot, origin = view.t_base_cam[:3, :3], view.t_base_cam[:3, 3]
+    u = (np.arange(intr.width) - intr.cx) / intr.fx
+    v = (np.arange(intr.height) - intr.cy) / intr.fy
+    rays = np.stack([u[None, :] + 0 * v[:, None], v[:, None] + 0 * u[None, :], np.ones((v.size, u.size))], -1)
+    rays_base = rays @ rot.T
+    s = (view.floor_z_m - origin[2]) / rays_base[..., 2]
+    floor_x = origin[0] + s * rays_base[..., 0]
+    floor_y = origin[1] + s * rays_base[..., 1]
+    height = np.zeros((intr.height, intr.width), np.float32)
+    labels = np.full((intr.height, intr.width), -1, np.int32)
+    for i, (spec, x, y, yaw) in enumerate(placements):
+        dx, dy = floor_x - x, floor_y - y
+        near = np.hypot(dx, dy) <= spec.size_m * 0.75
+        if not near.any():
+            continue
+        c, sn = math.cos(yaw), math.sin(yaw)
+        h = top_view_height_m(spec, c * dx[near] + sn * dy[near], -sn * dx[near] + c * dy[near])
+        current = height[near]
+        top = (h > 0) & (h >= current)
+        current_labels = labels[near]
+        current_labels[top] = i
+        labels[near] = current_labels
+        height[near] = np.maximum(current, h)
+    depth = ((view.floor_z_m + height - origin[2]) / rays_base[..., 2]).astype(np.float32)
+    grey = np.full((intr.height, intr.width, 3), 90, np.uint8)
+    grey[height > 0] = 180
+    return RGBDFrame(grey, depth, intr, timestamp_s, "tray_camera"), labels

@@ -1,0 +1,554 @@
+"""Fine-stage grasp detection on the manipulation tray (paper §III-C).
+
+Per segmented instance:
+
+1. **Orientation.** PCA of the mask's pixels gives the principal axis p. Parts that are not
+   elongated (eigenvalue ratio below `round_aspect`: nuts, washers, spacers on end) have no
+   meaningful p; for them the closing axis starts at the narrow side of the minimum-area
+   rectangle (across a nut's flats).
+2. **Contacts.** s1, s2 are the extreme mask points on the line through the centroid (shifted
+   along p for the extra candidates) along the closing axis, so p · s1s2 = 0; ζ and θ follow
+   eqs. 3–4 (θ = arccos(s1s2 · ι / |s1s2|) with s1, s2 ordered so s1s2 points towards +v,
+   hence θ ∈ [0, π)).
+3. **Fingerprint collision check.** Each finger is a `finger_thickness_m` × `finger_width_m`
+   rectangle (plus `lateral_margin_m` on each side) that sweeps from its open position to the
+   part: from the part's outermost pixel inside the finger's band, out by the opening clearance
+   plus the finger thickness. Every pixel it covers must lie on the tray floor (inside the
+   tray region) and hold nothing taller than `obstacle_height_m` that is not the part itself.
+4. **Candidates.** If the PCA grasp collides, the closing axis is turned in 15° steps (all the
+   way round for round parts, at most ±30° for elongated ones, whose grasp across the length
+   is the stable one) and, for elongated parts, the contact line is shifted along p by ±20 % of
+   the length. The first collision-free candidate in that order is the part's grasp.
+5. **Actuation.** The gripper opens to the band width plus twice the clearance and closes on
+   |s1s2| − `squeeze_m`; both pressures come from the gripper's calibration table (linear
+   between entries, as the paper maps pressure linearly from |s1s2|).
+6. **Pose.** ζ's ray meets the plane at half the part's height (x, y); the fingertips go
+   `tip_below_floor_m` below the tray surface: a vertical finger face pinches every library
+   part (1.6–8 mm high, fingers 25 mm long) at or below its widest section, and the tip's
+   vertical compliance absorbs the rest. A part taller than the fingers is infeasible.
+
+An instance whose shape matches no library part (likely several parts the segmentation could
+not split, or a part resting on another) is never marked feasible.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from cell.config import GripperConfig
+from cell.errors import SafetyLimitError
+from cell.geometry import image_angle_to_base_yaw, pixel_to_plane, pose_from_xyz_yaw
+from cell.hal import Pose, RGBDFrame
+from cell.parts import PartSpec
+from perception.segmentation import Instance, Segmentation
+from perception.views import ContainerView
+
+
+class GripperModel(Protocol):
+    """What grasp detection needs of `cell.gripper.SoftGripper`."""
+
+    @property
+    def min_aperture_m(self) -> float: ...
+
+    @property
+    def max_aperture_m(self) -> float: ...
+
+    def pressure_for_aperture(self, aperture_m: float) -> float: ...
+
+
+@dataclass(frozen=True)
+class GraspParams:
+    """Tunables of the detector (defaults measured in `cell eval grasps`)."""
+
+    open_clearance_m: float = 0.003
+    min_open_clearance_m: float = 0.0015
+    lateral_margin_m: float = 0.001
+    isolation_margin_m: float = 0.002
+    obstacle_height_m: float = 0.0008
+    tip_below_floor_m: float = 0.0005
+    round_aspect: float = 1.3
+    angle_step_deg: float = 15.0
+    max_turn_elongated_deg: float = 30.0
+    shift_fraction: float = 0.2
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """A two-finger grasp of one instance.
+
+    Attributes:
+        instance: the instance's index in the segmentation.
+        center_px: ζ (u, v), eq. 3.
+        theta_img_rad: θ of s1s2 from the image's +u axis towards +v, in [0, π), eq. 4.
+        contacts_px: (s1, s2) on the mask boundary, s1s2 ⟂ the principal axis.
+        width_m: |s1s2| in metres at the part's mid-height.
+        yaw_rad: the closing axis's yaw in the base frame, in (−π/2, π/2].
+        pose: tool-down TCP pose for the pinch (fingertips at the grasp height).
+        open_aperture_m: the aperture to open to before descending.
+        open_pressure_kpa: pressure for `open_aperture_m` (calibration).
+        close_pressure_kpa: pressure for `width_m − squeeze_m` (calibration).
+        feasible: collision-free, inside the tray, within the gripper's range, a known part.
+        reason: "ok", or why not.
+        score: higher is better; feasible grasps sort first regardless.
+        part_type: the instance's type, if known.
+        fingers_px: two 4×2 arrays, the corners (u, v) of each finger's swept footprint.
+    """
+
+    instance: int
+    center_px: tuple[float, float]
+    theta_img_rad: float
+    contacts_px: tuple[tuple[float, float], tuple[float, float]]
+    width_m: float
+    yaw_rad: float
+    pose: Pose
+    open_aperture_m: float
+    open_pressure_kpa: float
+    close_pressure_kpa: float
+    feasible: bool
+    reason: str
+    score: float
+    part_type: str | None = None
+    fingers_px: tuple[np.ndarray, np.ndarray] = field(
+        default=(np.zeros((4, 2)), np.zeros((4, 2))), repr=False
+    )
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    direction: np.ndarray  # unit closing axis (u, v)
+    offset_px: float  # shift of the contact line along p
+    turn_rad: float
+
+
+def best_feasible(grasps: Sequence[Grasp]) -> Grasp | None:
+    """The highest-scoring feasible grasp, or None."""
+    feasible = [g for g in grasps if g.feasible]
+    return max(feasible, key=lambda g: g.score) if feasible else None
+
+
+def _principal_axes(xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, float]:
+    """Unit principal axis p (u, v) and the ratio of the standard deviations (≥ 1)."""
+    cov = np.cov(np.stack([xs, ys]).astype(float))
+    evals, evecs = np.linalg.eigh(cov)
+    p = evecs[:, 1]
+    ratio = math.sqrt(max(evals[1], 1e-9) / max(evals[0], 1e-9))
+    return p / np.linalg.norm(p), ratio
+
+
+def _narrow_axis(contour: np.ndarray) -> np.ndarray:
+    """Direction (u, v) of the minimum-area rectangle's shorter side."""
+    import cv2
+
+    (_, _), (w, h), angle_deg = cv2.minAreaRect(contour.astype(np.float32))
+    a = math.radians(angle_deg)
+    side_w = np.array([math.cos(a), math.sin(a)])
+    return side_w if w <= h else np.array([-side_w[1], side_w[0]])
+
+
+def _candidates(p: np.ndarray, aspect: float, instance: Instance, length_px: float, params: GraspParams):
+    round_part = aspect < params.round_aspect
+    base = _narrow_axis(instance.contour_px) if round_part else np.array([-p[1], p[0]])
+    step = math.radians(params.angle_step_deg)
+    max_turn = math.pi / 2 if round_part else math.radians(params.max_turn_elongated_deg)
+    turns = [0.0]
+    k = 1
+    while k * step <= max_turn + 1e-9:
+        turns += [k * step, -k * step]
+        k += 1
+    seen: set[int] = set()
+    out: list[_Candidate] = []
+    offsets = (
+        [0.0] if round_part else [0.0, params.shift_fraction * length_px, -params.shift_fraction * length_px]
+    )
+    for offset in offsets:
+        for turn in turns:
+            key = round(math.degrees(turn) % 180.0 / params.angle_step_deg)
+            if round_part:
+                if key in seen:
+                    continue
+                seen.add(key)
+            c, s = math.cos(turn), math.sin(turn)
+            d = np.array([c * base[0] - s * base[1], s * base[0] + c * base[1]])
+            out.append(_Candidate(d, offset, turn))
+    return out
+
+
+def detect_grasps(
+    frame: RGBDFrame,
+    view: ContainerView,
+    segmentation: Segmentation,
+    gripper: GripperModel,
+    gripper_config: GripperConfig,
+    library: dict[str, PartSpec] | None = None,
+    *,
+    params: GraspParams | None = None,
+) -> list[Grasp]:
+    """One grasp per instance: its first collision-free candidate, else its PCA grasp marked
+    infeasible with the reason. Sorted feasible first, best score first.
+
+    Args:
+        frame: the tray frame the segmentation came from (its depth is already in
+            `segmentation.height_m`).
+        view: the tray camera's view of the manipulation tray.
+        segmentation: `perception.segmentation.segment` of `frame`.
+        gripper: the calibration (apertures ↔ pressures) and aperture range.
+        gripper_config: finger geometry and the squeeze past the part's width.
+        library: when given, instances of no known type are not graspable.
+        params: detector tunables.
+    """
+    del frame  # the segmentation carries the height map; kept for the documented call shape
+    params = params or GraspParams()
+    labels = segmentation.labels
+    height = segmentation.height_m
+    region = segmentation.region
+    cam_above_floor_m = float(view.t_base_cam[2, 3] - view.floor_z_m)
+    grasps = [
+        _grasp_instance(
+            inst, labels, height, region, view, cam_above_floor_m, gripper, gripper_config, library, params
+        )
+        for inst in segmentation.instances
+    ]
+    grasps.sort(key=lambda g: (not g.feasible, -g.score))
+    return grasps
+
+
+def _grasp_instance(
+    inst: Instance,
+    labels: np.ndarray,
+    height: np.ndarray,
+    region: np.ndarray,
+    view: ContainerView,
+    cam_above_floor_m: float,
+    gripper: GripperModel,
+    gcfg: GripperConfig,
+    library: dict[str, PartSpec] | None,
+    params: GraspParams,
+) -> Grasp:
+    x0, y0, bw, bh = inst.bbox_px
+    ys, xs = np.nonzero(inst.mask)
+    pts = np.stack([xs + x0, ys + y0], axis=1).astype(float)
+    centroid = np.array(inst.centroid_px)
+    p, aspect = _principal_axes(pts[:, 0], pts[:, 1])
+    rel = pts - centroid
+    along_p = rel @ p
+    length_px = float(along_p.max() - along_p.min() + 1.0)
+    m_per_px = (cam_above_floor_m - inst.height_m / 2.0) / view.intrinsics.fx
+    half_finger_px = gcfg.finger_width_m / 2.0 / m_per_px
+    half_w_px = half_finger_px + params.lateral_margin_m / m_per_px
+    thickness_px = gcfg.finger_thickness_m / m_per_px
+    iso_px = params.isolation_margin_m / m_per_px
+
+    cands = _candidates(p, aspect, inst, length_px, params)
+    dirs = np.array([c.direction for c in cands])  # K×2
+    normals = np.stack([-dirs[:, 1], dirs[:, 0]], axis=1)
+    offsets = np.array([c.offset_px for c in cands])
+    origins = centroid[None, :] + offsets[:, None] * p[None, :]
+    t = rel @ dirs.T - offsets[None, :] * (dirs @ p)[None, :]  # N×K
+    off = rel @ normals.T - offsets[None, :] * (normals @ p)[None, :]
+    on_line = np.abs(off) <= 0.5
+    # A shifted line may pass between pixel centres of a thin part: take the nearest row.
+    nearest = np.abs(off) <= np.abs(off).min(axis=0, keepdims=True) + 0.5
+    on_line = np.where(on_line.any(axis=0, keepdims=True), on_line, nearest)
+    t1 = np.where(on_line, t, np.inf).min(axis=0) - 0.5
+    t2 = np.where(on_line, t, -np.inf).max(axis=0) + 0.5
+    in_band = np.abs(off) <= half_finger_px
+    band_lo = np.where(in_band, t, np.inf).min(axis=0) - 0.5
+    band_hi = np.where(in_band, t, -np.inf).max(axis=0) + 0.5
+    band_m = (band_hi - band_lo) * m_per_px
+    clearance_m = np.minimum(params.open_clearance_m, (gripper.max_aperture_m - band_m) / 2.0)
+    clearance_px = np.maximum(clearance_m, 0.0) / m_per_px
+
+    # Each finger's footprint, sampled at 1 px in its own frame: ta from the part's edge
+    # outwards, tn across; the isolation ring adds `iso_px` outwards and on both sides.
+    reach_px = float(clearance_px.max()) + thickness_px
+    ta = np.arange(0.0, reach_px + iso_px + 1.0, 1.0)
+    tn = np.linspace(-half_w_px - iso_px, half_w_px + iso_px, int(2 * (half_w_px + iso_px)) + 2)
+    ga, gn = (g.ravel() for g in np.meshgrid(ta, tn))
+    codes, ox, oy = _obstacle_crop(
+        inst,
+        labels,
+        height,
+        region,
+        pad_px=int(math.ceil(reach_px + iso_px + half_w_px + 2.0)),
+        params=params,
+    )
+
+    def check(sel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(collides, off the floor, crowded) for the candidates `sel`."""
+        core = (ga[None, :] <= (clearance_px[sel] + thickness_px)[:, None]) & (np.abs(gn) <= half_w_px)[
+            None, :
+        ]
+        out = [np.zeros(sel.size, bool) for _ in range(3)]
+        for sign, edge in ((-1.0, band_lo[sel]), (1.0, band_hi[sel])):
+            along = edge[:, None] + sign * ga[None, :]
+            u = origins[sel, 0:1] + along * dirs[sel, 0:1] + gn[None, :] * normals[sel, 0:1]
+            v = origins[sel, 1:2] + along * dirs[sel, 1:2] + gn[None, :] * normals[sel, 1:2]
+            iu = np.clip(np.rint(u).astype(np.int64) - ox, 0, codes.shape[1] - 1)
+            iv = np.clip(np.rint(v).astype(np.int64) - oy, 0, codes.shape[0] - 1)
+            c = codes[iv, iu]
+            out[0] |= ((c & 1).astype(bool) & core).any(axis=1)
+            out[1] |= ((c & 2).astype(bool) & core).any(axis=1)
+            out[2] |= (c & 1).astype(bool).any(axis=1)
+        return out[0], out[1], out[2]
+
+    n_cand = len(cands)
+    hits, outside, crowded = np.ones(n_cand, bool), np.ones(n_cand, bool), np.ones(n_cand, bool)
+    # Most parts take their first candidate: test it alone before the rest.
+    for sel in (np.arange(1), np.arange(1, n_cand)):
+        if sel.size == 0:
+            break
+        hits[sel], outside[sel], crowded[sel] = check(sel)
+        if not (hits[0] or outside[0]):
+            break
+
+    base_reason = "ok"
+    if library is not None and inst.part_type is None:
+        base_reason = "shape matches no library part (several parts merged, or stacked)"
+    elif inst.height_m > gcfg.finger_length_m:
+        base_reason = f"part {inst.height_m * 1e3:.1f} mm tall: taller than the fingers"
+    too_wide = clearance_m < params.min_open_clearance_m
+    ok = ~(hits | outside | too_wide)
+    k = int(np.argmax(ok)) if base_reason == "ok" and ok.any() else 0
+    if base_reason != "ok":
+        reason = base_reason
+    elif too_wide[k]:
+        opens_mm = gripper.max_aperture_m * 1e3
+        reason = f"part {band_m[k] * 1e3:.1f} mm wide: the gripper opens only {opens_mm:.0f} mm"
+    elif outside[k]:
+        reason = "a finger would land outside the tray floor"
+    elif hits[k]:
+        reach = float(clearance_px[k] + thickness_px)
+        names = _blocker_names(inst, labels, cands[k], origins[k], band_lo[k], band_hi[k], reach, half_w_px)
+        reason = f"a finger collides with {names}"
+    else:
+        reason = "ok"
+
+    d = dirs[k]
+    s1, s2 = origins[k] + t1[k] * d, origins[k] + t2[k] * d
+    if s2[1] < s1[1] or (s2[1] == s1[1] and s2[0] < s1[0]):
+        s1, s2 = s2, s1
+    chord = s2 - s1
+    chord_px = float(np.linalg.norm(chord))
+    theta = math.acos(float(np.clip(chord[0] / max(chord_px, 1e-9), -1.0, 1.0)))
+    if theta >= math.pi - 1e-12:
+        theta = 0.0
+    zeta = (s1 + s2) / 2.0
+    width_m = chord_px * m_per_px
+    open_aperture_m = float(
+        np.clip(band_m[k] + 2 * max(clearance_m[k], 0.0), gripper.min_aperture_m, gripper.max_aperture_m)
+    )
+    close_aperture_m = max(width_m - gcfg.squeeze_m, gripper.min_aperture_m)
+    try:
+        open_kpa = gripper.pressure_for_aperture(open_aperture_m)
+        close_kpa = gripper.pressure_for_aperture(close_aperture_m)
+    except SafetyLimitError as exc:
+        open_kpa = close_kpa = 0.0
+        reason = str(exc)
+
+    centre = pixel_to_plane(
+        float(zeta[0]), float(zeta[1]), view.floor_z_m + inst.height_m / 2.0, view.intrinsics, view.t_base_cam
+    )
+    yaw = image_angle_to_base_yaw(theta, view.t_base_cam)
+    yaw = (yaw + math.pi / 2) % math.pi - math.pi / 2
+    if yaw <= -math.pi / 2 + 1e-12:
+        yaw += math.pi
+    tip_z = view.floor_z_m - params.tip_below_floor_m
+    pose = pose_from_xyz_yaw(float(centre[0]), float(centre[1]), tip_z + gcfg.tcp_to_tip_m, yaw)
+    cand = cands[k]
+    half_len = max(1.0, float(np.abs(along_p).max()))
+    score = math.cos(cand.turn_rad) if aspect >= params.round_aspect else 1.0
+    score += -0.1 * abs(cand.offset_px) / half_len + 0.2 * inst.type_confidence
+    score += 0.0 if crowded[k] else 0.3
+    reach = clearance_px[k] + thickness_px
+    fingers = tuple(
+        np.array(
+            [
+                origins[k] + (edge + sign * a) * d + w * normals[k]
+                for a, w in ((0, -half_w_px), (reach, -half_w_px), (reach, half_w_px), (0, half_w_px))
+            ]
+        )
+        for sign, edge in ((-1.0, band_lo[k]), (1.0, band_hi[k]))
+    )
+    return Grasp(
+        instance=inst.index,
+        center_px=(float(zeta[0]), float(zeta[1])),
+        theta_img_rad=theta,
+        contacts_px=((float(s1[0]), float(s1[1])), (float(s2[0]), float(s2[1]))),
+        width_m=width_m,
+        yaw_rad=yaw,
+        pose=pose,
+        open_aperture_m=open_aperture_m,
+        open_pressure_kpa=open_kpa,
+        close_pressure_kpa=close_kpa,
+        feasible=reason == "ok",
+        reason=reason,
+        score=score,
+        part_type=inst.part_type,
+        fingers_px=(fingers[0], fingers[1]),
+    )
+
+
+def _obstacle_crop(
+    inst: Instance,
+    labels: np.ndarray,
+    height: np.ndarray,
+    region: np.ndarray,
+    *,
+    pad_px: int,
+    params: GraspParams,
+) -> tuple[np.ndarray, int, int]:
+    """Around the instance's box (padded), a uint8 map: bit 1 where a finger is blocked
+    (another part, or anything taller than `obstacle_height_m` but the part itself), bit 2
+    off the tray floor (pixels beyond the image included). Returns it and its origin (u, v)."""
+    x0, y0, bw, bh = inst.bbox_px
+    hgt, wid = labels.shape
+    ox, oy = x0 - pad_px, y0 - pad_px
+    cw, ch = bw + 2 * pad_px, bh + 2 * pad_px
+    codes = np.full((ch, cw), 2, np.uint8)
+    fx0, fy0 = max(ox, 0), max(oy, 0)
+    fx1, fy1 = min(ox + cw, wid), min(oy + ch, hgt)
+    if fx1 > fx0 and fy1 > fy0:
+        lab = labels[fy0:fy1, fx0:fx1]
+        tall = height[fy0:fy1, fx0:fx1] > params.obstacle_height_m
+        blocked = (lab != inst.index) & ((lab >= 0) | tall)
+        off_floor = ~region[fy0:fy1, fx0:fx1]
+        codes[fy0 - oy : fy1 - oy, fx0 - ox : fx1 - ox] = blocked.astype(np.uint8) | (
+            off_floor.astype(np.uint8) << 1
+        )
+    return codes, ox, oy
+
+
+def _blocker_names(
+    inst: Instance,
+    labels: np.ndarray,
+    cand: _Candidate,
+    origin: np.ndarray,
+    band_lo: float,
+    band_hi: float,
+    reach_px: float,
+    half_w_px: float,
+) -> str:
+    """Which parts a candidate's fingers hit (for the reason text)."""
+    d = cand.direction
+    n = np.array([-d[1], d[0]])
+    ta, tn = np.meshgrid(np.arange(0.0, reach_px + 0.5, 0.5), np.arange(-half_w_px, half_w_px + 0.5, 0.5))
+    found: set[int] = set()
+    for sign, edge in ((-1.0, band_lo), (1.0, band_hi)):
+        pts = (
+            origin[None, :] + (edge + sign * ta.reshape(-1, 1)) * d[None, :] + tn.reshape(-1, 1) * n[None, :]
+        )
+        u = np.clip(np.round(pts[:, 0]).astype(int), 0, labels.shape[1] - 1)
+        v = np.clip(np.round(pts[:, 1]).astype(int), 0, labels.shape[0] - 1)
+        lab = labels[v, u]
+        found.update(int(x) for x in np.unique(lab[(lab != inst.index)]))
+    parts = [f"part {x}" for x in sorted(found) if x >= 0]
+    return ", ".join(parts) if parts else "an unlabelled obstacle"
+
+
+def bench_fine_detect_ms(
+    n_parts: int = 20,
+    repeats: int = 30,
+    *,
+    frame: RGBDFrame | None = None,
+    view: ContainerView | None = None,
+    library: dict[str, PartSpec] | None = None,
+    gripper: GripperModel | None = None,
+    gripper_config: GripperConfig | None = None,
+    seed: int = 0,
+) -> dict[str, float | int | str]:
+    """Latency of segmentation + grasp detection on one tray frame.
+
+    Without `frame`, draws a synthetic 640×480 depth frame (`perception.part_types.
+    synthetic_tray_frame`) of `n_parts` library parts scattered on the tray of
+    `config/cell.yaml`. Reports the median (and best, p90) over `repeats` after one warm-up.
+    """
+    from perception.part_types import PartClassifier, synthetic_tray_frame
+    from perception.segmentation import segment
+
+    source = "given frame"
+    if frame is None or view is None or library is None or gripper is None or gripper_config is None:
+        view, library, gripper, gripper_config = tray_setup_from_config()
+        frame = None
+    if frame is None:
+        frame, _ = synthetic_tray_frame(view, _scatter(view, library, n_parts, seed))
+        source = "synthetic depth frame (drawn from the part library, no sim)"
+    classifier = PartClassifier(library)
+    seg_ms: list[float] = []
+    total_ms: list[float] = []
+    n_inst = n_feasible = 0
+    for k in range(repeats + 1):
+        t0 = time.perf_counter()
+        seg = segment(frame, view, library, classifier=classifier)
+        t1 = time.perf_counter()
+        grasps = detect_grasps(frame, view, seg, gripper, gripper_config, library)
+        t2 = time.perf_counter()
+        if k == 0:
+            n_inst = len(seg.instances)
+            n_feasible = sum(g.feasible for g in grasps)
+            continue
+        seg_ms.append((t1 - t0) * 1e3)
+        total_ms.append((t2 - t0) * 1e3)
+    ordered = sorted(total_ms)
+    return {
+        "fine_detect_ms": statistics.median(total_ms),
+        "fine_detect_best_ms": ordered[0],
+        "fine_detect_p90_ms": ordered[int(0.9 * (len(ordered) - 1))],
+        "segment_ms": statistics.median(seg_ms),
+        "grasps_ms": statistics.median(t - s for t, s in zip(total_ms, seg_ms, strict=True)),
+        "n_parts": n_parts,
+        "instances": n_inst,
+        "feasible": n_feasible,
+        "frame": f"{frame.depth_m.shape[1]}x{frame.depth_m.shape[0]} {source}",
+        "repeats": repeats,
+    }
+
+
+def tray_setup_from_config() -> tuple[ContainerView, dict[str, PartSpec], GripperModel, GripperConfig]:
+    """The tray view, part library and gripper of `config/cell.yaml` (for the benchmark).
+
+    Reads the sections it needs directly, so no device backend is imported.
+    """
+    from pathlib import Path
+
+    from cell.config import CameraConfig, Container, read_yaml
+    from cell.gripper import SoftGripper
+    from cell.parts import load_library
+    from perception.views import view_of
+
+    config_dir = Path(__file__).resolve().parents[1] / "config"
+    data = read_yaml(config_dir / "cell.yaml")
+    cam = CameraConfig.model_validate(data["cameras"]["tray_camera"])
+    tray = Container.model_validate(data["geometry"]["manipulation_tray"])
+    gripper_config = GripperConfig.model_validate(data["gripper"])
+    view = view_of(cam.intrinsics.to_intrinsics(), cam.t_base_cam, tray)
+    library = load_library(config_dir / data.get("parts_dir", "parts"))
+    # Only the calibration is used: no setpoint is ever sent.
+    gripper = SoftGripper(None, gripper_config)  # type: ignore[arg-type]
+    return view, library, gripper, gripper_config
+
+
+def _scatter(
+    view: ContainerView, library: dict[str, PartSpec], n_parts: int, seed: int
+) -> list[tuple[PartSpec, float, float, float]]:
+    """`n_parts` random library parts at random non-overlapping places on the tray floor."""
+    rng = np.random.default_rng(seed)
+    names = sorted(library)
+    cx, cy, _ = view.floor_center_m
+    hx, hy = view.inner_size_m[0] / 2 - 0.012, view.inner_size_m[1] / 2 - 0.012
+    placed: list[tuple[PartSpec, float, float, float]] = []
+    for _ in range(n_parts * 200):
+        if len(placed) == n_parts:
+            break
+        spec = library[names[int(rng.integers(len(names)))]]
+        x, y = cx + rng.uniform(-hx, hx), cy + rng.uniform(-hy, hy)
+        r = spec.size_m / 2
+        if all(math.hypot(x - px, y - py) > r + q.size_m / 2 + 0.001 for q, px, py, _ in placed):
+            placed.append((spec, x, y, float(rng.uniform(0, math.pi))))
+    return placed

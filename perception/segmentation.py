@@ -1,0 +1,469 @@
+"""Instance and semantic segmentation of tray RGB-D frames, from depth.
+
+The parts are small and metallic: their colour and highlights depend on the light, their depth
+does not. Everything here works on the height above the tray floor:
+
+1. foreground = height above `min_height_m`, inside the tray region; small enclosed floor
+   patches (the bore of a nut or washer) are filled, so a mask is the part's outline;
+2. height steps *between* foreground pixels (a part lying on another, two rolled pins side by
+   side, touching parts of different heights) cut the foreground into cores;
+3. the distance transform of the cores has one ridge or peak per part; peaks whose connecting
+   line stays within `saddle_fraction` of the lower peak are one part (a bolt's head and shank,
+   the ridge of a pin), the others seed a watershed on the inverted distance, which splits
+   touching parts along their neck;
+4. each instance gets descriptors (silhouette rectangle, area, height) and a part type from
+   `perception.part_types`.
+
+Masks are stored as a crop (`Instance.mask`) at `Instance.bbox_px` = (x0, y0, width, height)
+in full-frame pixels; `Instance.full_mask(shape)` expands one; `Segmentation.labels` is the
+full-frame label image.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from cell.geometry import pixel_to_plane
+from cell.hal import RGBDFrame
+from cell.parts import PartSpec
+from perception.part_types import Descriptor, PartClassifier
+from perception.views import ContainerView
+
+# Default part scale when no library is given: the smallest part the gripper is meant for.
+_DEFAULT_MIN_WIDTH_M = 0.004
+_DEFAULT_MIN_AREA_M2 = 20e-6
+# A split of an unrecognised blob is accepted only when every piece fits a part this well.
+_SPLIT_MAX_D2 = 4.0
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One segmented part.
+
+    Attributes:
+        index: its label in `Segmentation.labels`.
+        bbox_px: (x0, y0, width, height) of the mask crop in full-frame pixels.
+        mask: bool crop (height × width of `bbox_px`), holes filled.
+        contour_px: N×2 float (u, v) outer boundary in full-frame pixels.
+        centroid_px: (u, v) of the mask.
+        area_px: mask pixel count.
+        height_m: maximum height above the tray floor (95th percentile, robust to noise).
+        part_type: library name, or None when unrecognised or when no library was given.
+        type_confidence: posterior of `part_type` over the library (0 when None).
+        centre_base_m: (x, y, z) of the part's centre in the base frame: the centroid's ray
+            intersected with the plane at half the part's height.
+        descriptor: the measured silhouette length, width, height and area (mm).
+        match_distance2: scaled squared distance to the matched library pose (inf without
+            a library); large values mean the instance may be several parts.
+    """
+
+    index: int
+    bbox_px: tuple[int, int, int, int]
+    mask: np.ndarray
+    contour_px: np.ndarray
+    centroid_px: tuple[float, float]
+    area_px: int
+    height_m: float
+    part_type: str | None
+    type_confidence: float
+    centre_base_m: tuple[float, float, float]
+    descriptor: Descriptor
+    match_distance2: float
+
+    def full_mask(self, shape: tuple[int, int]) -> np.ndarray:
+        """The mask as a full-frame bool image of `shape` (H, W)."""
+        out = np.zeros(shape, bool)
+        x0, y0, w, h = self.bbox_px
+        out[y0 : y0 + h, x0 : x0 + w] = self.mask
+        return out
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """The instances of one tray frame.
+
+    Attributes:
+        labels: int32 H×W, −1 background, else the instance's index.
+        instances: by index (`instances[i].index == i`).
+        height_m: float32 H×W height above the floor (0 where depth is invalid or outside the
+            tray's bounding box); the grasp detector's collision map.
+        region: bool H×W, pixels on the tray floor inside the walls.
+    """
+
+    labels: np.ndarray
+    instances: list[Instance]
+    height_m: np.ndarray
+    region: np.ndarray
+
+
+@dataclass(frozen=True)
+class _ViewCache:
+    slope: np.ndarray  # z_base = depth * slope + origin_z, per pixel
+    region: np.ndarray
+    bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 of the region
+
+
+_CACHE: dict[tuple[object, ...], _ViewCache] = {}
+
+
+def _view_cache(view: ContainerView) -> _ViewCache:
+    key = (view.intrinsics, view.t_base_cam.tobytes(), view.floor_center_m, view.inner_size_m)
+    cached = _CACHE.get(key)
+    if cached is not None:
+        return cached
+    intr = view.intrinsics
+    u = (np.arange(intr.width, dtype=np.float32) - intr.cx) / intr.fx
+    v = (np.arange(intr.height, dtype=np.float32) - intr.cy) / intr.fy
+    rot = view.t_base_cam[:3, :3]
+    slope = (rot[2, 0] * u[None, :] + rot[2, 1] * v[:, None] + rot[2, 2]).astype(np.float32)
+    region = view.region_mask()
+    ys, xs = np.nonzero(region)
+    bbox = (
+        (0, 0, 0, 0) if xs.size == 0 else (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+    )
+    if len(_CACHE) > 16:
+        _CACHE.clear()
+    cache = _ViewCache(slope, region, bbox)
+    _CACHE[key] = cache
+    return cache
+
+
+def height_map_m(depth_m: np.ndarray, view: ContainerView) -> np.ndarray:
+    """Height above the floor (float32 H×W) inside the bounding box of the container's floor,
+    0 outside it and where depth is invalid; `ContainerView.height_above_floor_m` there, with
+    the per-pixel rays cached."""
+    cache = _view_cache(view)
+    x0, y0, x1, y1 = cache.bbox
+    out = np.zeros(depth_m.shape, np.float32)
+    d = depth_m[y0:y1, x0:x1]
+    z = d * cache.slope[y0:y1, x0:x1] + np.float32(view.t_base_cam[2, 3] - view.floor_z_m)
+    out[y0:y1, x0:x1] = np.where(d > 0, z, 0.0)
+    return out
+
+
+def _fill_small_holes(fg: np.ndarray, max_hole_px: int) -> np.ndarray:
+    n, lab, stats, _ = cv2.connectedComponentsWithStats((~fg).astype(np.uint8), connectivity=4)
+    h, w = fg.shape
+    x, y, bw, bh, area = stats[:, 0], stats[:, 1], stats[:, 2], stats[:, 3], stats[:, 4]
+    inner = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (area <= max_hole_px)
+    inner[0] = False  # label 0 is the foreground itself
+    if not inner.any():
+        return fg
+    return fg | inner[lab]
+
+
+def _height_steps(h: np.ndarray, fg: np.ndarray, step_m: float) -> np.ndarray:
+    """Foreground pixels next to a foreground pixel more than `step_m` higher or lower."""
+    kernel = np.ones((3, 3), np.uint8)
+    hi = cv2.dilate(np.where(fg, h, 0.0).astype(np.float32), kernel)
+    lo = cv2.erode(np.where(fg, h, 1.0).astype(np.float32), kernel)
+    return fg & ((hi - h > step_m) | (h - lo > step_m))
+
+
+def _valleys(h: np.ndarray, fg: np.ndarray, depth_m: float) -> np.ndarray:
+    """Foreground pixels at the bottom of a groove narrower than ~2 mm."""
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    closed = cv2.morphologyEx(np.where(fg, h, 0.0).astype(np.float32), cv2.MORPH_CLOSE, kernel)
+    return fg & (closed - h > depth_m)
+
+
+class _UnionFind:
+    def __init__(self, n: int) -> None:
+        self.parent = list(range(n))
+
+    def find(self, i: int) -> int:
+        while self.parent[i] != i:
+            self.parent[i] = self.parent[self.parent[i]]
+            i = self.parent[i]
+        return i
+
+    def union(self, a: int, b: int) -> None:
+        self.parent[self.find(a)] = self.find(b)
+
+
+def _seed_markers(
+    dist: np.ndarray,
+    blobs: np.ndarray,
+    *,
+    min_peak_px: float,
+    max_pair_px: float,
+    saddle_fraction: float,
+) -> np.ndarray:
+    """int32 marker image: one positive id per part seed, 0 elsewhere."""
+    k = max(3, 2 * int(round(min_peak_px)) + 1)
+    local_max = cv2.dilate(dist, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    peaks = (dist >= local_max - 0.5) & (dist >= min_peak_px)
+    n, peak_lab = cv2.connectedComponents(
+        cv2.dilate(peaks.astype(np.uint8), np.ones((3, 3), np.uint8)), connectivity=8
+    )
+    peak_lab = np.where(peaks, peak_lab, 0)
+    if n <= 1:
+        return peak_lab.astype(np.int32)
+    # The highest pixel of each peak plateau represents it.
+    ids = peak_lab[peaks]
+    vals = dist[peaks]
+    ys, xs = np.nonzero(peaks)
+    order = np.lexsort((-vals, ids))
+    first = np.r_[True, ids[order][1:] != ids[order][:-1]]
+    sel = order[first]
+    rep_id, rep_v = ids[sel], vals[sel]
+    rep_xy = np.stack([xs[sel], ys[sel]], axis=1).astype(float)
+    rep_blob = blobs[ys[sel], xs[sel]]
+    uf = _UnionFind(n)
+    for a in range(len(rep_id)):
+        for b in range(a + 1, len(rep_id)):
+            if rep_blob[a] != rep_blob[b]:
+                continue
+            gap = float(np.hypot(*(rep_xy[a] - rep_xy[b])))
+            if gap > max_pair_px:
+                continue
+            steps = max(2, int(math.ceil(gap)) + 1)
+            t = np.linspace(0.0, 1.0, steps)
+            pts = rep_xy[a][None, :] * (1 - t[:, None]) + rep_xy[b][None, :] * t[:, None]
+            along = dist[np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)]
+            lower = min(rep_v[a], rep_v[b])
+            if along.min() >= saddle_fraction * lower:
+                uf.union(int(rep_id[a]), int(rep_id[b]))
+    remap = np.zeros(n, np.int32)
+    roots: dict[int, int] = {}
+    for i in rep_id:
+        r = uf.find(int(i))
+        remap[i] = roots.setdefault(r, len(roots) + 1)
+    return remap[peak_lab]
+
+
+def _flood(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray) -> np.ndarray:
+    """Marker-controlled watershed on the inverted distance, by flooding levels of 1 px.
+
+    Seeds grow into the foreground from the highest distance level down; where two seeds meet
+    at a neck the boundary follows the neck. (OpenCV's `watershed` ranks pixels by colour
+    difference, not by the relief, so it does not cut at the saddle of a distance map.)
+    """
+    lab = markers.astype(np.float32)
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    top = int(math.ceil(float(dist.max())))
+    for level in range(top, -1, -1):
+        allowed = fg & (dist >= level) & (lab == 0)
+        for _ in range(64 if level == 0 else 8):
+            if not allowed.any():
+                break
+            grown = cv2.dilate(lab, cross)
+            new = allowed & (grown > 0)
+            if not new.any():
+                break
+            lab[new] = grown[new]
+            allowed &= ~new
+    return lab.astype(np.int32)
+
+
+def _assign(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray, blobs: np.ndarray) -> np.ndarray:
+    """Label every foreground pixel with a seed: a blob with one seed is that part, a blob with
+    several is flooded (in its own bounding box)."""
+    n_blobs = int(blobs.max()) + 1
+    seeded = markers > 0
+    stride = int(markers.max()) + 1
+    keys = np.unique(blobs[seeded].astype(np.int64) * stride + markers[seeded])
+    pairs = np.stack([keys // stride, keys % stride], axis=1)
+    seeds_per_blob = np.bincount(pairs[:, 0], minlength=n_blobs)
+    blob_to_seed = np.zeros(n_blobs, np.int32)
+    single = seeds_per_blob[pairs[:, 0]] == 1
+    blob_to_seed[pairs[single, 0]] = pairs[single, 1]
+    lab = np.where(fg, blob_to_seed[blobs], 0).astype(np.int32)
+    multi = np.nonzero(seeds_per_blob > 1)[0]
+    boxes = ndimage.find_objects(blobs) if multi.size else []
+    for b in multi:
+        sl = boxes[b - 1]
+        inside = blobs[sl] == b
+        flooded = _flood(np.where(inside, markers[sl], 0), dist[sl], fg[sl] & inside)
+        lab[sl][inside] = flooded[inside]
+    return lab
+
+
+def segment(
+    frame: RGBDFrame,
+    view: ContainerView,
+    library: dict[str, PartSpec] | None = None,
+    *,
+    min_height_m: float = 0.0008,
+    step_m: float = 0.0012,
+    valley_m: float = 0.0006,
+    saddle_fraction: float = 0.72,
+    classifier: PartClassifier | None = None,
+) -> Segmentation:
+    """Segment the parts on a tray seen from above.
+
+    Args:
+        frame: aligned colour + depth; only depth is used.
+        view: the tray camera's view of the manipulation tray.
+        library: the part library, for the size scale and the type of each instance.
+        min_height_m: a pixel this far above the floor is part of something.
+        step_m: a height step this large between neighbouring foreground pixels separates
+            two parts (an overlap, or touching parts of different heights).
+        valley_m: a foreground pixel this far below the morphological closing of the height
+            map lies in a groove between two parts (rolled pins side by side).
+        saddle_fraction: two distance-transform peaks are one part when the distance along
+            the line joining them stays above this fraction of the lower peak.
+        classifier: a prebuilt classifier (built from `library` when None).
+
+    Returns:
+        The label image and the instances, indexed 0…n−1.
+    """
+    cache = _view_cache(view)
+    full_h = height_map_m(frame.depth_m, view)
+    shape = full_h.shape
+    labels_full = np.full(shape, -1, np.int32)
+    x0, y0, x1, y1 = cache.bbox
+    if x1 <= x0 or y1 <= y0:
+        return Segmentation(labels_full, [], full_h, cache.region)
+    if classifier is None and library:
+        classifier = PartClassifier(library)
+
+    mpp = view.metres_per_pixel()
+    min_width_m = classifier.min_width_mm() * 1e-3 if classifier else _DEFAULT_MIN_WIDTH_M
+    min_area_m2 = classifier.min_area_mm2() * 1e-6 if classifier else _DEFAULT_MIN_AREA_M2
+    # Largest bore to fill: 9 mm across (an M8 nut's is 8 mm; gaps between parts are rarely enclosed).
+    max_hole_px = int(math.pi / 4 * (0.009 / mpp) ** 2)
+    min_area_px = max(8, int(0.35 * min_area_m2 / mpp**2))
+
+    h = full_h[y0:y1, x0:x1]
+    region = cache.region[y0:y1, x0:x1]
+    h = cv2.medianBlur(h, 3)
+    full_h[y0:y1, x0:x1] = h
+    fg_raw = (h > min_height_m) & region
+    fg = _fill_small_holes(fg_raw, max_hole_px) & region
+    core = fg & ~_height_steps(h, fg_raw, step_m) & ~_valleys(h, fg_raw, valley_m)
+    dist = cv2.distanceTransform(core.astype(np.uint8), cv2.DIST_L2, 3)
+    _, blobs = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)
+    min_peak_px = max(1.5, 0.35 * min_width_m / mpp)
+    markers = _seed_markers(
+        dist, blobs, min_peak_px=min_peak_px, max_pair_px=0.045 / mpp, saddle_fraction=saddle_fraction
+    )
+    # Foreground blobs without a seed (thin slivers) seed themselves.
+    unseeded = np.setdiff1d(np.unique(blobs[fg]), np.unique(blobs[markers > 0]))
+    if unseeded.size:
+        extra = np.isin(blobs, unseeded) & fg
+        markers = np.where(extra, blobs + markers.max() + 1, markers).astype(np.int32)
+        _, markers = np.unique(markers, return_inverse=True)
+        markers = markers.reshape(fg.shape).astype(np.int32)
+
+    lab = _assign(markers, dist, fg, blobs)
+
+    instances: list[Instance] = []
+    crop_labels = np.full(lab.shape, -1, np.int32)
+    for seed, sl in enumerate(ndimage.find_objects(lab), start=1):
+        if sl is None:
+            continue
+        sub = lab[sl] == seed
+        area = int(sub.sum())
+        if area < min_area_px:
+            continue
+        inst = _describe(len(instances), sub, sl, h, x0, y0, view, classifier)
+        pieces = [(sl, sub, inst)]
+        if classifier is not None and inst.part_type is None and area >= 2 * min_area_px:
+            pieces = (
+                _split_by_library(sub, sl, h, x0, y0, view, classifier, len(instances), min_area_px) or pieces
+            )
+        for piece_sl, piece, piece_inst in pieces:
+            crop_labels[piece_sl][piece] = piece_inst.index
+            instances.append(piece_inst)
+    labels_full[y0:y1, x0:x1] = crop_labels
+    return Segmentation(labels_full, instances, full_h, cache.region)
+
+
+def _split_by_library(
+    sub: np.ndarray,
+    sl: tuple[slice, slice],
+    h_crop: np.ndarray,
+    x0: int,
+    y0: int,
+    view: ContainerView,
+    classifier: PartClassifier,
+    first_index: int,
+    min_area_px: int,
+) -> list[tuple[tuple[slice, slice], np.ndarray, Instance]] | None:
+    """Split a blob that matches no library part into k = 2, 3, … pieces (k-means on pixel
+    coordinates) and accept the smallest k whose every piece matches a part. Same-height parts
+    touching along a straight flank (two nuts flat to flat) leave no neck in the distance
+    transform; the library's sizes still tell how many there are."""
+    ys, xs = np.nonzero(sub)
+    pts = np.stack([xs, ys], axis=1).astype(np.float32)
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.2)
+    cv2.setRNGSeed(0)
+    for k in range(2, min(6, ys.size // min_area_px) + 1):
+        _, assign, _ = cv2.kmeans(pts, k, None, criteria, 2, cv2.KMEANS_PP_CENTERS)
+        assign = assign.ravel()
+        out = []
+        for j in range(k):
+            sel = assign == j
+            py, px = ys[sel], xs[sel]
+            piece_sl = (
+                slice(sl[0].start + int(py.min()), sl[0].start + int(py.max()) + 1),
+                slice(sl[1].start + int(px.min()), sl[1].start + int(px.max()) + 1),
+            )
+            piece = np.zeros((int(py.max() - py.min()) + 1, int(px.max() - px.min()) + 1), bool)
+            piece[py - py.min(), px - px.min()] = True
+            inst = _describe(first_index + j, piece, piece_sl, h_crop, x0, y0, view, classifier)
+            if inst.part_type is None or inst.match_distance2 > _SPLIT_MAX_D2:
+                break
+            out.append((piece_sl, piece, inst))
+        else:
+            return out
+    return None
+
+
+def _describe(
+    idx: int,
+    sub: np.ndarray,
+    sl: tuple[slice, slice],
+    h_crop: np.ndarray,
+    x0: int,
+    y0: int,
+    view: ContainerView,
+    classifier: PartClassifier | None,
+) -> Instance:
+    ys, xs = np.nonzero(sub)
+    oy, ox = sl[0].start, sl[1].start
+    heights = h_crop[sl][sub]
+    k = int(0.95 * (heights.size - 1))
+    height = float(np.partition(heights, k)[k])
+    cu = float(xs.mean()) + ox + x0
+    cv_ = float(ys.mean()) + oy + y0
+    contours, _ = cv2.findContours(sub.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    contour = max(contours, key=len).reshape(-1, 2).astype(float)
+    contour += (ox + x0, oy + y0)
+    (_, _), (rw, rh), _ = cv2.minAreaRect(contour.astype(np.float32))
+    # Pixel scale at the part's mid-height plane (the silhouette's widest section for most parts).
+    cam_above_floor_m = view.t_base_cam[2, 3] - view.floor_z_m
+    mm_per_px = (cam_above_floor_m - height / 2.0) / view.intrinsics.fx * 1e3
+    # minAreaRect spans pixel centres: a silhouette is one pixel longer and wider.
+    desc = Descriptor(
+        length_mm=(max(rw, rh) + 1.0) * mm_per_px,
+        width_mm=(min(rw, rh) + 1.0) * mm_per_px,
+        height_mm=height * 1e3,
+        area_mm2=ys.size * mm_per_px**2,
+    )
+    if classifier is not None:
+        match = classifier.classify(desc)
+        part_type, conf, d2 = match.part_type, match.confidence, match.distance2
+    else:
+        part_type, conf, d2 = None, 0.0, math.inf
+    centre = pixel_to_plane(cu, cv_, view.floor_z_m + height / 2.0, view.intrinsics, view.t_base_cam)
+    return Instance(
+        index=idx,
+        bbox_px=(ox + x0, oy + y0, sub.shape[1], sub.shape[0]),
+        mask=sub,
+        contour_px=contour,
+        centroid_px=(cu, cv_),
+        area_px=int(ys.size),
+        height_m=height,
+        part_type=part_type,
+        type_confidence=conf,
+        centre_base_m=(float(centre[0]), float(centre[1]), float(centre[2])),
+        descriptor=desc,
+        match_distance2=d2,
+    )

@@ -1,0 +1,105 @@
+"""Depth segmentation and type classification on synthetic tray frames (no sim)."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from cell.hal import RGBDFrame
+from perception.grasps import tray_setup_from_config
+from perception.part_types import PartClassifier, synthetic_tray_frame
+from perception.segmentation import segment
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return tray_setup_from_config()
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
+def test_two_touching_discs_are_two_instances(setup) -> None:
+    view, _, _, _ = setup
+    floor = view.floor_depth_m()
+    cu, cv_, r = 250, 240, 10
+    discs = []
+    for du in (-r, r):
+        m = np.zeros(floor.shape, np.uint8)
+        cv2.circle(m, (cu + du, cv_), r, 1, -1)
+        discs.append(m.astype(bool))
+    union = discs[0] | discs[1]
+    depth = np.where(union, floor - 0.003, floor).astype(np.float32)
+    frame = RGBDFrame(np.zeros(floor.shape + (3,), np.uint8), depth, view.intrinsics, 0.0)
+    seg = segment(frame, view)
+    assert len(seg.instances) == 2
+    for disc in discs:
+        best = max(_iou(seg.labels == i.index, disc) for i in seg.instances)
+        assert best > 0.85
+
+
+def test_rolled_pins_side_by_side_are_split_by_the_groove(setup) -> None:
+    view, library, _, _ = setup
+    x, y = view.floor_center_m[0], view.floor_center_m[1]
+    pin = library["pin_4x16"]
+    frame, gt = synthetic_tray_frame(
+        view, [(pin, x, y, 0.4), (pin, x + 0.004 * math.sin(0.4), y - 0.004 * math.cos(0.4), 0.4)]
+    )
+    seg = segment(frame, view, library)
+    assert len(seg.instances) == 2
+    for k in range(2):
+        assert max(_iou(seg.labels == i.index, gt == k) for i in seg.instances) > 0.85
+    assert {i.part_type for i in seg.instances} == {"pin_4x16"}
+
+
+def test_every_library_part_is_typed_and_located(setup) -> None:
+    view, library, _, _ = setup
+    cx, cy, _ = view.floor_center_m
+    names = sorted(library)
+    placements = [
+        (library[n], cx - 0.045 + 0.03 * (k % 4), cy - 0.045 + 0.035 * (k // 4), 0.5 * k)
+        for k, n in enumerate(names)
+    ]
+    frame, gt = synthetic_tray_frame(view, placements)
+    seg = segment(frame, view, library)
+    assert len(seg.instances) == len(names)
+    for inst in seg.instances:
+        k = int(np.bincount(gt[seg.labels == inst.index] + 1).argmax()) - 1
+        spec, x, y, _ = placements[k]
+        assert inst.part_type == spec.name
+        assert inst.type_confidence > 0.5
+        assert math.hypot(inst.centre_base_m[0] - x, inst.centre_base_m[1] - y) < 0.001
+        assert inst.height_m == pytest.approx(spec.rest_height_m, abs=0.0006) or spec.name.endswith(
+            ("bolt", "screw")
+        )
+
+
+def test_bores_are_filled_and_noise_is_ignored(setup) -> None:
+    view, library, _, _ = setup
+    cx, cy, _ = view.floor_center_m
+    frame, gt = synthetic_tray_frame(view, [(library["m8_nut"], cx, cy, 0.2)])
+    rng = np.random.default_rng(1)
+    noisy = frame.depth_m + rng.normal(0.0, 0.0002, frame.depth_m.shape).astype(np.float32)
+    frame = RGBDFrame(frame.color, noisy, frame.intrinsics, 0.0)
+    seg = segment(frame, view, library)
+    assert len(seg.instances) == 1
+    (inst,) = seg.instances
+    outline = np.zeros(gt.shape, np.uint8)
+    contours, _ = cv2.findContours((gt == 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(outline, contours, -1, 1, -1)
+    assert _iou(inst.full_mask(gt.shape), outline.astype(bool)) > 0.9
+    assert inst.part_type == "m8_nut"
+
+
+def test_classifier_rejects_a_shape_no_part_has(setup) -> None:
+    _, library, _, _ = setup
+    from perception.part_types import Descriptor
+
+    clf = PartClassifier(library)
+    assert clf.classify(Descriptor(30.0, 4.0, 4.0, 120.0)).part_type is None
+    match = clf.classify(Descriptor(9.2, 8.0, 4.0, 55.4))
+    assert match.part_type == "m5_nut" and match.confidence > 0.5
