@@ -92,6 +92,7 @@ def test_check_all_emulated_devices(tmp_path: Path, fake_ur, regulator: Emulator
         assert text in output
 
 
+@pytest.mark.serial  # needs the UR ports free
 def test_check_names_each_failed_device_and_why(tmp_path: Path, recordings) -> None:  # noqa: ANN001
     wait_until(lambda: not any(port_listening(p) for p in UR_PORTS), 15.0, "the UR ports to be free")
     broken = dict(recordings, tray_camera=tmp_path / "unplugged.db3")
