@@ -19,6 +19,7 @@ from cell.errors import CellError, DeviceTimeoutError
 from cell.factory import Cell
 from cell.geometry import pose_from_xyz_yaw
 from cell.hal import Pose
+from perception.singulation import PushPlan
 
 
 @dataclass(frozen=True)
@@ -293,3 +294,31 @@ def retreat_steps(cell: Cell, speeds: Speeds) -> list[Step]:
 
 def yaw_towards(start_xy: tuple[float, float], end_xy: tuple[float, float]) -> float:
     return math.atan2(end_xy[1] - start_xy[1], end_xy[0] - start_xy[0])
+
+
+def singulation_steps(cell: Cell, plan: PushPlan, *, speeds: Speeds) -> list[Step]:
+    """Steps that execute a singulation `PushPlan` (outsweep, break-off or baseline push).
+
+    The fingers are shaped to `aperture_start_m` before the descent and stroke at push speed with
+    the tips at `plan.tip_z_m` (the fingers' vertical compliance lets them ride on the tray).
+    Outsweep ends with a pressure step to `aperture_end_m`: the setpoint jumps at once, so the
+    fingers open as fast as the pneumatic lag allows and spread the pair apart.
+    """
+    tip_z = plan.tip_z_m + cell.config.gripper.tcp_to_tip_m
+    pressure = cell.gripper.pressure_for_aperture(plan.aperture_start_m)
+    end_pressure = (
+        cell.gripper.pressure_for_aperture(plan.aperture_end_m)
+        if abs(plan.aperture_end_m - plan.aperture_start_m) > 1e-6
+        else None
+    )
+    return push_steps(
+        cell,
+        plan.start_xy_m,
+        plan.end_xy_m,
+        tip_z_m=tip_z,
+        yaw=plan.yaw_rad,
+        speeds=speeds,
+        pressure_kpa=pressure,
+        end_pressure_kpa=end_pressure,
+        label=plan.method,
+    )
