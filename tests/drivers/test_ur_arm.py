@@ -59,7 +59,7 @@ def test_move_joint_ends_at_target(arm: URArm) -> None:
 
 
 def test_stop_abandons_the_move_midway(arm: URArm) -> None:
-    arm.move_linear(Pose(0.65, -0.035, 0.25, np.pi, 0.0, 0.0), 0.1, 1.0)
+    arm.move_linear(Pose(0.65, -0.035, 0.25, np.pi, 0.0, 0.0), 0.05, 1.0)
     time.sleep(0.3)
     arm.stop(2.0)
     assert not arm.is_moving()
