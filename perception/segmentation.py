@@ -39,6 +39,8 @@ _DEFAULT_MIN_WIDTH_M = 0.004
 _DEFAULT_MIN_AREA_M2 = 20e-6
 # A split of an unrecognised blob is accepted only when every piece fits a part this well.
 _SPLIT_MAX_D2 = 4.0
+# Pixels this close to a wall see the wall's foot (half a pixel of it reads ~1 mm high).
+_RIM_M = 0.001
 
 
 @dataclass(frozen=True)
@@ -105,6 +107,7 @@ class Segmentation:
 class _ViewCache:
     slope: np.ndarray  # z_base = depth * slope + origin_z, per pixel
     region: np.ndarray
+    inner: np.ndarray  # the region less `_RIM_M` along the walls, where parts are looked for
     bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 of the region
 
 
@@ -128,7 +131,7 @@ def _view_cache(view: ContainerView) -> _ViewCache:
     )
     if len(_CACHE) > 16:
         _CACHE.clear()
-    cache = _ViewCache(slope, region, bbox)
+    cache = _ViewCache(slope, region, view.region_mask(_RIM_M), bbox)
     _CACHE[key] = cache
     return cache
 
@@ -331,12 +334,15 @@ def segment(
     min_area_px = max(8, int(0.35 * min_area_m2 / mpp**2))
 
     h = full_h[y0:y1, x0:x1]
-    region = cache.region[y0:y1, x0:x1]
+    region = cache.inner[y0:y1, x0:x1]
     h = cv2.medianBlur(h, 3)
     full_h[y0:y1, x0:x1] = h
     fg_raw = (h > min_height_m) & region
     fg = _fill_small_holes(fg_raw, max_hole_px) & region
-    core = fg & ~_height_steps(h, fg_raw, step_m) & ~_valleys(h, fg_raw, valley_m)
+    # Steps and grooves only cut inside a blob: at its rim they would just notch the core.
+    interior = cv2.erode(fg.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    cuts = (_height_steps(h, fg_raw, step_m) | _valleys(h, fg_raw, valley_m)) & interior
+    core = fg & ~cuts
     dist = cv2.distanceTransform(core.astype(np.uint8), cv2.DIST_L2, 3)
     _, blobs = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)
     min_peak_px = max(1.5, 0.35 * min_width_m / mpp)
@@ -352,6 +358,9 @@ def segment(
         markers = markers.reshape(fg.shape).astype(np.int32)
 
     lab = _assign(markers, dist, fg, blobs)
+
+    if classifier is not None:
+        _merge_by_library(lab, blobs, h, x0, y0, view, classifier)
 
     instances: list[Instance] = []
     crop_labels = np.full(lab.shape, -1, np.int32)
@@ -373,6 +382,51 @@ def segment(
             instances.append(piece_inst)
     labels_full[y0:y1, x0:x1] = crop_labels
     return Segmentation(labels_full, instances, full_h, cache.region)
+
+
+def _merge_by_library(
+    lab: np.ndarray,
+    blobs: np.ndarray,
+    h_crop: np.ndarray,
+    x0: int,
+    y0: int,
+    view: ContainerView,
+    classifier: PartClassifier,
+) -> None:
+    """Merge (in place) two touching seeds of one blob when one matches no part and their
+    union matches a part well: a bolt's head stands higher than its shank, a step the
+    segmentation cuts at."""
+    seeded = lab > 0
+    stride = int(lab.max()) + 1
+    keys = np.unique(blobs[seeded].astype(np.int64) * stride + lab[seeded])
+    blob_of = keys // stride
+    multi = [b for b in np.unique(blob_of) if (blob_of == b).sum() > 1]
+    if not multi:
+        return
+    boxes = ndimage.find_objects(blobs)
+    kernel = np.ones((3, 3), np.uint8)
+    for b in multi:
+        sl = boxes[int(b) - 1]
+        changed = True
+        while changed:
+            changed = False
+            sub = lab[sl]
+            seeds = [int(v) for v in np.unique(sub[blobs[sl] == b]) if v > 0]
+            masks = {v: sub == v for v in seeds}
+            known = {v: _describe(0, masks[v], sl, h_crop, x0, y0, view, classifier) for v in seeds}
+            for i, a in enumerate(seeds):
+                for c in seeds[i + 1 :]:
+                    if known[a].part_type is not None and known[c].part_type is not None:
+                        continue
+                    if not (cv2.dilate(masks[a].astype(np.uint8), kernel).astype(bool) & masks[c]).any():
+                        continue
+                    union = _describe(0, masks[a] | masks[c], sl, h_crop, x0, y0, view, classifier)
+                    if union.part_type is not None and union.match_distance2 <= _SPLIT_MAX_D2:
+                        sub[masks[c]] = a
+                        changed = True
+                        break
+                if changed:
+                    break
 
 
 def _split_by_library(
