@@ -56,6 +56,8 @@ RECEIVE_VARIABLES = [
     "runtime_state",
     "robot_status_bits",
 ]
+# What pybind11 turns ur_rtde's C++ exceptions (std::runtime_error, logic_error, range_error) into.
+SDK_ERRORS = (RuntimeError, ValueError, OSError)
 # A new async operation may not show in the status word yet when moveL returns.
 ASYNC_START_GRACE_S = 0.5
 
@@ -121,19 +123,8 @@ class URArm:
             DeviceTimeoutError / DeviceNotConnectedError: the controller is mute or absent.
             ProtectiveStopError: connected, but an operator must clear a protective stop first.
         """
-        rtde_control, rtde_receive = _import_sdk()
-        self._probe()
-        if self._rtde_r is None:
-            try:
-                self._rtde_r = rtde_receive.RTDEReceiveInterface(
-                    self.options.host, self.options.rtde_frequency_hz, RECEIVE_VARIABLES
-                )
-            except RuntimeError as exc:
-                raise DeviceNotConnectedError(
-                    f"RTDE receive interface failed: {exc}", device=self.name
-                ) from None
-        self._last_ts, self._last_ts_change_s = -1.0, time.monotonic()
-        self._wait_for_fresh_data()
+        rtde_control, _ = _import_sdk()
+        self._open_receive()
         if self._protective_stopped():
             raise ProtectiveStopError(
                 "the arm is protective-stopped; clear the cause, then run `cell recover`", device=self.name
@@ -146,7 +137,7 @@ class URArm:
                 self._rtde_c = rtde_control.RTDEControlInterface(
                     self.options.host, self.options.rtde_frequency_hz
                 )
-            except RuntimeError as exc:
+            except SDK_ERRORS as exc:
                 raise DeviceNotConnectedError(
                     f"RTDE control interface failed: {exc}", device=self.name
                 ) from None
@@ -167,12 +158,12 @@ class URArm:
                 if rtde_c.isConnected():
                     rtde_c.stopScript()
                 rtde_c.disconnect()
-            except RuntimeError as exc:
+            except SDK_ERRORS as exc:
                 log.warning("%s: closing RTDE control: %s", self.name, exc)
         if rtde_r is not None:
             try:
                 rtde_r.disconnect()
-            except RuntimeError as exc:
+            except SDK_ERRORS as exc:
                 log.warning("%s: closing RTDE receive: %s", self.name, exc)
 
     def __enter__(self) -> URArm:
@@ -181,6 +172,24 @@ class URArm:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def _open_receive(self) -> None:
+        """Probe the controller, then open (or keep) RTDE receive and wait for live data."""
+        _, rtde_receive = _import_sdk()
+        if self._rtde_r is not None and not self._rtde_r.isConnected():
+            self.close()  # a connection lost earlier: start again from scratch
+        self._probe()
+        if self._rtde_r is None:
+            try:
+                self._rtde_r = rtde_receive.RTDEReceiveInterface(
+                    self.options.host, self.options.rtde_frequency_hz, RECEIVE_VARIABLES
+                )
+            except SDK_ERRORS as exc:
+                raise DeviceNotConnectedError(
+                    f"RTDE receive interface failed: {exc}", device=self.name
+                ) from None
+        self._last_ts, self._last_ts_change_s = -1.0, time.monotonic()
+        self._wait_for_fresh_data()
 
     def _probe(self) -> None:
         major, minor, bugfix, build = probe_rtde(self.options.host, self.options.connect_timeout_s, self.name)
@@ -202,10 +211,11 @@ class URArm:
             time.sleep(0.005)
 
     # --- liveness --------------------------------------------------------------------------
-    def _check_alive(self) -> None:
-        if self._rtde_r is None or self._rtde_c is None:
+    def _check_alive(self, *, control: bool = True) -> None:
+        """Raise DeviceNotConnectedError unless RTDE (receive, and control if asked) is live."""
+        if self._rtde_r is None or (control and self._rtde_c is None):
             raise DeviceNotConnectedError("not connected; call connect() first", device=self.name)
-        if not (self._rtde_r.isConnected() and self._rtde_c.isConnected()):
+        if not (self._rtde_r.isConnected() and (not control or self._rtde_c.isConnected())):
             self._fault = "RTDE connection lost"
             raise DeviceNotConnectedError(
                 "lost the RTDE connection to the controller (cable, power, or controller restart)",
@@ -254,7 +264,7 @@ class URArm:
     def _call(self, what: str, fn: Any, *args: Any) -> Any:
         try:
             return fn(*args)
-        except (RuntimeError, ValueError) as exc:
+        except SDK_ERRORS as exc:
             raise DeviceFaultError(f"{what} failed: {exc}", device=self.name) from None
 
     # --- motion ----------------------------------------------------------------------------
@@ -339,7 +349,7 @@ class URArm:
             "serial": self._serial,
         }
         try:
-            self._check_alive()
+            self._check_alive(control=False)
         except DeviceError as exc:
             return ArmStatus(ArmMode.DISCONNECTED, connected=False, fault=str(exc), detail=detail)
         detail.update(
@@ -355,6 +365,8 @@ class URArm:
                 fault="protective stop",
                 detail=detail,
             )
+        if self._rtde_c is None:
+            return ArmStatus(ArmMode.FAULT, connected=True, fault="RTDE control not connected", detail=detail)
         try:
             moving = self.is_moving()
         except DeviceError as exc:
@@ -375,18 +387,7 @@ class URArm:
         Returns:
             What the dashboard answered to the unlock.
         """
-        rtde_control, rtde_receive = _import_sdk()
-        self._probe()
-        if self._rtde_r is None:
-            try:
-                self._rtde_r = rtde_receive.RTDEReceiveInterface(
-                    self.options.host, self.options.rtde_frequency_hz, RECEIVE_VARIABLES
-                )
-            except RuntimeError as exc:
-                raise DeviceNotConnectedError(
-                    f"RTDE receive interface failed: {exc}", device=self.name
-                ) from None
-        self._wait_for_fresh_data()
+        self._open_receive()
         answer = ""
         if self._protective_stopped():
             with Dashboard(self.options.host, self.options.connect_timeout_s, self.name) as dash:

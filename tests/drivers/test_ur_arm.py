@@ -87,6 +87,13 @@ def test_protective_stop_mid_move_is_the_project_error(arm: URArm, fake_ur) -> N
     assert 0.46 <= stopped_at < 0.64
     with pytest.raises(ProtectiveStopError):
         arm.move_linear(HOME, 0.5, 1.0)
+    late = URArm("arm", URArm.Options(host="127.0.0.1", connect_timeout_s=5.0))
+    try:
+        with pytest.raises(ProtectiveStopError):
+            late.connect()  # e.g. the cell restarted while the arm was stopped
+        assert late.status().mode is ArmMode.PROTECTIVE_STOP
+    finally:
+        late.close()
     # The operator's `cell recover`: unlock and restart the control script, then move again.
     arm.recover()
     assert arm.status().mode is ArmMode.IDLE
