@@ -25,7 +25,10 @@ from sim_backend.mjcf_parts import _fmt, part_assets, part_body
 PARK_Z_M = -2.0
 PARK_SPACING_M = 0.06
 GROUND_Z_M = -0.005
-FLOOR_THICKNESS_M = 0.005
+# Thick floors: a part pressed by the gripper sinks into a soft (default solref) contact and
+# tunnelled through a 5 mm slab in a rough grab.
+BIN_FLOOR_M = 0.02
+TRAY_FLOOR_M = 0.01
 CARRIAGE_MASS_KG = 0.5
 FINGER_MASS_KG = 0.005
 LIFT_RANGE_M = 0.004
@@ -105,22 +108,33 @@ def _box(
     )
 
 
-def _container(name: str, c: Container, material: str, open_minus_y: bool = False) -> str:
-    """Floor slab (top at floor_center z) and four walls; `open_minus_y` leaves the -y wall out."""
+def _container(name: str, c: Container, material: str, floor_m: float, open_minus_y: bool = False) -> str:
+    """Floor slab `floor_m` thick (top at floor_center z) and four walls; `open_minus_y` leaves
+    the -y wall out and ends the floor flush with the inner edge there, so parts slide off."""
     cx, cy, cz = c.floor_center_m
     hx, hy = c.inner_size_m[0] / 2, c.inner_size_m[1] / 2
     t, h = c.wall_thickness_m, c.wall_height_m
-    out = [
+    y_lo = cy - hy if open_minus_y else cy - hy - t
+    y_hi = cy + hy + t
+    floor = ((cx, (y_lo + y_hi) / 2, cz - floor_m / 2), (hx + t, (y_hi - y_lo) / 2, floor_m / 2))
+    out = [_box(f"{name}_floor", *floor, material)]
+    wz = cz + h / 2
+    out.append(
         _box(
-            f"{name}_floor",
-            (cx, cy, cz - FLOOR_THICKNESS_M / 2),
-            (hx + t, hy + t, FLOOR_THICKNESS_M / 2),
+            f"{name}_wall_px",
+            (cx + hx + t / 2, (y_lo + y_hi) / 2, wz),
+            (t / 2, (y_hi - y_lo) / 2, h / 2),
             material,
         )
-    ]
-    wz = cz + h / 2
-    out.append(_box(f"{name}_wall_px", (cx + hx + t / 2, cy, wz), (t / 2, hy + t, h / 2), material))
-    out.append(_box(f"{name}_wall_nx", (cx - hx - t / 2, cy, wz), (t / 2, hy + t, h / 2), material))
+    )
+    out.append(
+        _box(
+            f"{name}_wall_nx",
+            (cx - hx - t / 2, (y_lo + y_hi) / 2, wz),
+            (t / 2, (y_hi - y_lo) / 2, h / 2),
+            material,
+        )
+    )
     out.append(_box(f"{name}_wall_py", (cx, cy + hy + t / 2, wz), (hx, t / 2, h / 2), material))
     if not open_minus_y:
         out.append(_box(f"{name}_wall_ny", (cx, cy - hy - t / 2, wz), (hx, t / 2, h / 2), material))
@@ -273,9 +287,9 @@ def build_mjcf(
            castshadow="false"/>
     <geom name="ground" type="box" class="static" pos="0.45 0 {GROUND_Z_M - 0.05}" size="1 1 0.05"
           material="ground_mat"/>
-    {_container("bin", geo.bin, "bin_mat")}
-    {_container("tray", geo.manipulation_tray, "tray_mat", open_minus_y=True)}
-    {_container("place", geo.placing_tray, "place_mat")}
+    {_container("bin", geo.bin, "bin_mat", BIN_FLOOR_M)}
+    {_container("tray", geo.manipulation_tray, "tray_mat", TRAY_FLOOR_M, open_minus_y=True)}
+    {_container("place", geo.placing_tray, "place_mat", TRAY_FLOOR_M)}
     {shelf}
     {_camera("bin_camera", config)}
     {_camera("tray_camera", config)}

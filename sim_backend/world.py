@@ -34,8 +34,16 @@ SETTLE_POS_TOL_M = 5e-4
 SETTLE_YAW_TOL_RAD = 5e-3
 SETTLE_SPEED_TOL_MPS = 5e-3
 BLOCKED_AFTER_S = 0.25
-PSTOP_ERROR_M = 0.012
-PSTOP_AFTER_S = 0.1
+# A UR arm protective-stops when the force at the tool exceeds its limit (150 N by default);
+# here the force is the one the carriage weld exerts to hold the commanded path.
+PSTOP_FORCE_N = 150.0
+PSTOP_AFTER_S = 0.02
+# Solver switching by awake size (measured: a 300-nut heap woken by the gripper is one island of
+# ~1,800 dofs; Newton took ~740 ms/step there, CG ~30 ms; on a 20-part tray CG picked 0/4 M6
+# nuts where Newton picked all, SIM_NOTES). Hysteresis keeps the choice from flapping.
+BIG_ISLAND_DOF = 180
+SMALL_ISLAND_DOF = 120
+BIG_ISLAND_ITERATIONS = 50
 
 
 # --------------------------------------------------------------------------- trajectories
@@ -280,6 +288,8 @@ class SimWorld:
         self.pool = dict(pool)
         self.timestep_s = float(model.opt.timestep)
         self._time_debt_s = 0.0
+        self._phys = config.sim.physics
+        self._big_island_mode = False
         self._renderers: dict[str, mujoco.Renderer] = {}
         self._ids = self._lookup_ids()
         self.in_use = np.zeros(len(layout.pool), dtype=bool)
@@ -384,6 +394,7 @@ class SimWorld:
         ctrl_l, ctrl_r = ids.finger_act
         mocap = ids.mocap
         for _ in range(n):
+            self._choose_solver()
             now = d.time
             target = self.carriage.update(now)
             d.mocap_pos[mocap, 0] = target[0]
@@ -401,25 +412,42 @@ class SimWorld:
             if self.carriage.moving:
                 self._monitor_carriage()
 
+    def _choose_solver(self) -> None:
+        """Newton (stiff, accurate grasps) for small awake sets; CG when a large pile is awake,
+        where Newton's factorisation costs orders of magnitude more. Noslip stays on: without
+        it CG held 0 parts in 3 rough grabs into 150 nuts, with it 3-5."""
+        awake = self.data.nv_awake
+        opt = self.model.opt
+        if self._big_island_mode:
+            if awake < SMALL_ISLAND_DOF:
+                self._big_island_mode = False
+                opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
+                opt.iterations = self._phys.iterations
+        elif awake > BIG_ISLAND_DOF:
+            self._big_island_mode = True
+            opt.solver = mujoco.mjtSolver.mjSOL_CG
+            opt.iterations = BIG_ISLAND_ITERATIONS
+
     def _monitor_carriage(self) -> None:
         """Settling (is_moving stays True until the body reaches the target) and protective
         stops (the body held far from the target, e.g. driven into a wall)."""
         st = self.carriage.state
         now = self.time_s
         actual = self.carriage_point()
-        err_m = float(np.linalg.norm(actual[:3] - st.target[:3]))
-        if err_m > PSTOP_ERROR_M:
+        force_n = self.tool_force_n()
+        if force_n > PSTOP_FORCE_N:
             if st.pstop_since_s is None:
                 st.pstop_since_s = now
-            elif now - st.pstop_since_s > PSTOP_AFTER_S:
+            elif now - st.pstop_since_s >= PSTOP_AFTER_S:
                 st.protective_stop = True
-                st.fault = f"protective stop: TCP held {err_m * 1e3:.1f} mm from its target (collision)"
+                st.fault = f"protective stop: {force_n:.0f} N at the tool (limit {PSTOP_FORCE_N:.0f} N)"
                 log.warning("sim arm %s", st.fault)
                 self.carriage.hold(actual, now)
                 st.settled = True
                 return
         else:
             st.pstop_since_s = None
+        err_m = float(np.linalg.norm(actual[:3] - st.target[:3]))
         if st.segment is not None:
             return
         yaw_err = abs(wrap_angle(actual[3] - st.target[3]))
@@ -440,6 +468,16 @@ class SimWorld:
         pos = self.data.xpos[b]
         rot = self.data.xmat[b].reshape(3, 3)
         return np.array([pos[0], pos[1], pos[2], math.atan2(rot[1, 0], rot[0, 0])])
+
+    def tool_force_n(self) -> float:
+        """Force (N) the carriage weld applies to hold the commanded path: what a UR's force
+        monitor would see at the tool. The weld's rows come first (equality constraints lead
+        MuJoCo's constraint list)."""
+        d = self.data
+        if d.nefc < 3 or d.efc_type[0] != mujoco.mjtConstraint.mjCNSTR_EQUALITY:
+            return 0.0
+        f = d.efc_force[:3]
+        return math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
 
     def tcp_pose(self) -> Pose:
         p = self.carriage_point()
