@@ -18,7 +18,11 @@ DEPTH_UNITS_M = 0.001
 
 @dataclass(frozen=True)
 class SyntheticScene:
-    """What goes into the recording: colour (RGB), depth (device units) and shared intrinsics."""
+    """What goes into the recording: colour (RGB), depth (device units) and intrinsics.
+
+    The depth stream has the colour intrinsics with focal lengths × `depth_focal_scale`
+    (1.0: the two images coincide pixel for pixel; identity extrinsics either way).
+    """
 
     color: np.ndarray
     depth_units: np.ndarray
@@ -28,6 +32,7 @@ class SyntheticScene:
     cy: float
     serial: str = "SW0001"
     firmware: str = "5.16.0.1"
+    depth_focal_scale: float = 1.0
 
     @property
     def height(self) -> int:
@@ -49,10 +54,10 @@ def step_scene(width: int = 64, height: int = 48) -> SyntheticScene:
     return SyntheticScene(color, depth, fx=52.0, fy=51.0, cx=31.5, cy=23.25)
 
 
-def _intrinsics(scene: SyntheticScene) -> rs.intrinsics:
+def _intrinsics(scene: SyntheticScene, focal_scale: float = 1.0) -> rs.intrinsics:
     i = rs.intrinsics()
     i.width, i.height = scene.width, scene.height
-    i.fx, i.fy, i.ppx, i.ppy = scene.fx, scene.fy, scene.cx, scene.cy
+    i.fx, i.fy, i.ppx, i.ppy = scene.fx * focal_scale, scene.fy * focal_scale, scene.cx, scene.cy
     i.model = rs.distortion.none
     i.coeffs = [0.0] * 5
     return i
@@ -64,14 +69,14 @@ def record(scene: SyntheticScene, path: Path, frames: int = 4) -> Path:
     depth_sensor = dev.add_sensor("Depth")
     color_sensor = dev.add_sensor("Color")
     streams = []
-    for sensor, kind, uid, bpp, fmt in (
-        (depth_sensor, rs.stream.depth, 0, 2, rs.format.z16),
-        (color_sensor, rs.stream.color, 1, 3, rs.format.rgb8),
+    for sensor, kind, uid, bpp, fmt, focal_scale in (
+        (depth_sensor, rs.stream.depth, 0, 2, rs.format.z16, scene.depth_focal_scale),
+        (color_sensor, rs.stream.color, 1, 3, rs.format.rgb8, 1.0),
     ):
         vs = rs.video_stream()
         vs.type, vs.index, vs.uid = kind, 0, uid
         vs.width, vs.height, vs.fps, vs.bpp, vs.fmt = scene.width, scene.height, 30, bpp, fmt
-        vs.intrinsics = _intrinsics(scene)
+        vs.intrinsics = _intrinsics(scene, focal_scale)
         streams.append(sensor.add_video_stream(vs))
     depth_sensor.add_read_only_option(rs.option.depth_units, DEPTH_UNITS_M)
     identity = rs.extrinsics()

@@ -120,6 +120,15 @@ def test_exception_responses_are_device_faults(emulator: EmulatorServer) -> None
     assert reg.status().connected is False
 
 
+def test_an_error_word_is_reported_as_a_fault(emulator: EmulatorServer) -> None:
+    with ModbusRegulator("regulator", options_for(emulator)) as reg:
+        assert reg.status().fault == ""
+        emulator.model.error_word = 0x0010
+        status = reg.status()
+        assert status.connected and status.fault == "error word 0x0010"
+        assert status.detail["error"] == 0x0010
+
+
 def test_a_device_that_stops_answering_times_out_and_comes_back(emulator: EmulatorServer) -> None:
     with ModbusRegulator("regulator", options_for(emulator, timeout_s=0.2, retries=1)) as reg:
         reg.set_pressure(10.0)

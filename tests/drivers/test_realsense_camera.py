@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,21 @@ def test_the_frame_carries_the_depth_and_intrinsics_that_went_in(recording: Path
     box = (slice(14, 22), slice(18, 30))
     assert np.median(frame.depth_m[box][valid[box]]) == pytest.approx(0.5, abs=1e-6)
     assert np.median(frame.depth_m[40:, 40:][valid[40:, 40:]]) == pytest.approx(0.6, abs=1e-6)
+
+
+def test_depth_is_aligned_to_the_colour_image(tmp_path: Path) -> None:
+    # The depth camera sees twice the field of view: its box (rows 12-23, cols 16-31) lands on
+    # about rows 1-24, cols 1-32 of the colour image once aligned.
+    scene = replace(step_scene(), depth_focal_scale=0.5)
+    path = record(scene, tmp_path / "wide_depth.db3", frames=3)
+    with camera(path) as cam:
+        frame = cam.capture()
+    assert (frame.intrinsics.fx, frame.intrinsics.fy) == pytest.approx((scene.fx, scene.fy))
+    corner = frame.depth_m[4:10, 4:14]
+    assert scene.depth_units[4:10, 4:14].min() == 600, "floor in the raw depth image"
+    assert np.median(corner[corner > 0]) == pytest.approx(0.5, abs=1e-6), "box once aligned to colour"
+    floor = frame.depth_m[30:, 40:]
+    assert np.median(floor[floor > 0]) == pytest.approx(0.6, abs=1e-6)
 
 
 def test_warmup_and_frame_timeout(recording: Path) -> None:
