@@ -252,7 +252,7 @@ def _flood(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray) -> np.ndarray:
     top = int(math.ceil(float(dist.max())))
     for level in range(top, -1, -1):
         allowed = fg & (dist >= level) & (lab == 0)
-        for _ in range(64 if level == 0 else 8):
+        for _ in range(256):
             if not allowed.any():
                 break
             grown = cv2.dilate(lab, cross)
@@ -335,13 +335,18 @@ def segment(
 
     h = full_h[y0:y1, x0:x1]
     region = cache.inner[y0:y1, x0:x1]
+    # The median suppresses speckle for the foreground test; a groove between two rolled pins
+    # can be one pixel wide, which the median would erase, so cuts read the raw heights.
+    h_raw = h
     h = cv2.medianBlur(h, 3)
     full_h[y0:y1, x0:x1] = h
     fg_raw = (h > min_height_m) & region
     fg = _fill_small_holes(fg_raw, max_hole_px) & region
     # Steps and grooves only cut inside a blob: at its rim they would just notch the core.
     interior = cv2.erode(fg.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-    cuts = (_height_steps(h, fg_raw, step_m) | _valleys(h, fg_raw, valley_m)) & interior
+    cuts = (_height_steps(h_raw, fg_raw, step_m) | _valleys(h_raw, fg_raw, valley_m)) & interior
+    # A diagonal cut is only 8-connected: thicken it so a 4-connected flood cannot cross it.
+    cuts = cv2.dilate(cuts.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))).astype(bool)
     core = fg & ~cuts
     dist = cv2.distanceTransform(core.astype(np.uint8), cv2.DIST_L2, 3)
     _, blobs = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)

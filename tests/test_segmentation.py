@@ -42,13 +42,13 @@ def test_two_touching_discs_are_two_instances(setup) -> None:
         assert best > 0.85
 
 
-def test_rolled_pins_side_by_side_are_split_by_the_groove(setup) -> None:
+@pytest.mark.parametrize("yaw", [0.0, 1.0, math.pi / 2])
+def test_rolled_pins_side_by_side_are_split_by_the_groove(setup, yaw: float) -> None:
     view, library, _, _ = setup
     x, y = view.floor_center_m[0], view.floor_center_m[1]
     pin = library["pin_4x16"]
-    frame, gt = synthetic_tray_frame(
-        view, [(pin, x, y, 0.4), (pin, x + 0.004 * math.sin(0.4), y - 0.004 * math.cos(0.4), 0.4)]
-    )
+    other = (pin, x + 0.004 * math.sin(yaw), y - 0.004 * math.cos(yaw), yaw)
+    frame, gt = synthetic_tray_frame(view, [(pin, x, y, yaw), other])
     seg = segment(frame, view, library)
     assert len(seg.instances) == 2
     for k in range(2):
