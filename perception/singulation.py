@@ -53,7 +53,10 @@ class GripperGeom:
         finger_width_m: one finger's size across the closing axis.
         min_aperture_m: the narrowest aperture the fingers reach without pressing on each other.
         max_aperture_m: the widest opening (outsweep spreads to it).
-        approach_aperture_m: aperture while pushing (fingers nearly closed).
+        approach_aperture_m: aperture while pushing. Closed (the minimum) by default: two 2 mm
+            fingers make a 4 mm wedge that enters between touching parts, where a 3 mm aperture
+            (a 7 mm wedge) bulldozed a touching pair of M6 nuts ahead in simulation (gap after
+            outsweep 0.7–1.5 mm, against 13–37 mm closed).
         tip_above_floor_m: fingertip height above the tray floor while pushing (the sim and real
             fingers are vertically compliant, so 0 or slightly below is safe too).
     """
@@ -62,7 +65,7 @@ class GripperGeom:
     finger_width_m: float
     min_aperture_m: float
     max_aperture_m: float
-    approach_aperture_m: float = 0.003
+    approach_aperture_m: float = 0.0
     tip_above_floor_m: float = 0.0005
 
     def __post_init__(self) -> None:
@@ -75,7 +78,7 @@ class GripperGeom:
             )
 
     @classmethod
-    def from_config(cls, gripper: GripperConfig, *, approach_aperture_m: float = 0.003) -> GripperGeom:
+    def from_config(cls, gripper: GripperConfig, *, approach_aperture_m: float = 0.0) -> GripperGeom:
         """From the cell config's gripper (calibration table in mm, decreasing with pressure)."""
         apertures_m = [a * 1e-3 for _, a in gripper.calibration]
         lo = max(min(apertures_m), 0.0)
@@ -604,8 +607,7 @@ def algorithm1(
     multi = [c for c in clusters if len(c) >= 2]
     pool = multi or clusters
     order = [pool[i] for i in rng.permutation(len(pool))]
-    margin = default_margin_m(radii) if margin_m is None else margin_m
-    for rung, m in enumerate((margin, margin / 2, MIN_WALL_MARGIN_M)):
+    for rung, m in enumerate(_margin_ladder(radii, margin_m)):
         for n, members in enumerate(order):
             small = len(members) <= threshold
             first, second = (plan_outsweep, plan_breakoff) if small else (plan_breakoff, plan_outsweep)
@@ -635,8 +637,9 @@ def plan(
 ) -> PushPlan | None:
     """Dispatch by method name ("baseline", "outsweep", "breakoff", "algorithm1").
 
-    The single-policy methods work on a cluster sampled as Algorithm 1 samples it, so the methods
-    differ only in the push.
+    The single-policy methods work on a cluster sampled as Algorithm 1 samples it and fall back
+    over the other clusters and the same wall-margin ladder, so the methods differ only in the
+    push they plan.
     """
     if method not in METHODS:
         raise ValueError(f"unknown singulation method '{method}'; known: {', '.join(METHODS)}")
@@ -652,9 +655,16 @@ def plan(
     labels = cluster_parts(pts, radii, gripper_geom)
     clusters = [tuple(int(i) for i in np.flatnonzero(labels == c)) for c in np.unique(labels)]
     pool = [c for c in clusters if len(c) >= 2] or clusters
+    order = [pool[int(i)] for i in rng.permutation(len(pool))]
     policy = {"baseline": plan_baseline, "outsweep": plan_outsweep, "breakoff": plan_breakoff}[method]
-    for i in rng.permutation(len(pool)):
-        result = policy(pts, radii, tray, gripper_geom, rng, cluster=pool[int(i)], margin_m=margin_m)
-        if result is not None:
-            return result
+    for m in _margin_ladder(radii, margin_m):
+        for members in order:
+            result = policy(pts, radii, tray, gripper_geom, rng, cluster=members, margin_m=m)
+            if result is not None:
+                return result
     return None
+
+
+def _margin_ladder(radii_m: np.ndarray, margin_m: float | None) -> tuple[float, ...]:
+    margin = default_margin_m(radii_m) if margin_m is None else margin_m
+    return (margin, margin / 2, MIN_WALL_MARGIN_M)

@@ -260,10 +260,36 @@ def test_no_plan_leaves_the_tray(layout: tuple[np.ndarray, np.ndarray, int]) -> 
         p = plan(method, pts, radii, TRAY, GRIPPER, _rng(seed))
         if p is None:
             continue
-        # Algorithm 1 may cut the wall margin as a last resort; the fingers still stay inside.
-        margin = MIN_WALL_MARGIN_M if method == "algorithm1" else default_margin_m(radii)
+        # The dispatcher may cut the wall margin as a last resort; the fingers still stay inside.
+        margin = MIN_WALL_MARGIN_M
         assert check_push(p, TRAY, margin, gripper=GRIPPER) is None
         widest = max(p.aperture_start_m, p.aperture_end_m)
         for xy, ap in ((p.start_xy_m, p.aperture_start_m), (p.end_xy_m, widest)):
             for x, y in footprint_corners(xy, p.direction, ap, GRIPPER):
                 assert TRAY.contains_xy(x, y, margin - 1e-9)
+
+
+def test_sim_outsweep_separates_a_touching_pair() -> None:
+    """One short sim trial: two touching M6 nuts, one outsweep, and both become graspable."""
+    # sim_backend first: it picks MuJoCo's headless GL backend before mujoco is imported.
+    pytest.importorskip("sim_backend.world", reason="the sim world is not importable")
+    from cell.experiments.singulation import SingulationBench, feasible_grasp
+    from cell.motions import singulation_steps
+
+    bench = SingulationBench(ROOT / "config" / "sim.yaml")
+    # Corner to corner along x (yaw 0 puts the across-flats along y): touching, not graspable.
+    bench.world.place_on_tray([("m6_nut", CX - R_NUT, CY, 0.0), ("m6_nut", CX + R_NUT, CY, 0.0)])
+    parts = bench.sense()
+    assert len(parts) == 2
+    assert all(feasible_grasp(parts, k, bench.tray, bench.gripper) is None for k in range(2))
+    centres = np.array([p.xy_m for p in parts])
+    radii = np.array([p.radius_m for p in parts])
+    push = plan_outsweep(centres, radii, bench.tray, bench.gripper, _rng())
+    assert push is not None and check_push(push, TRAY, default_margin_m(radii), gripper=GRIPPER) is None
+    assert bench._run(singulation_steps(bench.cell, push, speeds=bench.speeds), "outsweep") == ""
+    bench.cell.clock.advance(0.3)
+    after = bench.sense()
+    assert len(after) == 2, "a part left the tray"
+    gap_m = float(np.linalg.norm(after[0].xy_m - after[1].xy_m)) - 2 * R_NUT
+    assert gap_m > 0.008
+    assert all(feasible_grasp(after, k, bench.tray, bench.gripper) is not None for k in range(2))
