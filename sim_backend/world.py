@@ -94,7 +94,6 @@ class Segment:
     end: np.ndarray
     profile: Profile
     kind: str  # "linear" | "joint" | "stop"
-    accel_per_s: float  # the profile's |d²s/dt²| bound, to plan a stop
 
     def point(self, t_s: float) -> tuple[np.ndarray, float]:
         s, v = self.profile.at(t_s)
@@ -164,7 +163,7 @@ class CarriageController:
             st.settled = False
             st.traj_end_s = now_s
             return
-        seg = Segment(start, goal, Profile.trapezoid(now_s, v_s, a_s), kind, a_s)
+        seg = Segment(start, goal, Profile.trapezoid(now_s, v_s, a_s), kind)
         st.segment = seg
         st.settled = False
         st.traj_end_s = seg.profile.end_s
@@ -179,7 +178,6 @@ class CarriageController:
         span = seg.end - seg.start
         dist_m = float(np.linalg.norm(span[:3]))
         a_s = decel / dist_m if dist_m > 1e-9 else decel / max(abs(float(span[3])), 1e-9)
-        a_s = max(a_s, seg.accel_per_s)
         if v <= 1e-12:
             st.segment = None
             st.traj_end_s = now_s
