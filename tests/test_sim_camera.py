@@ -1,0 +1,92 @@
+"""Sim cameras: intrinsics and extrinsics consistent with the config (pixel <-> world), depth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from cell.config import CellConfig, IntrinsicsConfig, load_config
+from cell.factory import BuildContext
+from cell.geometry import deproject_pixels, project_points
+from cell.parts import load_library
+from sim_backend.devices import SimCamera
+from sim_backend.world import SimWorld
+
+CONFIG = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
+SPOTS = [(0.45, -0.035), (0.40, -0.08), (0.50, 0.01), (0.41, 0.02), (0.505, -0.09)]
+
+
+@pytest.fixture(scope="module")
+def loaded():
+    return load_config(CONFIG)
+
+
+def _off_centre(config: CellConfig) -> CellConfig:
+    """The tray camera with a principal point away from the image centre and fx != fy."""
+    cam = config.cameras["tray_camera"]
+    intr = IntrinsicsConfig(width=640, height=480, fx=600.0, fy=612.0, cx=296.5, cy=257.0)
+    cameras = dict(config.cameras)
+    cameras["tray_camera"] = cam.model_copy(update={"intrinsics": intr})
+    return config.model_copy(update={"cameras": cameras})
+
+
+@pytest.mark.parametrize("variant", ["config", "off_centre"])
+def test_part_centres_project_onto_their_segmentation_masks(loaded, variant: str) -> None:
+    config = loaded.config if variant == "config" else _off_centre(loaded.config)
+    library = load_library(loaded.resolve(config.parts_dir))
+    world = SimWorld.build(
+        config, library, seed=0, bin_part="m6_washer", bin_count=0, tray_pool={"m6_washer": 5}
+    )
+    world.place_on_tray([("m6_washer", x, y, 0.0) for x, y in SPOTS])
+    cam = config.cameras["tray_camera"]
+    intr = cam.intrinsics.to_intrinsics()
+    assert np.allclose(world.camera_t_base_cam("tray_camera"), cam.t_base_cam, atol=1e-9)
+    masks = world.instance_masks("tray_camera")
+    assert masks.shape == (intr.height, intr.width) and masks.dtype == np.int32
+    half_thickness = library["m6_washer"].rest_height_m / 2
+    states = world.part_states()
+    assert len(states) == len(SPOTS)
+    for s in states:
+        top = s.position_m + np.array([0.0, 0.0, half_thickness])  # the face the camera sees
+        u, v, _ = project_points(top[None], intr, cam.t_base_cam)[0]
+        rows, cols = np.nonzero(masks == s.index)
+        assert len(rows) > 300
+        assert abs(cols.mean() - u) < 1.0 and abs(rows.mean() - v) < 1.0, (s.index, u, v)
+    dots, uv = world.dot_map("tray_camera")
+    assert dots.sum() == len(SPOTS) == len(uv)
+    world.close()
+
+
+def test_capture_depth_of_the_tray_floor_deprojects_to_its_height(loaded) -> None:
+    config = loaded.config
+    ctx = BuildContext(loaded, load_library(loaded.resolve(config.parts_dir)), 0, "m5_nut", 0)
+    cam = SimCamera.create("tray_camera", SimCamera.Options(), ctx)
+    cam.connect()
+    world = ctx.world()
+    world.step_for(0.1)
+    frame = cam.capture()
+    intr = cam.intrinsics()
+    assert frame.color.shape == (intr.height, intr.width, 3) and frame.color.dtype == np.uint8
+    assert frame.depth_m.shape == (intr.height, intr.width) and frame.depth_m.dtype == np.float32
+    assert frame.timestamp_s == pytest.approx(world.time_s)
+    tray = config.geometry.manipulation_tray
+    corners = np.array(
+        [
+            [
+                tray.floor_center_m[0] + dx * tray.inner_size_m[0] / 2.5,
+                tray.floor_center_m[1] + dy * tray.inner_size_m[1] / 2.5,
+                tray.floor_center_m[2],
+            ]
+            for dx in (-1, 1)
+            for dy in (-1, 1)
+        ]
+    )
+    t_base_cam = config.cameras["tray_camera"].t_base_cam
+    for u, v, _ in project_points(corners, intr, t_base_cam):
+        iu, iv = int(round(u)), int(round(v))
+        point = deproject_pixels(np.array([[iu, iv, frame.depth_m[iv, iu]]]), intr, t_base_cam)[0]
+        assert point[2] == pytest.approx(tray.floor_center_m[2], abs=1e-3)
+    world.close()

@@ -1,0 +1,141 @@
+"""Sim scenes: deterministic piles, snapshots, pushing through contact, the tray's open edge."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from cell.config import load_config
+from cell.errors import ConfigError
+from cell.parts import load_library
+from sim_backend.world import SimWorld
+
+CONFIG = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
+
+
+@pytest.fixture(scope="module")
+def setup():
+    loaded = load_config(CONFIG)
+    return loaded.config, load_library(loaded.resolve(loaded.config.parts_dir))
+
+
+@pytest.fixture(scope="module")
+def world(setup) -> SimWorld:
+    config, library = setup
+    return SimWorld.build(
+        config, library, seed=1, bin_part="m5_nut", bin_count=30, tray_pool={"m6_nut": 3, "m4x12_bolt": 1}
+    )
+
+
+def _positions(world: SimWorld) -> np.ndarray:
+    return np.array([s.position_m for s in world.part_states()])
+
+
+def test_same_seed_gives_the_same_pile(setup) -> None:
+    config, library = setup
+    a = SimWorld.build(config, library, seed=7, bin_part="m4_nut", bin_count=25, tray_pool={})
+    b = SimWorld.build(config, library, seed=7, bin_part="m4_nut", bin_count=25, tray_pool={})
+    c = SimWorld.build(config, library, seed=8, bin_part="m4_nut", bin_count=25, tray_pool={})
+    assert a.count_in("bin") == 25
+    assert np.array_equal(_positions(a), _positions(b))
+    assert np.abs(_positions(a) - _positions(c)).max() > 5e-3
+
+
+def test_a_pile_is_a_heap_several_layers_deep(setup) -> None:
+    config, library = setup
+    world = SimWorld.build(config, library, seed=0, bin_part="m5_nut", bin_count=120, tray_pool={})
+    assert world.count_in("bin") == 120
+    thickness = library["m5_nut"].rest_height_m
+    heights = _positions(world)[:, 2] - config.geometry.bin.floor_center_m[2]
+    assert np.mean(heights > 1.5 * thickness) > 0.25  # a quarter of the pile rests on other parts
+    assert heights.max() > 3 * thickness
+
+
+def test_restore_state_replays_exactly(world: SimWorld) -> None:
+    snap = world.save_state()
+    world.place_on_tray([("m6_nut", 0.44, -0.03, 0.2)])
+    world.step_for(0.2)
+    first = _positions(world)
+    world.restore_state(snap)
+    world.place_on_tray([("m6_nut", 0.44, -0.03, 0.2)])
+    world.step_for(0.2)
+    assert np.array_equal(first, _positions(world))
+    world.restore_state(snap)
+    assert world.count_in("tray") == 0
+
+
+def test_pool_limits_are_clear_errors(world: SimWorld) -> None:
+    with pytest.raises(ConfigError, match="tray_pool"):
+        world.place_on_tray([("m4x12_bolt", 0.42, -0.05, 0.0), ("m4x12_bolt", 0.47, -0.05, 0.0)])
+    with pytest.raises(ConfigError, match="bin_pool"):
+        world.reset_bin("m6_washer", 10, seed=0)
+    with pytest.raises(ConfigError, match="unknown part"):
+        world.place_on_tray([("m99_nut", 0.42, -0.05, 0.0)])
+
+
+def _drag(
+    world: SimWorld, start: np.ndarray, end: np.ndarray, speed: float, probe: int
+) -> list[tuple[float, float]]:
+    """Closed fingers from `start` to `end` (x, y, z, yaw); (finger x, part x) every 5 ms."""
+    c, cfg = world.carriage, world.config
+    world.pneumatics.state.setpoint_kpa = cfg.gripper.calibration[-1][0]
+    c.move_linear(start, 0.5, 2.0, world.time_s)
+    world.step_for(1.0)
+    c.move_linear(end, speed, 3.0, world.time_s)
+    track = []
+    while c.moving:
+        world.step(5)
+        state = next(s for s in world.part_states() if s.index == probe)
+        track.append((world.carriage_point()[0], state.position_m[0]))
+    return track
+
+
+def test_a_push_moves_parts_through_contact(world: SimWorld) -> None:
+    snap = world.save_state()
+    tray_z = world.config.geometry.manipulation_tray.floor_center_m[2]
+    world.place_on_tray([("m6_nut", 0.45, -0.03, 0.0)])
+    nut = next(s for s in world.part_states() if s.container == "tray")
+    x0 = nut.position_m[0]
+    # Closing axis across the push: the fingers' 10 mm width leads, stiff in that direction.
+    track = _drag(
+        world,
+        np.array([0.41, -0.03, tray_z + 0.001, np.pi / 2]),
+        np.array([0.47, -0.03, tray_z + 0.001, np.pi / 2]),
+        0.2,
+        nut.index,
+    )
+    reach_m = world.config.gripper.finger_width_m / 2 + 0.0058  # finger half-width + nut corner
+    for finger_x, part_x in track:
+        if finger_x + reach_m < x0 - 5e-4:
+            assert part_x == pytest.approx(x0, abs=2e-4), "the part moved before the finger reached it"
+    final = next(s for s in world.part_states() if s.index == nut.index)
+    assert final.container == "tray"
+    assert final.position_m[0] - x0 > 0.01
+    steps = np.diff([p for _, p in track])
+    # No jumps: the struck nut flies off faster than the finger (measured ~0.6 m/s at a 0.2 m/s
+    # push) but never more than 1 m/s, i.e. 5 mm per 5 ms sample.
+    assert steps.max() < 1.0 * 0.005
+    world.restore_state(snap)
+
+
+def test_reflow_sweeps_parts_off_the_open_edge_into_the_bin(world: SimWorld) -> None:
+    snap = world.save_state()
+    tray = world.config.geometry.manipulation_tray
+    y_edge = tray.floor_center_m[1] - tray.inner_size_m[1] / 2
+    tray_z = tray.floor_center_m[2]
+    world.place_on_tray([("m6_nut", 0.45, y_edge + 0.02, 0.0)])
+    in_bin = world.count_in("bin")
+    c = world.carriage
+    world.pneumatics.state.setpoint_kpa = world.config.gripper.calibration[-1][0]
+    c.move_linear(np.array([0.45, y_edge + 0.045, tray_z + 0.001, np.pi / 2]), 0.5, 2.0, world.time_s)
+    world.step_for(1.0)
+    c.move_linear(np.array([0.45, y_edge - 0.004, tray_z + 0.001, np.pi / 2]), 0.3, 3.0, world.time_s)
+    world.step_for(0.5)
+    c.move_linear(np.array([0.45, y_edge - 0.004, tray_z + 0.05, np.pi / 2]), 0.3, 3.0, world.time_s)
+    world.step_for(1.0)
+    assert world.count_in("tray") == 0
+    assert world.count_in("bin") == in_bin + 1
+    world.restore_state(snap)
