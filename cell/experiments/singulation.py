@@ -11,7 +11,14 @@ Sensing is ground truth: part poses come from the simulator (`SimWorld.part_stat
 grasp is feasible when the two open fingertips beside the part clear every other part's
 footprint and the tray walls (the check the fine-stage detector makes on pixels). Picks are
 executed for real (`cell.motions.grasp_steps` + `release_steps`), so a failed pick leaves
-the part on the tray.
+the part on the tray; a pick counts when the lift carried the part off the tray.
+
+A trial ends when the tray is empty, when the action budget (`budget_for`) is spent
+(`exhausted`), or when parts are left that no method can push (`stuck`, typically one part
+pressed into a corner or against a wall: no grasp fits beside it and no push can get behind it;
+the cell's reflow would sweep it back to the bin). `lost` counts parts that left the tray other
+than by a counted pick (thrown over a wall, pushed off the open reflow edge, or carried along
+with a picked part).
 
 This module is a composition root: it builds the sim cell through `cell.factory` and drives it
 with `cell.motions`, planning with `perception.singulation`.
