@@ -247,10 +247,23 @@ class URArm:
             self._fault = "emergency stop"
             raise DeviceFaultError("the arm is emergency-stopped; release the e-stop", device=self.name)
 
+    def _catch_up_receive(self) -> None:
+        """Wait (a few ms) for receive data newer than what control just saw.
+
+        Control and receive are separate RTDE connections: when control sees the script stop, the
+        receive side may not show the protective stop that stopped it yet.
+        """
+        period_s = 1.0 / self.options.rtde_frequency_hz
+        start = self._rtde_r.getTimestamp()
+        deadline = time.monotonic() + max(0.1, 5 * period_s)
+        while self._rtde_r.getTimestamp() < start + 2 * period_s and time.monotonic() < deadline:
+            time.sleep(period_s / 4)
+
     def _refused(self, what: str) -> DeviceError:
         """The error for a command that ur_rtde answered with False."""
         try:
             self._check_alive()
+            self._catch_up_receive()
             self._raise_if_stopped()
         except DeviceError as exc:
             return exc
@@ -349,7 +362,7 @@ class URArm:
             "serial": self._serial,
         }
         try:
-            self._check_alive(control=False)
+            self._check_alive(control=self._rtde_c is not None)
         except DeviceError as exc:
             return ArmStatus(ArmMode.DISCONNECTED, connected=False, fault=str(exc), detail=detail)
         detail.update(
