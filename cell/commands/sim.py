@@ -55,26 +55,26 @@ def bench_sim(
     if as_json:
         return
     table = Table(title=f"MuJoCo cell, {part}, timestep {loaded.config.sim.physics.timestep_s * 1e3:g} ms")
-    for col in (
-        "parts",
-        "settled ms/step",
-        "settled RTF",
-        "grab ms/step",
-        "grab RTF",
-        "settle sim s",
-        "settle wall s",
-        "held",
-    ):
+    columns = {
+        "parts": lambda r: str(r.parts),
+        "settled\nms/step": lambda r: f"{r.settled_ms_per_step:.3f}",
+        "settled\nRTF": lambda r: f"{r.settled_rtf:.1f}",
+        "grab\nms/step": lambda r: f"{r.grab_ms_per_step:.2f}",
+        "grab cpu\nms/step": lambda r: f"{r.grab_cpu_ms_per_step:.2f}",
+        "grab\nRTF": lambda r: f"{r.grab_rtf:.2f}",
+        "grab cpu\nRTF": lambda r: f"{r.grab_cpu_rtf:.2f}",
+        "awake\ndof": lambda r: str(r.grab_peak_awake_dof),
+        "settle\nsim s": lambda r: f"{r.settle_sim_s:.2f}",
+        "settle\nwall s": lambda r: f"{r.settle_wall_s:.2f}",
+        "held": lambda r: str(r.parts_grabbed),
+        "load": lambda r: f"{r.load_average_1min:.1f}",
+    }
+    for col in columns:
         table.add_column(col, justify="right")
     for r in rows:
-        table.add_row(
-            str(r.parts),
-            f"{r.settled_ms_per_step:.3f}",
-            f"{r.settled_rtf:.1f}",
-            f"{r.grab_ms_per_step:.3f}",
-            f"{r.grab_rtf:.2f}",
-            f"{r.settle_sim_s:.2f}",
-            f"{r.settle_wall_s:.2f}",
-            str(r.parts_grabbed),
-        )
-    Console().print(table)
+        table.add_row(*(fmt(r) for fmt in columns.values()))
+    Console(width=130).print(table)
+    console.print(
+        "[dim]RTF: sim s per wall s. cpu: per CPU second of this process (the idle-core figure "
+        "when other jobs share the cores). awake dof: most dofs awake during the grab.[/]"
+    )
