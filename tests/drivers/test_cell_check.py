@@ -11,7 +11,8 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from cell.cli import _register_commands, app
+import cell.commands.devices  # noqa: F401  (registers check / recover on the app)
+from cell.cli import app
 from cell.config import load_config
 from cell.errors import ConfigError
 from drivers.check import check_devices
@@ -68,7 +69,6 @@ def write_config(tmp_path: Path, regulator_port: int, recordings: dict[str, Path
 
 
 def run_cli(*args: str) -> tuple[int, str]:
-    _register_commands()
     result = CliRunner().invoke(app, list(args), env={"COLUMNS": "250"})
     return result.exit_code, result.output
 
@@ -114,7 +114,6 @@ def test_a_bad_option_is_a_config_error_naming_the_key(tmp_path: Path, recording
     data = yaml.safe_load(config.read_text())
     data["devices"]["regulator"]["slave"] = 1
     config.write_text(yaml.safe_dump(data))
-    _register_commands()
     result = CliRunner().invoke(app, ["check", "--config", str(config)])
     # cell.cli.main turns a CellError into a red message and exit code 2.
     assert isinstance(result.exception, ConfigError)
