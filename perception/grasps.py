@@ -33,6 +33,7 @@ not split, or a part resting on another) is never marked feasible.
 
 from __future__ import annotations
 
+import functools
 import math
 import statistics
 import time
@@ -74,6 +75,7 @@ class GraspParams:
     obstacle_height_m: float = 0.0008
     tip_below_floor_m: float = 0.0005
     round_aspect: float = 1.3
+    max_match_d2: float = 4.0
     angle_step_deg: float = 15.0
     max_turn_elongated_deg: float = 30.0
     shift_fraction: float = 0.2
@@ -120,17 +122,19 @@ class Grasp:
     )
 
 
-@dataclass(frozen=True)
-class _Candidate:
-    direction: np.ndarray  # unit closing axis (u, v)
-    offset_px: float  # shift of the contact line along p
-    turn_rad: float
-
-
 def best_feasible(grasps: Sequence[Grasp]) -> Grasp | None:
     """The highest-scoring feasible grasp, or None."""
     feasible = [g for g in grasps if g.feasible]
     return max(feasible, key=lambda g: g.score) if feasible else None
+
+
+@functools.lru_cache(maxsize=64)
+def _grid(reach_px: float, half_w_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sample offsets (along, across) at 1 px covering [0, reach] × [−half_w, half_w]."""
+    ta = np.arange(0.0, reach_px + 1.0, 1.0)
+    tn = np.linspace(-half_w_px, half_w_px, int(2 * half_w_px) + 2)
+    ga, gn = np.meshgrid(ta, tn)
+    return ga.ravel(), gn.ravel()
 
 
 def _principal_axes(xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, float]:
@@ -152,32 +156,31 @@ def _narrow_axis(contour: np.ndarray) -> np.ndarray:
     return side_w if w <= h else np.array([-side_w[1], side_w[0]])
 
 
-def _candidates(p: np.ndarray, aspect: float, instance: Instance, length_px: float, params: GraspParams):
+def _candidates(
+    p: np.ndarray, aspect: float, instance: Instance, length_px: float, params: GraspParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closing axes (K×2 unit vectors), shifts of the contact line along p (K) and turns from the
+    first axis (K, rad), in the order they are tried."""
     round_part = aspect < params.round_aspect
     base = _narrow_axis(instance.contour_px) if round_part else np.array([-p[1], p[0]])
     step = math.radians(params.angle_step_deg)
-    max_turn = math.pi / 2 if round_part else math.radians(params.max_turn_elongated_deg)
-    turns = [0.0]
-    k = 1
-    while k * step <= max_turn + 1e-9:
-        turns += [k * step, -k * step]
-        k += 1
-    seen: set[int] = set()
-    out: list[_Candidate] = []
-    offsets = (
-        [0.0] if round_part else [0.0, params.shift_fraction * length_px, -params.shift_fraction * length_px]
-    )
-    for offset in offsets:
-        for turn in turns:
-            key = round(math.degrees(turn) % 180.0 / params.angle_step_deg)
-            if round_part:
-                if key in seen:
-                    continue
-                seen.add(key)
-            c, s = math.cos(turn), math.sin(turn)
-            d = np.array([c * base[0] - s * base[1], s * base[0] + c * base[1]])
-            out.append(_Candidate(d, offset, turn))
-    return out
+    if round_part:
+        n_turns = int(round(math.pi / step))
+        k = np.arange(n_turns)
+        # 0, +1, −1, +2, … steps; turns past ±90° would repeat an axis.
+        turns = np.where(k % 2 == 1, (k + 1) // 2, -(k // 2)) * step
+        turns = turns[np.abs(turns) <= math.pi / 2 + 1e-9][:n_turns]
+        offsets = np.zeros(turns.size)
+    else:
+        n_side = int(math.floor(math.radians(params.max_turn_elongated_deg) / step + 1e-9))
+        k = np.arange(2 * n_side + 1)
+        one = np.where(k % 2 == 1, (k + 1) // 2, -(k // 2)) * step
+        shift = params.shift_fraction * length_px
+        turns = np.tile(one, 3)
+        offsets = np.repeat([0.0, shift, -shift], one.size)
+    base_angle = math.atan2(base[1], base[0])
+    dirs = np.stack([np.cos(base_angle + turns), np.sin(base_angle + turns)], axis=1)
+    return dirs, offsets, turns
 
 
 def detect_grasps(
@@ -245,10 +248,8 @@ def _grasp_instance(
     thickness_px = gcfg.finger_thickness_m / m_per_px
     iso_px = params.isolation_margin_m / m_per_px
 
-    cands = _candidates(p, aspect, inst, length_px, params)
-    dirs = np.array([c.direction for c in cands])  # K×2
+    dirs, offsets, turns = _candidates(p, aspect, inst, length_px, params)
     normals = np.stack([-dirs[:, 1], dirs[:, 0]], axis=1)
-    offsets = np.array([c.offset_px for c in cands])
     origins = centroid[None, :] + offsets[:, None] * p[None, :]
     t = rel @ dirs.T - offsets[None, :] * (dirs @ p)[None, :]  # N×K
     off = rel @ normals.T - offsets[None, :] * (normals @ p)[None, :]
@@ -265,54 +266,57 @@ def _grasp_instance(
     clearance_m = np.minimum(params.open_clearance_m, (gripper.max_aperture_m - band_m) / 2.0)
     clearance_px = np.maximum(clearance_m, 0.0) / m_per_px
 
+    base_reason = "ok"
+    if library is not None and inst.part_type is None:
+        base_reason = "shape matches no library part (several parts merged, or stacked)"
+    elif library is not None and inst.match_distance2 > params.max_match_d2:
+        base_reason = (
+            f"shape fits {inst.part_type} only loosely (d² {inst.match_distance2:.1f}): may be several parts"
+        )
+    elif inst.height_m > gcfg.finger_length_m:
+        base_reason = f"part {inst.height_m * 1e3:.1f} mm tall: taller than the fingers"
+
     # Each finger's footprint, sampled at 1 px in its own frame: ta from the part's edge
-    # outwards, tn across; the isolation ring adds `iso_px` outwards and on both sides.
+    # outwards, tn across. The crop is padded so that every sample lands inside it.
     reach_px = float(clearance_px.max()) + thickness_px
-    ta = np.arange(0.0, reach_px + iso_px + 1.0, 1.0)
-    tn = np.linspace(-half_w_px - iso_px, half_w_px + iso_px, int(2 * (half_w_px + iso_px)) + 2)
-    ga, gn = (g.ravel() for g in np.meshgrid(ta, tn))
     codes, ox, oy = _obstacle_crop(
         inst,
         labels,
         height,
         region,
-        pad_px=int(math.ceil(reach_px + iso_px + half_w_px + 2.0)),
+        pad_px=int(math.ceil(reach_px + iso_px + half_w_px + 3.0)),
         params=params,
     )
 
-    def check(sel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(collides, off the floor, crowded) for the candidates `sel`."""
-        core = (ga[None, :] <= (clearance_px[sel] + thickness_px)[:, None]) & (np.abs(gn) <= half_w_px)[
-            None, :
-        ]
-        out = [np.zeros(sel.size, bool) for _ in range(3)]
+    def grid(extra_px: float) -> tuple[np.ndarray, np.ndarray]:
+        return _grid(round(reach_px + extra_px, 1), round(half_w_px + extra_px, 1))
+
+    def sample(sel: np.ndarray, ga: np.ndarray, gn: np.ndarray) -> list[np.ndarray]:
+        """The map's codes under both fingers of the candidates `sel` (K×M each)."""
+        out = []
         for sign, edge in ((-1.0, band_lo[sel]), (1.0, band_hi[sel])):
             along = edge[:, None] + sign * ga[None, :]
             u = origins[sel, 0:1] + along * dirs[sel, 0:1] + gn[None, :] * normals[sel, 0:1]
             v = origins[sel, 1:2] + along * dirs[sel, 1:2] + gn[None, :] * normals[sel, 1:2]
-            iu = np.clip(np.rint(u).astype(np.int64) - ox, 0, codes.shape[1] - 1)
-            iv = np.clip(np.rint(v).astype(np.int64) - oy, 0, codes.shape[0] - 1)
-            c = codes[iv, iu]
-            out[0] |= ((c & 1).astype(bool) & core).any(axis=1)
-            out[1] |= ((c & 2).astype(bool) & core).any(axis=1)
-            out[2] |= (c & 1).astype(bool).any(axis=1)
-        return out[0], out[1], out[2]
+            out.append(codes[np.rint(v).astype(np.intp) - oy, np.rint(u).astype(np.intp) - ox])
+        return out
 
-    n_cand = len(cands)
-    hits, outside, crowded = np.ones(n_cand, bool), np.ones(n_cand, bool), np.ones(n_cand, bool)
-    # Most parts take their first candidate: test it alone before the rest.
-    for sel in (np.arange(1), np.arange(1, n_cand)):
+    core_a, core_n = grid(0.0)
+    n_cand = len(turns)
+    hits, outside = np.ones(n_cand, bool), np.ones(n_cand, bool)
+    # Most parts take their first candidate: test it alone, then a few, then the rest.
+    chunks = [np.arange(1)] if base_reason != "ok" else [np.arange(1), np.arange(1, 5), np.arange(5, n_cand)]
+    for sel in chunks:
+        sel = sel[sel < n_cand]
         if sel.size == 0:
             break
-        hits[sel], outside[sel], crowded[sel] = check(sel)
-        if not (hits[0] or outside[0]):
+        within = core_a[None, :] <= (clearance_px[sel] + thickness_px)[:, None]
+        c1, c2 = sample(sel, core_a, core_n)
+        hits[sel] = (((c1 & 1) != 0) & within).any(axis=1) | (((c2 & 1) != 0) & within).any(axis=1)
+        outside[sel] = (((c1 & 2) != 0) & within).any(axis=1) | (((c2 & 2) != 0) & within).any(axis=1)
+        if (~(hits[sel] | outside[sel])).any():
             break
 
-    base_reason = "ok"
-    if library is not None and inst.part_type is None:
-        base_reason = "shape matches no library part (several parts merged, or stacked)"
-    elif inst.height_m > gcfg.finger_length_m:
-        base_reason = f"part {inst.height_m * 1e3:.1f} mm tall: taller than the fingers"
     too_wide = clearance_m < params.min_open_clearance_m
     ok = ~(hits | outside | too_wide)
     k = int(np.argmax(ok)) if base_reason == "ok" and ok.any() else 0
@@ -325,7 +329,7 @@ def _grasp_instance(
         reason = "a finger would land outside the tray floor"
     elif hits[k]:
         reach = float(clearance_px[k] + thickness_px)
-        names = _blocker_names(inst, labels, cands[k], origins[k], band_lo[k], band_hi[k], reach, half_w_px)
+        names = _blocker_names(inst, labels, dirs[k], origins[k], band_lo[k], band_hi[k], reach, half_w_px)
         reason = f"a finger collides with {names}"
     else:
         reason = "ok"
@@ -361,11 +365,12 @@ def _grasp_instance(
         yaw += math.pi
     tip_z = view.floor_z_m - params.tip_below_floor_m
     pose = pose_from_xyz_yaw(float(centre[0]), float(centre[1]), tip_z + gcfg.tcp_to_tip_m, yaw)
-    cand = cands[k]
     half_len = max(1.0, float(np.abs(along_p).max()))
-    score = math.cos(cand.turn_rad) if aspect >= params.round_aspect else 1.0
-    score += -0.1 * abs(cand.offset_px) / half_len + 0.2 * inst.type_confidence
-    score += 0.0 if crowded[k] else 0.3
+    score = math.cos(turns[k]) if aspect >= params.round_aspect else 1.0
+    score += -0.1 * abs(offsets[k]) / half_len + 0.2 * inst.type_confidence
+    ring_a, ring_n = grid(iso_px)
+    crowded = any(((c & 1) != 0).any() for c in sample(np.array([k]), ring_a, ring_n))
+    score += 0.0 if crowded else 0.3
     reach = clearance_px[k] + thickness_px
     fingers = tuple(
         np.array(
@@ -428,15 +433,14 @@ def _obstacle_crop(
 def _blocker_names(
     inst: Instance,
     labels: np.ndarray,
-    cand: _Candidate,
+    d: np.ndarray,
     origin: np.ndarray,
     band_lo: float,
     band_hi: float,
     reach_px: float,
     half_w_px: float,
 ) -> str:
-    """Which parts a candidate's fingers hit (for the reason text)."""
-    d = cand.direction
+    """Which parts a candidate's fingers (closing axis `d`) hit, for the reason text."""
     n = np.array([-d[1], d[0]])
     ta, tn = np.meshgrid(np.arange(0.0, reach_px + 0.5, 0.5), np.arange(-half_w_px, half_w_px + 0.5, 0.5))
     found: set[int] = set()

@@ -86,11 +86,12 @@ def expected_descriptors(spec: PartSpec) -> list[Descriptor]:
         )
         return [on_end, on_side]
     if isinstance(d, Bolt):
-        # Lying on its side: the hex head (seen between flats and corners) props up the shank.
-        head_mean = d.head_across_flats * (1.0 + 2.0 / math.sqrt(3.0)) / 2.0
+        # Lying on its side, on a flat of the hex head, which props up the shank: seen from
+        # above the head is as wide as its corners, and stands as high as its flats.
+        across_corners = d.head_across_flats * 2.0 / math.sqrt(3.0)
         total = d.head_height + d.length
-        area = d.head_height * head_mean + d.length * d.shank_diameter
-        return [Descriptor(total, head_mean, head_mean, area)]
+        area = d.head_height * across_corners + d.length * d.shank_diameter
+        return [Descriptor(total, across_corners, d.head_across_flats, area)]
     if isinstance(d, Screw):
         total = d.head_height + d.length
         area = d.head_height * d.head_diameter + d.length * d.shank_diameter

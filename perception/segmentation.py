@@ -218,20 +218,21 @@ def _seed_markers(
     rep_xy = np.stack([xs[sel], ys[sel]], axis=1).astype(float)
     rep_blob = blobs[ys[sel], xs[sel]]
     uf = _UnionFind(n)
-    for a in range(len(rep_id)):
-        for b in range(a + 1, len(rep_id)):
-            if rep_blob[a] != rep_blob[b]:
-                continue
-            gap = float(np.hypot(*(rep_xy[a] - rep_xy[b])))
-            if gap > max_pair_px:
-                continue
-            steps = max(2, int(math.ceil(gap)) + 1)
-            t = np.linspace(0.0, 1.0, steps)
-            pts = rep_xy[a][None, :] * (1 - t[:, None]) + rep_xy[b][None, :] * t[:, None]
-            along = dist[np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)]
-            lower = min(rep_v[a], rep_v[b])
-            if along.min() >= saddle_fraction * lower:
-                uf.union(int(rep_id[a]), int(rep_id[b]))
+    by_blob: dict[int, list[int]] = {}
+    for r, blob in enumerate(rep_blob.tolist()):
+        by_blob.setdefault(blob, []).append(r)
+    pairs = [(a, b) for reps in by_blob.values() for i, a in enumerate(reps) for b in reps[i + 1 :]]
+    for a, b in pairs:
+        gap = float(np.hypot(*(rep_xy[a] - rep_xy[b])))
+        if gap > max_pair_px:
+            continue
+        steps = max(2, int(math.ceil(gap)) + 1)
+        t = np.linspace(0.0, 1.0, steps)
+        pts = rep_xy[a][None, :] * (1 - t[:, None]) + rep_xy[b][None, :] * t[:, None]
+        along = dist[np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)]
+        lower = min(rep_v[a], rep_v[b])
+        if along.min() >= saddle_fraction * lower:
+            uf.union(int(rep_id[a]), int(rep_id[b]))
     remap = np.zeros(n, np.int32)
     roots: dict[int, int] = {}
     for i in rep_id:
@@ -412,25 +413,25 @@ def _merge_by_library(
     kernel = np.ones((3, 3), np.uint8)
     for b in multi:
         sl = boxes[int(b) - 1]
+        sub = lab[sl]
+        seeds = [int(v) for v in np.unique(sub[blobs[sl] == b]) if v > 0]
+        masks = {v: sub == v for v in seeds}
+        known = {v: _describe(0, masks[v], sl, h_crop, x0, y0, view, classifier) for v in seeds}
         changed = True
         while changed:
             changed = False
-            sub = lab[sl]
-            seeds = [int(v) for v in np.unique(sub[blobs[sl] == b]) if v > 0]
-            masks = {v: sub == v for v in seeds}
-            known = {v: _describe(0, masks[v], sl, h_crop, x0, y0, view, classifier) for v in seeds}
-            for i, a in enumerate(seeds):
-                for c in seeds[i + 1 :]:
-                    if known[a].part_type is not None and known[c].part_type is not None:
-                        continue
-                    if not (cv2.dilate(masks[a].astype(np.uint8), kernel).astype(bool) & masks[c]).any():
-                        continue
-                    union = _describe(0, masks[a] | masks[c], sl, h_crop, x0, y0, view, classifier)
-                    if union.part_type is not None and union.match_distance2 <= _SPLIT_MAX_D2:
-                        sub[masks[c]] = a
-                        changed = True
-                        break
-                if changed:
+            for a, c in [(a, c) for i, a in enumerate(seeds) for c in seeds[i + 1 :]]:
+                if known[a].part_type is not None and known[c].part_type is not None:
+                    continue
+                if not (cv2.dilate(masks[a].astype(np.uint8), kernel).astype(bool) & masks[c]).any():
+                    continue
+                union = _describe(0, masks[a] | masks[c], sl, h_crop, x0, y0, view, classifier)
+                if union.part_type is not None and union.match_distance2 <= _SPLIT_MAX_D2:
+                    sub[masks[c]] = a
+                    masks[a] = masks[a] | masks.pop(c)
+                    known[a] = union
+                    seeds.remove(c)
+                    changed = True
                     break
 
 
