@@ -70,7 +70,7 @@ def _version(device: Any) -> str:
     version = getattr(device, "version", None)
     try:
         return str(version()) if callable(version) else type(device).__name__
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         return f"? ({_text(exc)})"
 
 
@@ -80,16 +80,16 @@ def check_device(name: str, loaded: LoadedConfig, ctx: BuildContext) -> DeviceCh
     try:
         cls, options = device_options(loaded, name)
         device = cls.create(name, options, ctx)
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         return DeviceCheck(name, backend, connected=False, error=_text(exc))
     try:
         device.connect()
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         _close(device, name)
         return DeviceCheck(name, backend, connected=False, version=_version(device), error=_text(exc))
     try:
         return DeviceCheck(name, backend, connected=True, version=_version(device), reading=_reading(device))
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         return DeviceCheck(name, backend, connected=True, version=_version(device), error=_text(exc))
     finally:
         _close(device, name)
@@ -102,7 +102,7 @@ def _text(exc: Exception) -> str:
 def _close(device: Any, name: str) -> None:
     try:
         device.close()
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         log.warning("%s: closing after the check: %s", name, _text(exc))
 
 

@@ -6,7 +6,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -27,7 +27,7 @@ def port_listening(port: int, host: str = "127.0.0.1") -> bool:
         return False
 
 
-def wait_until(predicate, timeout_s: float, what: str) -> None:  # noqa: ANN001 - any zero-arg callable
+def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
         if time.monotonic() > deadline:

@@ -26,6 +26,7 @@ import socket
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 log = logging.getLogger("fake_ur")
@@ -465,7 +466,7 @@ def _listen(host: str, port: int) -> socket.socket:
     return srv
 
 
-def _accept_loop(srv: socket.socket, handler) -> None:  # noqa: ANN001 - a callable of one socket
+def _accept_loop(srv: socket.socket, handler: Callable[[socket.socket], None]) -> None:
     while True:
         conn, _ = srv.accept()
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)

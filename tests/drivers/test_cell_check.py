@@ -16,7 +16,7 @@ from cell.cli import app
 from cell.config import load_config
 from cell.errors import ConfigError
 from drivers.check import check_devices
-from tests.drivers.conftest import REPO, UR_PORTS, port_listening, wait_until
+from tests.drivers.conftest import REPO, UR_PORTS, FakeUR, port_listening, wait_until
 from tests.drivers.regulator_emulator import EmulatorServer, RegulatorModel, free_tcp_port
 from tests.drivers.synthetic_realsense import record, step_scene
 
@@ -74,7 +74,9 @@ def run_cli(*args: str) -> tuple[int, str]:
 
 
 @pytest.mark.serial
-def test_check_all_emulated_devices(tmp_path: Path, fake_ur, regulator: EmulatorServer, recordings) -> None:  # noqa: ANN001
+def test_check_all_emulated_devices(
+    tmp_path: Path, fake_ur: FakeUR, regulator: EmulatorServer, recordings: dict[str, Path]
+) -> None:
     config = write_config(tmp_path, regulator.port, recordings)
     results = {r.device: r for r in check_devices(load_config(config))}
     assert [r.device for r in results.values()] == ["arm", "regulator", "bin_camera", "tray_camera"]
@@ -93,7 +95,7 @@ def test_check_all_emulated_devices(tmp_path: Path, fake_ur, regulator: Emulator
 
 
 @pytest.mark.serial  # needs the UR ports free
-def test_check_names_each_failed_device_and_why(tmp_path: Path, recordings) -> None:  # noqa: ANN001
+def test_check_names_each_failed_device_and_why(tmp_path: Path, recordings: dict[str, Path]) -> None:
     wait_until(lambda: not any(port_listening(p) for p in UR_PORTS), 15.0, "the UR ports to be free")
     broken = dict(recordings, tray_camera=tmp_path / "unplugged.db3")
     config = write_config(tmp_path, free_tcp_port(), broken)
@@ -109,7 +111,7 @@ def test_check_names_each_failed_device_and_why(tmp_path: Path, recordings) -> N
     assert "FAILED bin_camera" not in output
 
 
-def test_a_bad_option_is_a_config_error_naming_the_key(tmp_path: Path, recordings) -> None:  # noqa: ANN001
+def test_a_bad_option_is_a_config_error_naming_the_key(tmp_path: Path, recordings: dict[str, Path]) -> None:
     config = write_config(tmp_path, 5020, recordings)
     data = yaml.safe_load(config.read_text())
     data["devices"]["regulator"]["slave"] = 1
@@ -121,7 +123,9 @@ def test_a_bad_option_is_a_config_error_naming_the_key(tmp_path: Path, recording
 
 
 @pytest.mark.serial
-def test_recover_command_clears_a_protective_stop(tmp_path: Path, fake_ur, recordings) -> None:  # noqa: ANN001
+def test_recover_command_clears_a_protective_stop(
+    tmp_path: Path, fake_ur: FakeUR, recordings: dict[str, Path]
+) -> None:
     config = write_config(tmp_path, 5020, recordings)
     assert fake_ur.dashboard("fake protective stop").startswith("fake")
     results = check_devices(load_config(config), ["arm"])

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 
@@ -24,8 +26,8 @@ from drivers.ur_arm import URArm
     ],
 )
 def test_missing_sdk_is_a_config_error_naming_the_extra(
-    monkeypatch: pytest.MonkeyPatch, modules, device
-) -> None:  # noqa: ANN001
+    monkeypatch: pytest.MonkeyPatch, modules: tuple[str, ...], device: Callable[[], Any]
+) -> None:
     for name in modules:
         monkeypatch.setitem(sys.modules, name, None)  # makes `import name` raise ImportError
     dev = device()  # building the device and its Options needs no SDK

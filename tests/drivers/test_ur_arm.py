@@ -18,13 +18,14 @@ from cell.errors import DeviceNotConnectedError, DeviceTimeoutError, ProtectiveS
 from cell.hal import ArmMode, Pose
 from cell.safety import SafeArm
 from drivers.ur_arm import URArm
+from tests.drivers.conftest import UR_PORTS, FakeUR, port_listening, wait_until
 
 pytestmark = pytest.mark.serial
 HOME = Pose(0.45, -0.035, 0.25, np.pi, 0.0, 0.0)
 
 
 @pytest.fixture
-def arm(fake_ur) -> Iterator[URArm]:  # noqa: ANN001 - the FakeUR fixture
+def arm(fake_ur: FakeUR) -> Iterator[URArm]:
     a = URArm("arm", URArm.Options(host="127.0.0.1", connect_timeout_s=5.0))
     a.connect()
     try:
@@ -63,13 +64,14 @@ def test_stop_abandons_the_move_midway(arm: URArm) -> None:
     time.sleep(0.3)
     arm.stop(2.0)
     assert not arm.is_moving()
+    time.sleep(0.1)  # the receive connection lags the control one by up to a period
     x = arm.tcp_pose().x
     assert 0.45 < x < 0.64
     time.sleep(0.2)
     assert arm.tcp_pose().x == pytest.approx(x, abs=1e-9)
 
 
-def test_protective_stop_mid_move_is_the_project_error(arm: URArm, fake_ur) -> None:  # noqa: ANN001
+def test_protective_stop_mid_move_is_the_project_error(arm: URArm, fake_ur: FakeUR) -> None:
     arm.move_linear(Pose(0.65, -0.035, 0.25, np.pi, 0.0, 0.0), 0.05, 1.0)
     deadline = time.monotonic() + 10.0
     while arm.tcp_pose().x < 0.46:
@@ -102,7 +104,7 @@ def test_protective_stop_mid_move_is_the_project_error(arm: URArm, fake_ur) -> N
     assert np.allclose(arm.tcp_pose().as_list(), HOME.as_list(), atol=1e-6)
 
 
-def test_killed_controller_is_detected_within_a_second(arm: URArm, fake_ur) -> None:  # noqa: ANN001
+def test_killed_controller_is_detected_within_a_second(arm: URArm, fake_ur: FakeUR) -> None:
     arm.move_linear(Pose(0.65, -0.035, 0.25, np.pi, 0.0, 0.0), 0.05, 1.0)
     fake_ur.kill()
     killed = time.monotonic()
@@ -143,8 +145,6 @@ def test_safety_limits_refuse_before_the_device(arm: URArm) -> None:
 @pytest.fixture
 def silent_peer() -> Iterator[socket.socket]:
     """Accepts on the RTDE port and never says a word (what hangs ur_rtde's constructor)."""
-    from tests.drivers.conftest import UR_PORTS, port_listening, wait_until
-
     wait_until(lambda: not any(port_listening(p) for p in UR_PORTS), 15.0, "the UR ports to be free")
     srv = socket.socket()
     srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -182,8 +182,6 @@ def test_silent_peer_does_not_hang_connect(silent_peer: socket.socket) -> None:
 
 
 def test_nothing_listening_is_not_connected() -> None:
-    from tests.drivers.conftest import UR_PORTS, port_listening, wait_until
-
     wait_until(lambda: not any(port_listening(p) for p in UR_PORTS), 15.0, "the UR ports to be free")
     arm = URArm("arm", URArm.Options(host="127.0.0.1", connect_timeout_s=0.5))
     with pytest.raises(DeviceNotConnectedError, match="cannot connect"):
