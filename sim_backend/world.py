@@ -587,18 +587,27 @@ class SimWorld:
 
     def clear_tray(self) -> int:
         """Park every part on the manipulation tray; returns how many."""
-        return self.clear_container("tray")
+        return self._clear("tray")
 
     def clear_placing_tray(self) -> int:
-        """Park every part in the placing tray (the output taken away between cycles)."""
-        return self.clear_container("placing_tray")
+        """Park every part in the placing tray (between cycles); returns how many."""
+        return self._clear("placing_tray")
 
-    def clear_container(self, container: str) -> int:
-        """Park every part whose ground-truth container is `container`; returns how many."""
-        inside = [s.index for s in self.part_states() if s.container == container]
-        self._park(np.array(inside, dtype=int))
+    def _clear(self, container: str) -> int:
+        found = [s.index for s in self.part_states() if s.container == container]
+        self._park(np.array(found, dtype=int))
         mujoco.mj_forward(self.model, self.data)
-        return len(inside)
+        return len(found)
+
+    def tray_pool_free(self) -> dict[str, int]:
+        """Bodies per part type that `place_on_tray(..., clear=True)` can use now: parked ones
+        plus those on the tray (the pool minus what the bin, gripper, placing tray and floor hold)."""
+        busy = {s.index for s in self.part_states() if s.container != "tray"}
+        free: dict[str, int] = {}
+        for e in self.layout.pool:
+            if e.index not in busy:
+                free[e.part] = free.get(e.part, 0) + 1
+        return free
 
     def save_state(self) -> SimState:
         snap = mujoco.MjData(self.model)

@@ -139,3 +139,13 @@ def test_reflow_sweeps_parts_off_the_open_edge_into_the_bin(world: SimWorld) -> 
     assert world.count_in("tray") == 0
     assert world.count_in("bin") == in_bin + 1
     world.restore_state(snap)
+
+
+def test_tray_pool_free_counts_what_place_on_tray_can_use(world: SimWorld) -> None:
+    snap = world.save_state()
+    assert world.tray_pool_free().get("m5_nut", 0) == 0  # every m5 nut is in the bin
+    assert world.tray_pool_free()["m6_nut"] == 3
+    world.place_on_tray([("m6_nut", 0.42, -0.05, 0.0), ("m6_nut", 0.47, -0.05, 0.0)])
+    assert world.tray_pool_free()["m6_nut"] == 3
+    assert world.clear_tray() == 2 and world.count_in("tray") == 0
+    world.restore_state(snap)
