@@ -1,0 +1,605 @@
+"""Synthetic bin scenes for density training (paper §III-B): piles of 100–300 parts, randomised.
+
+Each scene builds its own MJCF (independent of the cell's sim world): a bin with random size,
+colour and wall height on a random background, 1–3 random lights, a camera with a jittered
+pose around the cell's bin camera, and N copies of one part type dropped from random poses and
+settled by physics. A scene writes:
+
+- `scene_NNNNN_rgb.png`    640×480 colour,
+- `scene_NNNNN_depth.png`  uint16 depth in 0.1 mm (0 = invalid),
+- `scene_NNNNN.npz`        `dots_uv` (N×2 px, all parts), `visible` (N bool), `density` (H×W
+                           float32 GT over the visible dots, see `gt_density`),
+- `scene_NNNNN.json`       the scene's metadata, written last: a scene whose JSON exists is done,
+                           so an interrupted run resumes where it stopped.
+
+`manifest.json` (all scene records plus the generator settings) is rewritten at the end.
+
+Ground truth: a part is *counted* when at least `VISIBLE_FRACTION_OF_WIDTH2` × w² of its pixels
+are visible in the segmentation render (w = its second-largest extent in pixels at its depth):
+parts buried under the pile cannot be counted from an image, and the rough grab only cares
+about the top. The GT density puts a Gaussian of σ = `SIGMA_PER_SIZE` × (part size in px at the
+bin floor) on each counted dot, each kernel summing to 1, so the density integrates to the count.
+
+`mujoco.Renderer` binds one model, and every scene here is a new model, so a worker holds ONE
+`OffscreenRenderer`: one EGL context and framebuffer for the process (the expensive part),
+with only the model's small render context rebuilt per scene.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import cv2
+import mujoco
+import numpy as np
+
+import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from cell.parts import MM, PartSpec, Primitive
+from perception.density import SIGMA_PER_SIZE, splat_gaussians
+from sim_backend.mjcf_parts import part_assets, part_body
+
+log = logging.getLogger(__name__)
+
+VISIBLE_FRACTION_OF_WIDTH2 = 0.3
+DEPTH_UNIT_M = 1e-4
+RANDOM_SHAPE = "random_shape"
+
+
+@dataclass(frozen=True)
+class RandomShape:
+    """A procedurally generated training shape (not a library part), duck-typed like `PartSpec`."""
+
+    name: str
+    family: str
+    prims: tuple[Primitive, ...]
+    mass_kg: float
+    rgba: tuple[float, float, float, float] = (0.7, 0.7, 0.72, 1.0)
+    metallic: float = 0.8
+
+    def primitives(self) -> list[Primitive]:
+        return list(self.prims)
+
+    @property
+    def extents_m(self) -> np.ndarray:
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        for p in self.prims:
+            pos = np.array(p.pos_m)
+            if p.kind == "mesh":
+                v = np.array(p.vertices_m)
+                lo, hi = np.minimum(lo, v.min(0)), np.maximum(hi, v.max(0))
+                continue
+            if p.kind == "box":
+                half = np.array(p.size_m)
+            elif p.kind == "sphere":
+                half = np.full(3, p.size_m[0])
+            elif p.kind == "capsule":
+                half = np.array([p.size_m[0], p.size_m[0], p.size_m[1] + p.size_m[0]])
+            else:
+                half = np.array([p.size_m[0], p.size_m[0], p.size_m[1]])
+            lo, hi = np.minimum(lo, pos - half), np.maximum(hi, pos + half)
+        return np.sort(hi - lo)[::-1]
+
+    @property
+    def size_m(self) -> float:
+        return float(self.extents_m[0])
+
+
+def _hex(af_m: float, h_m: float, z0_m: float = 0.0) -> Primitive:
+    r = af_m / math.sqrt(3.0)
+    verts = [
+        (r * math.cos(math.pi / 6 + k * math.pi / 3), r * math.sin(math.pi / 6 + k * math.pi / 3), z)
+        for z in (z0_m - h_m / 2, z0_m + h_m / 2)
+        for k in range(6)
+    ]
+    return Primitive("mesh", (), (0.0, 0.0, 0.0), tuple(verts))
+
+
+def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomShape:
+    """A random generic shape, 5–20 mm: box, rod/disc, capsule, ball, hex prism or a 2–3-body compound.
+
+    None is built from the bolt or washer parameterisations of `cell.parts`, so the held-out
+    library types stay unseen as shape classes.
+    """
+    size = rng.uniform(5.0, 20.0) * MM
+    family = str(rng.choice(["box", "cylinder", "capsule", "sphere", "hex", "L", "cross", "dumbbell"]))
+    prims: list[Primitive]
+    if family == "box":
+        a = size / 2
+        prims = [Primitive("box", (a, a * rng.uniform(0.25, 1.0), a * rng.uniform(0.15, 0.8)))]
+    elif family == "cylinder":
+        if rng.random() < 0.5:  # rod
+            prims = [Primitive("cylinder", (size / 2 * rng.uniform(0.15, 0.5), size / 2))]
+        else:  # disc or short tube
+            prims = [Primitive("cylinder", (size / 2, size / 2 * rng.uniform(0.25, 0.9)))]
+    elif family == "capsule":
+        r = size / 2 * rng.uniform(0.15, 0.45)
+        prims = [Primitive("capsule", (r, size / 2 - r))]
+    elif family == "sphere":
+        size = min(size, 12 * MM)
+        prims = [Primitive("sphere", (size / 2,))]
+    elif family == "hex":
+        af = size * math.sqrt(3.0) / 2
+        prims = [_hex(af, af * rng.uniform(0.2, 1.2))]
+    elif family == "L":
+        t = size * rng.uniform(0.12, 0.3) / 2
+        a = size / 2
+        b = a * rng.uniform(0.4, 1.0)
+        prims = [
+            Primitive("box", (a, t, t), (0.0, 0.0, 0.0)),
+            Primitive("box", (t, b, t), (a - t, b - t, 0.0)),
+        ]
+    elif family == "cross":
+        t = size * rng.uniform(0.1, 0.25) / 2
+        a = size / 2
+        prims = [Primitive("box", (a, t, t)), Primitive("box", (t, a * rng.uniform(0.4, 1.0), t))]
+    else:  # dumbbell: a capsule rod with a square plate at one or both ends
+        r_rod = size * rng.uniform(0.08, 0.18)
+        a_end = r_rod * rng.uniform(1.5, 2.8)
+        h_end = size * rng.uniform(0.08, 0.2) / 2
+        half = size / 2 - h_end
+        prims = [Primitive("capsule", (r_rod, max(half - r_rod, r_rod)))]
+        ends = (1.0, -1.0) if rng.random() < 0.5 else (1.0,)
+        prims += [Primitive("box", (a_end, a_end, h_end), (0.0, 0.0, s * half)) for s in ends]
+    shape = RandomShape(name=name, family=family, prims=tuple(prims), mass_kg=0.0)
+    e = shape.extents_m
+    mass = float(np.prod(e)) * 0.5 * rng.uniform(2700.0, 8000.0)
+    return dataclasses.replace(shape, mass_kg=max(mass, 2e-4))
+
+
+@dataclass(frozen=True)
+class NominalCell:
+    """The cell's bin and bin camera, around which scenes are randomised (from config/cell.yaml)."""
+
+    bin_inner_size_m: tuple[float, float] = (0.13, 0.10)
+    bin_wall_height_m: float = 0.06
+    camera_height_m: float = 0.36
+    width: int = 640
+    height: int = 480
+    fx: float = 615.0
+    fy: float = 615.0
+    cx: float = 320.0
+    cy: float = 240.0
+
+
+@dataclass(frozen=True)
+class SynthSettings:
+    """What `generate` renders. `parts` are library names; `random_fraction` of scenes use random shapes."""
+
+    parts: tuple[str, ...]
+    random_fraction: float = 0.4
+    count_range: tuple[int, int] = (100, 300)
+    nominal: NominalCell = field(default_factory=NominalCell)
+    settle_s: float = 0.6
+
+
+def scene_seed(seed: int, index: int) -> int:
+    h = hashlib.sha256(f"{seed}:{index}".encode()).digest()
+    return int.from_bytes(h[:8], "little")
+
+
+def look_at_t_base_cam(eye_m: np.ndarray, target_m: np.ndarray, roll_rad: float) -> np.ndarray:
+    """4×4 OpenCV optical frame (z forward, y down) at `eye_m` looking at `target_m`, rolled about z."""
+    z = target_m - eye_m
+    z = z / np.linalg.norm(z)
+    ref = np.array([1.0, 0.0, 0.0])
+    x0 = ref - z * (ref @ z)
+    x0 /= np.linalg.norm(x0)
+    y0 = np.cross(z, x0)
+    x = math.cos(roll_rad) * x0 + math.sin(roll_rad) * y0
+    y = np.cross(z, x)
+    t = np.eye(4)
+    t[:3, 0], t[:3, 1], t[:3, 2], t[:3, 3] = x, y, z, eye_m
+    return t
+
+
+def _fmt(v: Iterable[float]) -> str:
+    return " ".join(f"{x:.6g}" for x in v)
+
+
+def _random_quat(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    return q / np.linalg.norm(q)
+
+
+def _rgb(rng: np.random.Generator, lo: float = 0.0, hi: float = 1.0) -> np.ndarray:
+    return rng.uniform(lo, hi, size=3)
+
+
+def build_scene_xml(
+    spec: PartSpec | RandomShape, count: int, rng: np.random.Generator, nominal: NominalCell
+) -> tuple[str, dict]:
+    """MJCF of one randomised scene, and its parameters (bin, camera, lights) for the manifest."""
+    bx = nominal.bin_inner_size_m[0] * rng.uniform(0.85, 1.15)
+    by = nominal.bin_inner_size_m[1] * rng.uniform(0.85, 1.15)
+    wall_h = nominal.bin_wall_height_m * rng.uniform(0.8, 1.2)
+    wall_t = 0.005
+    cam_h = nominal.camera_height_m * rng.uniform(0.85, 1.15)
+    eye = np.array([rng.uniform(-0.012, 0.012), rng.uniform(-0.012, 0.012), cam_h])
+    target = np.array([rng.uniform(-0.02, 0.02), rng.uniform(-0.02, 0.02), 0.0])
+    roll = math.pi / 2 + rng.uniform(-0.35, 0.35) + (math.pi if rng.random() < 0.5 else 0.0)
+    t_base_cam = look_at_t_base_cam(eye, target, roll)
+    fovy_deg = math.degrees(2 * math.atan(nominal.height / 2 / nominal.fy))
+
+    jitter = rng.uniform(-0.08, 0.08, size=3)
+    base_rgb = np.clip(np.array(spec.rgba[:3]) * rng.uniform(0.7, 1.15) + jitter, 0.05, 1.0)
+    if rng.random() < 0.15:  # painted / plastic parts
+        base_rgb = _rgb(rng, 0.1, 0.95)
+    metallic = float(rng.uniform(0.2, 1.0))
+    if isinstance(spec, PartSpec):
+        shown = spec.model_copy(update={"rgba": (*base_rgb, 1.0), "metallic": metallic})
+    else:
+        shown = dataclasses.replace(spec, rgba=(*base_rgb, 1.0), metallic=metallic)
+
+    bg_builtin = str(rng.choice(["checker", "gradient", "flat"]))
+    bin_rgb = _rgb(rng, 0.05, 0.95)
+    floor_rgb = np.clip(bin_rgb * rng.uniform(0.6, 1.3) + rng.uniform(-0.1, 0.1, 3), 0, 1)
+    lights = []
+    for k in range(int(rng.integers(1, 4))):
+        pos = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(0.25, 0.7)])
+        direction = -pos + rng.uniform(-0.05, 0.05, 3)
+        lights.append(
+            f'<light name="l{k}" pos="{_fmt(pos)}" dir="{_fmt(direction)}" '
+            f'directional="{"true" if rng.random() < 0.3 else "false"}" '
+            f'diffuse="{_fmt(_rgb(rng, 0.25, 0.8))}" specular="{_fmt(_rgb(rng, 0.1, 0.5))}" '
+            f'castshadow="{"true" if rng.random() < 0.6 else "false"}"/>'
+        )
+    head_amb = rng.uniform(0.05, 0.35)
+    head_dif = rng.uniform(0.1, 0.5)
+
+    # Spawn at random xy in a rising column (rejecting overlaps with the parts just below) so the
+    # settled pile has no grid pattern; tall invisible walls (group 3) keep the column in the bin.
+    spacing = spec.size_m * 1.08
+    per_layer = max(1, int((bx - 0.004) // spacing) * int((by - 0.004) // spacing))
+    dz = spacing / per_layer
+    half_x, half_y = max(bx / 2 - spacing / 2, 0.001), max(by / 2 - spacing / 2, 0.001)
+    placed = np.zeros((count, 3))
+    bodies = []
+    for i in range(count):
+        z = spec.size_m * 0.6 + i * dz
+        recent = placed[max(0, i - 2 * per_layer) : i]
+        for _ in range(40):
+            p = np.array([rng.uniform(-half_x, half_x), rng.uniform(-half_y, half_y), z])
+            if not len(recent) or np.min(np.linalg.norm(recent - p, axis=1)) >= spacing:
+                break
+        placed[i] = p
+        bodies.append(part_body(shown, f"p{i}", p, _random_quat(rng)))
+    top_z = float(placed[:, 2].max()) + spacing + 0.02
+
+    hx, hy = bx / 2 + wall_t / 2, by / 2 + wall_t / 2
+    walls = []
+    for k, (pos, size) in enumerate(
+        [
+            ((hx, 0.0), (wall_t / 2, by / 2 + wall_t)),
+            ((-hx, 0.0), (wall_t / 2, by / 2 + wall_t)),
+            ((0.0, hy), (bx / 2 + wall_t, wall_t / 2)),
+            ((0.0, -hy), (bx / 2 + wall_t, wall_t / 2)),
+        ]
+    ):
+        walls.append(
+            f'<geom name="wall{k}" type="box" pos="{pos[0]:.5g} {pos[1]:.5g} {wall_h / 2:.5g}" '
+            f'size="{size[0]:.5g} {size[1]:.5g} {wall_h / 2:.5g}" material="bin_mat"/>'
+        )
+        if top_z > wall_h:
+            ext = (top_z - wall_h) / 2
+            walls.append(
+                f'<geom name="wall{k}_ext" type="box" pos="{pos[0]:.5g} {pos[1]:.5g} {wall_h + ext:.5g}" '
+                f'size="{size[0]:.5g} {size[1]:.5g} {ext:.5g}" group="3" rgba="0 0 0 0"/>'
+            )
+
+    x_cv, y_cv = t_base_cam[:3, 0], t_base_cam[:3, 1]
+    xml = f"""
+<mujoco model="synth_density">
+  <compiler angle="radian"/>
+  <option timestep="0.004" solver="PGS" iterations="5" sleep_tolerance="0.05">
+    <flag sleep="enable"/>
+  </option>
+  <statistic extent="1" center="0 0 0"/>
+  <visual>
+    <global offwidth="{nominal.width}" offheight="{nominal.height}"/>
+    <map znear="0.02" zfar="5"/>
+    <headlight ambient="{head_amb:.3g} {head_amb:.3g} {head_amb:.3g}"
+               diffuse="{head_dif:.3g} {head_dif:.3g} {head_dif:.3g}" specular="0.1 0.1 0.1"/>
+    <quality shadowsize="2048"/>
+  </visual>
+  <default>
+    <geom condim="3" friction="0.4 0.005 0.0001"/>
+    <default class="part"/>
+  </default>
+  <asset>
+    <texture name="bg_tex" type="2d" builtin="{bg_builtin}" rgb1="{_fmt(_rgb(rng))}" rgb2="{_fmt(_rgb(rng))}"
+             width="256" height="256" mark="random" random="{rng.uniform(0, 0.05):.3g}"
+             markrgb="{_fmt(_rgb(rng))}"/>
+    <material name="bg_mat" texture="bg_tex" texrepeat="{rng.uniform(2, 12):.3g} {rng.uniform(2, 12):.3g}"
+              specular="{rng.uniform(0, 0.4):.3g}"/>
+    <material name="bin_mat" rgba="{_fmt(bin_rgb)} 1" specular="{rng.uniform(0, 0.6):.3g}"
+              shininess="{rng.uniform(0.1, 0.8):.3g}"/>
+    <material name="floor_mat" rgba="{_fmt(floor_rgb)} 1" specular="{rng.uniform(0, 0.5):.3g}"
+              shininess="{rng.uniform(0.1, 0.8):.3g}"/>
+    {part_assets(shown)}
+  </asset>
+  <worldbody>
+    {"".join(lights)}
+    <geom name="background" type="plane" pos="0 0 -{rng.uniform(0.0, 0.05):.4g}" size="1 1 0.01"
+          material="bg_mat" contype="0" conaffinity="0"/>
+    <geom name="bin_floor" type="box" pos="0 0 -0.0025"
+          size="{bx / 2 + wall_t:.5g} {by / 2 + wall_t:.5g} 0.0025" material="floor_mat"/>
+    {"".join(walls)}
+    <camera name="cam" pos="{_fmt(t_base_cam[:3, 3])}" xyaxes="{_fmt(x_cv)} {_fmt(-y_cv)}"
+            fovy="{fovy_deg:.6g}"/>
+    {"".join(bodies)}
+  </worldbody>
+</mujoco>"""
+    params = {
+        "bin_inner_size_m": [bx, by],
+        "bin_wall_height_m": wall_h,
+        "floor_center_m": [0.0, 0.0, 0.0],
+        "t_base_cam": t_base_cam.tolist(),
+        "lights": len(lights),
+        "background": bg_builtin,
+        "metallic": metallic,
+    }
+    return xml, params
+
+
+class OffscreenRenderer:
+    """One EGL context + offscreen framebuffer per process, reused for every scene's model."""
+
+    def __init__(self, width: int, height: int) -> None:
+        from mujoco.rendering.classic import gl_context
+
+        self.width, self.height = width, height
+        self._gl = gl_context.GLContext(width, height)
+        self._gl.make_current()
+        self._ctx: mujoco.MjrContext | None = None
+        self._model: mujoco.MjModel | None = None
+        self._scene: mujoco.MjvScene | None = None
+        self._option = mujoco.MjvOption()
+        self._option.geomgroup[3] = 0
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+
+    def bind(self, model: mujoco.MjModel) -> None:
+        self._gl.make_current()
+        if self._ctx is not None:
+            self._ctx.free()
+        self._model = model
+        self._scene = mujoco.MjvScene(model, maxgeom=max(1000, model.ngeom + 100))
+        self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._ctx)
+        self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+
+    def render(self, data: mujoco.MjData, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """RGB uint8 H×W×3, depth float32 metres H×W, geom id int32 H×W (-1 = none)."""
+        assert self._model is not None and self._scene is not None and self._ctx is not None
+        model = self._model
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        cam.fixedcamid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        mujoco.mjv_updateScene(model, data, self._option, None, cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+        h, w = self.height, self.width
+        rgb = np.empty((h, w, 3), np.uint8)
+        depth_raw = np.empty((h, w), np.float32)
+        mujoco.mjr_render(self._rect, self._scene, self._ctx)
+        mujoco.mjr_readPixels(rgb, depth_raw, self._rect, self._ctx)
+
+        extent = model.stat.extent
+        near, far = model.vis.map.znear * extent, model.vis.map.zfar * extent
+        c = -0.5 * (-(far + near) / (far - near)) - 0.5
+        d = -0.5 * (-(2 * far * near) / (far - near))
+        depth = (d / (depth_raw.astype(np.float64) + c)).astype(np.float32)
+        depth[depth_raw >= 1.0] = 0.0
+
+        flags = self._scene.flags.copy()
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+        seg_rgb = np.empty((h, w, 3), np.uint8)
+        mujoco.mjr_render(self._rect, self._scene, self._ctx)
+        mujoco.mjr_readPixels(seg_rgb, None, self._rect, self._ctx)
+        np.copyto(self._scene.flags, flags)
+        s = seg_rgb.astype(np.uint32)
+        segimage = s[..., 0] + s[..., 1] * 256 + s[..., 2] * 65536
+        lut = np.full(self._scene.ngeom + 2, -1, np.int32)
+        for g in self._scene.geoms[: self._scene.ngeom]:
+            if g.segid != -1 and g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
+                lut[g.segid + 1] = g.objid
+        geom_id = lut[np.minimum(segimage, len(lut) - 1)]
+        return np.flipud(rgb).copy(), np.flipud(depth).copy(), np.flipud(geom_id).copy()
+
+
+def part_px_at_floor(
+    size_m: float, fx: float, t_base_cam: np.ndarray, floor_center_m: Sequence[float]
+) -> float:
+    """The part's size in pixels when lying at the container floor's centre."""
+    p = np.asarray(floor_center_m, float) - t_base_cam[:3, 3]
+    depth = float(p @ t_base_cam[:3, 2])
+    return size_m * fx / depth
+
+
+def gt_density(dots_uv: np.ndarray, shape_hw: tuple[int, int], size_px: float) -> np.ndarray:
+    """The ground-truth density of `dots_uv` for parts `size_px` wide: σ = SIGMA_PER_SIZE × size_px."""
+    return splat_gaussians(dots_uv, shape_hw, SIGMA_PER_SIZE * size_px)
+
+
+class SceneWriter:
+    """Renders and writes scenes in one process, holding its one `OffscreenRenderer`."""
+
+    def __init__(self, out_dir: Path, settings: SynthSettings, library: dict[str, PartSpec]) -> None:
+        self.out_dir = out_dir
+        self.settings = settings
+        self.library = library
+        self.renderer = OffscreenRenderer(settings.nominal.width, settings.nominal.height)
+
+    def write(self, index: int, seed: int) -> dict:
+        st = self.settings
+        rng = np.random.default_rng(scene_seed(seed, index))
+        if st.random_fraction <= 0.0 and st.parts:  # an evaluation set: balanced over the parts
+            part_name = st.parts[index % len(st.parts)]
+            spec = self.library[part_name]
+            family = spec.dimensions_mm.shape
+        elif not st.parts or rng.random() < st.random_fraction:
+            spec: PartSpec | RandomShape = random_shape(rng)
+            part_name, family = RANDOM_SHAPE, spec.family  # type: ignore[union-attr]
+        else:
+            part_name = str(rng.choice(list(st.parts)))
+            spec = self.library[part_name]
+            family = spec.dimensions_mm.shape
+        count = int(rng.integers(st.count_range[0], st.count_range[1] + 1))
+        xml, params = build_scene_xml(spec, count, rng, st.nominal)
+        model = mujoco.MjModel.from_xml_string(xml)
+        data = mujoco.MjData(model)
+        # PGS at 4 ms with a loose sleep tolerance: only plausible resting poses are needed here
+        # (not grasp physics), and it settles a 300-part drop ~5× faster than CG/Newton at 2 ms.
+        for step in range(int(st.settle_s / model.opt.timestep)):
+            mujoco.mj_step(model, data)
+            if step % 10 == 9 and data.nbody_awake <= 1:
+                break
+
+        self.renderer.bind(model)
+        rgb, depth, geom_id = self.renderer.render(data, "cam")
+        nom = st.nominal
+        t_base_cam = np.array(params["t_base_cam"])
+        body_ids = np.array(
+            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"p{i}") for i in range(count)]
+        )
+        centres = data.xpos[body_ids]
+        t_cam_base = np.linalg.inv(t_base_cam)
+        cam = centres @ t_cam_base[:3, :3].T + t_cam_base[:3, 3]
+        uv = np.stack([nom.fx * cam[:, 0] / cam[:, 2] + nom.cx, nom.fy * cam[:, 1] / cam[:, 2] + nom.cy], 1)
+
+        body_of_pixel = np.where(geom_id >= 0, model.geom_bodyid[np.maximum(geom_id, 0)], -1)
+        px_per_body = np.bincount(body_of_pixel[body_of_pixel >= 0].ravel(), minlength=model.nbody)
+        visible_px = px_per_body[body_ids]
+        width_px = spec.extents_m[1] * nom.fx / np.maximum(cam[:, 2], 1e-3)
+        visible = visible_px >= np.maximum(VISIBLE_FRACTION_OF_WIDTH2 * width_px**2, 4.0)
+        in_bin = (
+            (np.abs(centres[:, 0]) < params["bin_inner_size_m"][0] / 2 + 0.003)
+            & (np.abs(centres[:, 1]) < params["bin_inner_size_m"][1] / 2 + 0.003)
+            & (centres[:, 2] > -0.01)
+        )
+
+        size_px = part_px_at_floor(spec.size_m, nom.fx, t_base_cam, params["floor_center_m"])
+        density = gt_density(uv[visible], (nom.height, nom.width), size_px)
+
+        stem = f"scene_{index:05d}"
+        cv2.imwrite(str(self.out_dir / f"{stem}_rgb.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        depth_u16 = np.clip(np.round(depth / DEPTH_UNIT_M), 0, 65535).astype(np.uint16)
+        cv2.imwrite(str(self.out_dir / f"{stem}_depth.png"), depth_u16)
+        np.savez_compressed(
+            self.out_dir / f"{stem}.npz",
+            dots_uv=uv.astype(np.float32),
+            visible=visible,
+            in_bin=in_bin,
+            density=density.astype(np.float32),
+        )
+        record = {
+            "index": index,
+            "stem": stem,
+            "part": part_name,
+            "family": family,
+            "size_m": spec.size_m,
+            "extents_m": [float(x) for x in spec.extents_m],
+            "count_total": count,
+            "count_in_bin": int(in_bin.sum()),
+            "count_visible": int(visible.sum()),
+            "part_px_at_floor": size_px,
+            "sigma_px": SIGMA_PER_SIZE * size_px,
+            "intrinsics": {
+                "width": nom.width,
+                "height": nom.height,
+                "fx": nom.fx,
+                "fy": nom.fy,
+                "cx": nom.cx,
+                "cy": nom.cy,
+            },
+            **params,
+        }
+        tmp = self.out_dir / f"{stem}.json.tmp"
+        tmp.write_text(json.dumps(record))
+        tmp.replace(self.out_dir / f"{stem}.json")
+        return record
+
+
+_worker: SceneWriter | None = None
+
+
+def _init_worker(out_dir: str, settings: SynthSettings, library: dict[str, PartSpec]) -> None:
+    global _worker
+    _worker = SceneWriter(Path(out_dir), settings, library)
+
+
+def _work(args: tuple[int, int]) -> dict:
+    assert _worker is not None
+    return _worker.write(*args)
+
+
+def generate(
+    out_dir: Path,
+    scenes: int,
+    seed: int,
+    settings: SynthSettings,
+    library: dict[str, PartSpec],
+    *,
+    workers: int = 2,
+    progress: Callable[[int], None] | None = None,
+) -> list[dict]:
+    """Render scenes 0…`scenes`-1 into `out_dir` (skipping those already written); write the manifest.
+
+    Args:
+        progress: called with the number of scenes finished since the last call (e.g. a bar's update).
+
+    Returns:
+        every scene record, in index order.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    todo = [i for i in range(scenes) if not (out_dir / f"scene_{i:05d}.json").exists()]
+    if progress is not None and scenes - len(todo):
+        progress(scenes - len(todo))
+    workers = max(1, min(workers, 2, len(todo)))
+    if todo:
+        if workers == 1:
+            writer = SceneWriter(out_dir, settings, library)
+            for i in todo:
+                writer.write(i, seed)
+                if progress is not None:
+                    progress(1)
+        else:
+            ctx = get_context("spawn")
+            with ProcessPoolExecutor(
+                max_workers=workers,
+                mp_context=ctx,
+                initializer=_init_worker,
+                initargs=(str(out_dir), settings, library),
+            ) as pool:
+                for _ in pool.map(_work, [(i, seed) for i in todo]):
+                    if progress is not None:
+                        progress(1)
+    records = [json.loads((out_dir / f"scene_{i:05d}.json").read_text()) for i in range(scenes)]
+    manifest = {
+        "generator": "sim_backend.synth_density",
+        "seed": seed,
+        "scenes": scenes,
+        "parts": list(settings.parts),
+        "random_fraction": settings.random_fraction,
+        "count_range": list(settings.count_range),
+        "sigma_per_size": SIGMA_PER_SIZE,
+        "visible_fraction_of_width2": VISIBLE_FRACTION_OF_WIDTH2,
+        "depth_unit_m": DEPTH_UNIT_M,
+        "nominal": dataclasses.asdict(settings.nominal),
+        "records": records,
+    }
+    (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    log.info("wrote %d scenes to %s", scenes, out_dir)
+    return records
+
+
+def manifest_hash(manifest_path: Path) -> str:
+    return hashlib.sha256(manifest_path.read_bytes()).hexdigest()[:16]
