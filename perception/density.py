@@ -1,0 +1,342 @@
+"""Object-density estimation for the rough stage (paper §III-B): a small U-Net on a size-normalised image.
+
+The bin holds one known part type, and the part library knows its size, so before the network
+the bin's region of the image is rescaled until that part is `TARGET_PART_PX` pixels long
+(`size_scale`). The network then always sees parts of one apparent size whatever the part,
+which is what lets it count part types it never saw in training.
+
+The network regresses `DENSITY_SCALE` × density (counts per pixel of its input); the density of
+a scene's ground truth is a Gaussian per visible part with σ = `SIGMA_PER_SIZE` × part size in
+pixels (`sim_backend.synth_density`), i.e. σ = 0.25 × 6 = 1.5 px at the network's resolution.
+Its integral is the (visible) part count.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch import nn
+
+from cell.errors import CheckpointError, PerceptionError
+from cell.geometry import project_points
+from perception.views import ContainerView
+
+log = logging.getLogger(__name__)
+
+TARGET_PART_PX = 6.0
+DENSITY_SCALE = 100.0
+SIGMA_PER_SIZE = 0.25
+CHECKPOINT_FORMAT = "twostage-density/1"
+ROI_MARGIN_PX = 16
+MAKE_ONE = "make one with `cell train density --data DIR --out models/density.pt` (see docs/density.md)"
+_MEAN, _STD = 0.5, 0.25
+
+
+def _block(c_in: int, c_out: int, groups: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, 3, padding=1, bias=False),
+        nn.GroupNorm(groups, c_out),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(c_out, c_out, 3, padding=1, bias=False),
+        nn.GroupNorm(groups, c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+class DensityUNet(nn.Module):
+    """U-Net with three downsamplings (widths base, 2·base, 4·base, 4·base) and GroupNorm.
+
+    GroupNorm rather than BatchNorm: training sees crops, inference the whole bin, and GroupNorm's
+    per-image statistics do not depend on the batch's content.
+    """
+
+    def __init__(self, base: int = 8, groups: int = 4) -> None:
+        super().__init__()
+        b = base
+        self.base, self.groups = base, groups
+        self.enc1 = _block(3, b, groups)
+        self.enc2 = _block(b, 2 * b, groups)
+        self.enc3 = _block(2 * b, 4 * b, groups)
+        self.bottom = _block(4 * b, 4 * b, groups)
+        self.dec3 = _block(8 * b, 2 * b, groups)
+        self.dec2 = _block(4 * b, b, groups)
+        self.dec1 = _block(2 * b, b, groups)
+        self.head = nn.Conv2d(b, 1, 1)
+        self.pool = nn.MaxPool2d(2)
+
+    @staticmethod
+    def _up(x: torch.Tensor) -> torch.Tensor:
+        return nn.functional.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: N×3×H×W normalised RGB, H and W multiples of 8 → N×1×H×W scaled density."""
+        e1 = self.enc1(x)
+        e2 = self.enc2(self.pool(e1))
+        e3 = self.enc3(self.pool(e2))
+        m = self.bottom(self.pool(e3))
+        d3 = self.dec3(torch.cat([self._up(m), e3], 1))
+        d2 = self.dec2(torch.cat([self._up(d3), e2], 1))
+        d1 = self.dec1(torch.cat([self._up(d2), e1], 1))
+        return self.head(d1)
+
+
+def normalise_rgb(rgb_u8: np.ndarray) -> np.ndarray:
+    """uint8 H×W×3 → float32 3×H×W, roughly zero-mean unit-variance."""
+    return ((rgb_u8.astype(np.float32) / 255.0 - _MEAN) / _STD).transpose(2, 0, 1)
+
+
+def part_px_at_floor(part_size_m: float, view: ContainerView) -> float:
+    """The part's size in pixels when lying at the centre of the container's floor."""
+    rel = np.asarray(view.floor_center_m, float) - view.t_base_cam[:3, 3]
+    depth_m = float(rel @ view.t_base_cam[:3, 2])
+    if depth_m <= 0:
+        raise PerceptionError("the container's floor is behind the camera")
+    return part_size_m * view.intrinsics.fx / depth_m
+
+
+def size_scale(part_size_m: float, view: ContainerView) -> float:
+    """Image scale factor that makes the part `TARGET_PART_PX` pixels long."""
+    return TARGET_PART_PX / part_px_at_floor(part_size_m, view)
+
+
+def container_roi(view: ContainerView, margin_px: int = 0) -> tuple[int, int, int, int]:
+    """(u0, v0, u1, v1) pixel box around the container's inside, floor to rim, plus a margin."""
+    floor = view.floor_corners_base()
+    rim = floor + np.array([0.0, 0.0, view.wall_height_m])
+    uv = project_points(np.vstack([floor, rim]), view.intrinsics, view.t_base_cam)[:, :2]
+    w, h = view.intrinsics.width, view.intrinsics.height
+    u0 = int(max(0, math.floor(uv[:, 0].min()) - margin_px))
+    v0 = int(max(0, math.floor(uv[:, 1].min()) - margin_px))
+    u1 = int(min(w, math.ceil(uv[:, 0].max()) + margin_px))
+    v1 = int(min(h, math.ceil(uv[:, 1].max()) + margin_px))
+    if u1 - u0 < 8 or v1 - v0 < 8:
+        raise PerceptionError(f"the container is not in the camera's view (ROI {u0},{v0}–{u1},{v1})")
+    return u0, v0, u1, v1
+
+
+def resize_to_scale(image: np.ndarray, scale: float) -> np.ndarray:
+    h, w = image.shape[:2]
+    size = (max(8, round(w * scale)), max(8, round(h * scale)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+
+
+def splat_gaussians(
+    dots_uv: np.ndarray, shape_hw: tuple[int, int], sigma_px: float, weights: np.ndarray | None = None
+) -> np.ndarray:
+    """Density map: a normalised Gaussian (σ px) per dot; sums to the number of dots inside the image."""
+    h, w = shape_hw
+    img = np.zeros((h, w), np.float32)
+    if len(dots_uv):
+        uv = np.asarray(dots_uv, np.float64).reshape(-1, 2)
+        wts = np.ones(len(uv)) if weights is None else np.asarray(weights, np.float64)
+        # Bilinear splat so sub-pixel centres keep their mass and position.
+        u0, v0 = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        fu, fv = uv[:, 0] - u0, uv[:, 1] - v0
+        for du, dv, wgt in (
+            (0, 0, (1 - fu) * (1 - fv)),
+            (1, 0, fu * (1 - fv)),
+            (0, 1, (1 - fu) * fv),
+            (1, 1, fu * fv),
+        ):
+            uu, vv = u0 + du, v0 + dv
+            ok = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+            np.add.at(img, (vv[ok], uu[ok]), (wgt * wts)[ok].astype(np.float32))
+    k = int(math.ceil(3.5 * sigma_px)) * 2 + 1
+    return cv2.GaussianBlur(img, (k, k), sigma_px, borderType=cv2.BORDER_CONSTANT)
+
+
+@dataclass(frozen=True)
+class DensityResult:
+    """A density estimate of the container's region.
+
+    Attributes:
+        density: float32 counts per pixel at the network's resolution over the ROI (sums to `count`).
+        count: estimated number of (visible) parts.
+        roi: (u0, v0, u1, v1) of the full frame that `density` covers.
+        scale: network pixels per frame pixel.
+    """
+
+    density: np.ndarray
+    count: float
+    roi: tuple[int, int, int, int]
+    scale: float
+
+    def net_to_frame(self, u_net: np.ndarray, v_net: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Frame pixel coordinates of network pixel centres."""
+        sx = (self.roi[2] - self.roi[0]) / self.density.shape[1]
+        sy = (self.roi[3] - self.roi[1]) / self.density.shape[0]
+        return self.roi[0] + (np.asarray(u_net) + 0.5) * sx - 0.5, self.roi[1] + (
+            np.asarray(v_net) + 0.5
+        ) * sy - 0.5
+
+    def frame_density(self, shape_hw: tuple[int, int]) -> np.ndarray:
+        """Counts per frame pixel over the whole frame (zero outside the ROI); sums to `count`."""
+        u0, v0, u1, v1 = self.roi
+        out = np.zeros(shape_hw, np.float32)
+        patch = cv2.resize(self.density, (u1 - u0, v1 - v0), interpolation=cv2.INTER_LINEAR)
+        total = float(patch.sum())
+        if abs(total) > 1e-9:
+            patch *= self.count / total
+        out[v0:v1, u0:u1] = patch
+        return out
+
+
+class DensityModel:
+    """A trained density network and its metadata, ready for inference on one device."""
+
+    def __init__(self, net: DensityUNet, meta: dict[str, Any], device: str = "cpu") -> None:
+        self.net = net.to(device).eval().to(memory_format=torch.channels_last)
+        self.meta = meta
+        self.device = device
+
+    @property
+    def target_part_px(self) -> float:
+        return float(self.meta.get("target_part_px", TARGET_PART_PX))
+
+    def predict_net(self, rgb_net_u8: np.ndarray) -> np.ndarray:
+        """Counts per pixel for an image already at the network's (size-normalised) scale."""
+        h, w = rgb_net_u8.shape[:2]
+        ph, pw = (-h) % 8, (-w) % 8
+        img = cv2.copyMakeBorder(rgb_net_u8, 0, ph, 0, pw, cv2.BORDER_REPLICATE) if ph or pw else rgb_net_u8
+        x = torch.from_numpy(normalise_rgb(img))[None].to(self.device)
+        x = x.contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            out = self.net(x)[0, 0, :h, :w].float().cpu().numpy()
+        return out / DENSITY_SCALE
+
+    def predict(self, rgb: np.ndarray, view: ContainerView, part_size_m: float) -> DensityResult:
+        """Density over the container's region of a full frame, for parts `part_size_m` long."""
+        if (
+            rgb.ndim != 3
+            or rgb.shape[2] != 3
+            or rgb.shape[:2] != (view.intrinsics.height, view.intrinsics.width)
+        ):
+            raise PerceptionError(
+                f"expected an RGB frame of {view.intrinsics.height}×{view.intrinsics.width}×3,"
+                f" got {rgb.shape}"
+            )
+        scale = self.target_part_px / part_px_at_floor(part_size_m, view)
+        margin = int(math.ceil(ROI_MARGIN_PX / scale))
+        u0, v0, u1, v1 = container_roi(view, margin)
+        net_img = resize_to_scale(np.ascontiguousarray(rgb[v0:v1, u0:u1]), scale)
+        density = self.predict_net(net_img)
+        return DensityResult(density=density, count=float(density.sum()), roi=(u0, v0, u1, v1), scale=scale)
+
+
+def save_checkpoint(path: Path, net: DensityUNet, meta: dict[str, Any]) -> None:
+    """Write the weights (fp16, to keep the committed file small) and metadata."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {
+        k: v.detach().cpu().half() if v.is_floating_point() else v.cpu() for k, v in net.state_dict().items()
+    }
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "arch": {"base": net.base, "groups": net.groups},
+        "state_dict": state,
+        "meta": {
+            "target_part_px": TARGET_PART_PX,
+            "density_scale": DENSITY_SCALE,
+            "sigma_per_size": SIGMA_PER_SIZE,
+            **meta,
+        },
+    }
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+
+
+def load_checkpoint(path: Path | str, device: str = "cpu") -> DensityModel:
+    """Load a checkpoint written by `save_checkpoint`.
+
+    Raises:
+        CheckpointError: the file is missing, unreadable, not a density checkpoint, or its weights
+            do not fit the architecture it names. The message names the command that makes one.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no density checkpoint there; {MAKE_ONE}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a damaged file
+        raise CheckpointError(f"{path}: unreadable ({type(exc).__name__}); {MAKE_ONE}") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise CheckpointError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint (found {found!r}); {MAKE_ONE}")
+    meta = payload.get("meta", {})
+    if float(meta.get("density_scale", -1)) != DENSITY_SCALE:
+        raise CheckpointError(
+            f"{path}: density scale {meta.get('density_scale')} differs from this code's"
+            f" {DENSITY_SCALE}; {MAKE_ONE}"
+        )
+    try:
+        arch = payload["arch"]
+        net = DensityUNet(base=int(arch["base"]), groups=int(arch["groups"]))
+        net.load_state_dict(
+            {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+        )
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: weights do not match the network ({exc}); {MAKE_ONE}") from None
+    return DensityModel(net, meta, device)
+
+
+def nominal_bin_view() -> ContainerView:
+    """The bin as seen by the bin camera of `config/cell.yaml` (for benchmarks and defaults)."""
+    from cell.config import load_config
+
+    repo = Path(__file__).resolve().parents[1]
+    cfg = load_config(repo / "config" / "sim.yaml").config
+    cam = cfg.cameras["bin_camera"]
+    b = cfg.geometry.bin
+    return ContainerView(
+        intrinsics=cam.intrinsics.to_intrinsics(),
+        t_base_cam=cam.t_base_cam,
+        floor_center_m=tuple(b.floor_center_m),
+        inner_size_m=tuple(b.inner_size_m),
+        wall_height_m=b.wall_height_m,
+    )
+
+
+def bench_density_ms(
+    model: DensityModel | None = None,
+    *,
+    part_size_m: float = 0.00635,
+    repeats: int = 20,
+    threads: int = 2,
+    view: ContainerView | None = None,
+) -> dict[str, float]:
+    """Wall time of `DensityModel.predict` on a 640×480 frame: crop, rescale, network, read-back.
+
+    The default part size is the library's smallest part (M3 nut, 6.35 mm), whose rescale makes
+    the network's input largest: the worst case.
+
+    Returns:
+        {"density_ms": median, "density_p90_ms": 90th percentile, "input_px": W×H of the network input}.
+    """
+    torch.set_num_threads(threads)
+    if model is None:
+        repo = Path(__file__).resolve().parents[1]
+        model = load_checkpoint(repo / "models" / "density.pt")
+    view = view or nominal_bin_view()
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 255, (view.intrinsics.height, view.intrinsics.width, 3), dtype=np.uint8)
+    for _ in range(3):
+        res = model.predict(frame, view, part_size_m)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = model.predict(frame, view, part_size_m)
+        times.append((time.perf_counter() - t0) * 1000.0)
+    return {
+        "density_ms": float(np.median(times)),
+        "density_p90_ms": float(np.percentile(times, 90)),
+        "input_px": float(res.density.shape[0] * res.density.shape[1]),
+        "threads": float(threads),
+    }

@@ -1,0 +1,399 @@
+"""Training and evaluation of the density U-Net on scenes from `sim_backend.synth_density`.
+
+Each scene's bin region is cropped and rescaled once (its part `TARGET_PART_PX` long), then every
+step samples crops with a random affine (any rotation, scale 0.8–1.25, flips), colour jitter,
+gamma, blur and Gaussian noise (paper §III-B); the GT density is re-splatted from the
+transformed dots with σ scaled alike, so the count is exact under every augmentation.
+
+Loss: eq. 2's per-pixel MSE on `DENSITY_SCALE` × density, plus `COUNT_WEIGHT` × the squared
+relative count error of each crop (counts are what the rough stage uses). The saved weights are
+an exponential moving average of the trained ones.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from cell.errors import PerceptionError
+from cell.hal import Intrinsics
+from perception.density import (
+    DENSITY_SCALE,
+    SIGMA_PER_SIZE,
+    TARGET_PART_PX,
+    DensityModel,
+    DensityUNet,
+    container_roi,
+    normalise_rgb,
+    part_px_at_floor,
+    resize_to_scale,
+    save_checkpoint,
+    splat_gaussians,
+)
+from perception.views import ContainerView
+
+log = logging.getLogger(__name__)
+
+COUNT_WEIGHT = 2.0
+TRAIN_MARGIN_PX = 40
+SYNTH_COMMAND = "cell synth density --out DIR --scenes N --seed S"
+
+
+@dataclass
+class Scene:
+    """One scene, cropped to its bin and rescaled to the network's scale."""
+
+    stem: str
+    part: str
+    image: np.ndarray
+    dots: np.ndarray
+    bin_box: tuple[float, float, float, float]
+    count: int
+
+
+def scene_view(record: dict[str, Any]) -> ContainerView:
+    """The bin as the scene's camera saw it (from its manifest record)."""
+    i = record["intrinsics"]
+    return ContainerView(
+        intrinsics=Intrinsics(i["width"], i["height"], i["fx"], i["fy"], i["cx"], i["cy"]),
+        t_base_cam=np.array(record["t_base_cam"]),
+        floor_center_m=tuple(record["floor_center_m"]),
+        inner_size_m=tuple(record["bin_inner_size_m"]),
+        wall_height_m=record["bin_wall_height_m"],
+    )
+
+
+def read_manifest(data_dir: Path) -> tuple[dict[str, Any], str]:
+    path = data_dir / "manifest.json"
+    if not path.is_file():
+        raise PerceptionError(f"{path}: no manifest; render the scenes first with `{SYNTH_COMMAND}`")
+    raw = path.read_bytes()
+    return json.loads(raw), hashlib.sha256(raw).hexdigest()[:16]
+
+
+def load_scene(data_dir: Path, record: dict[str, Any], margin_px: int = TRAIN_MARGIN_PX) -> Scene:
+    """Crop a scene around its bin (plus `margin_px` network pixels) at the network's scale."""
+    rgb = cv2.cvtColor(cv2.imread(str(data_dir / f"{record['stem']}_rgb.png")), cv2.COLOR_BGR2RGB)
+    with np.load(data_dir / f"{record['stem']}.npz") as z:
+        dots = z["dots_uv"][z["visible"]].astype(np.float64)
+    view = scene_view(record)
+    scale = TARGET_PART_PX / part_px_at_floor(record["size_m"], view)
+    u0, v0, u1, v1 = container_roi(view, int(math.ceil(margin_px / scale)))
+    image = resize_to_scale(np.ascontiguousarray(rgb[v0:v1, u0:u1]), scale)
+    sx, sy = image.shape[1] / (u1 - u0), image.shape[0] / (v1 - v0)
+    dots_net = np.stack([(dots[:, 0] - u0 + 0.5) * sx - 0.5, (dots[:, 1] - v0 + 0.5) * sy - 0.5], 1)
+    bu0, bv0, bu1, bv1 = container_roi(view, 0)
+    box = ((bu0 - u0) * sx, (bv0 - v0) * sy, (bu1 - u0) * sx, (bv1 - v0) * sy)
+    return Scene(record["stem"], record["part"], image, dots_net.reshape(-1, 2), box, len(dots))
+
+
+def _jitter_colour(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    x = img.astype(np.float32) / 255.0
+    if rng.random() < 0.3:
+        x = x[..., rng.permutation(3)]
+    x = x * rng.uniform(0.75, 1.25, 3) + rng.uniform(-0.08, 0.08)
+    mean = x.mean()
+    x = (x - mean) * rng.uniform(0.7, 1.3) + mean
+    x = np.clip(x, 0.0, 1.0) ** rng.uniform(0.7, 1.4)
+    if rng.random() < 0.2:
+        x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.3, 1.0))
+    x = x + rng.normal(0.0, rng.uniform(0.0, 0.03), x.shape)
+    return np.clip(x * 255.0, 0, 255).astype(np.uint8)
+
+
+def sample_crop(scene: Scene, crop_px: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """One augmented crop: (uint8 crop×crop×3, float32 crop×crop scaled density)."""
+    zoom = math.exp(rng.uniform(math.log(0.8), math.log(1.25)))
+    angle = rng.uniform(0.0, 360.0)
+    bu0, bv0, bu1, bv1 = scene.bin_box
+    centre = (rng.uniform(bu0, bu1), rng.uniform(bv0, bv1))
+    m = cv2.getRotationMatrix2D(centre, angle, zoom)
+    m[:, 2] += np.array([crop_px / 2 - centre[0], crop_px / 2 - centre[1]])
+    if rng.random() < 0.5:  # mirror
+        m[0] = -m[0]
+        m[0, 2] += crop_px - 1
+    fill = tuple(int(c) for c in rng.integers(0, 255, 3))
+    img = cv2.warpAffine(
+        scene.image,
+        m,
+        (crop_px, crop_px),
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=fill,
+    )
+    dots = scene.dots @ m[:, :2].T + m[:, 2] if len(scene.dots) else scene.dots
+    density = splat_gaussians(dots, (crop_px, crop_px), SIGMA_PER_SIZE * TARGET_PART_PX * zoom)
+    return _jitter_colour(img, rng), density * DENSITY_SCALE
+
+
+def density_loss(pred: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(total, eq. 2 MSE, count term) for N×1×H×W scaled densities."""
+    mse = torch.mean((pred - gt) ** 2)
+    c_pred = pred.sum(dim=(1, 2, 3)) / DENSITY_SCALE
+    c_gt = gt.sum(dim=(1, 2, 3)) / DENSITY_SCALE
+    count = torch.mean(((c_pred - c_gt) / (c_gt + 5.0)) ** 2)
+    return mse + COUNT_WEIGHT * count, mse, count
+
+
+def evaluate_scenes(model: DensityModel, scenes: list[Scene]) -> list[dict[str, Any]]:
+    """Per scene: GT and predicted count, density MSE (× `DENSITY_SCALE`, network resolution)."""
+    out = []
+    for s in scenes:
+        pred = model.predict_net(s.image)
+        gt = splat_gaussians(s.dots, s.image.shape[:2], SIGMA_PER_SIZE * TARGET_PART_PX)
+        out.append(
+            {
+                "stem": s.stem,
+                "part": s.part,
+                "count_gt": s.count,
+                "count_pred": float(pred.sum()),
+                "mse": float(np.mean(((pred - gt) * DENSITY_SCALE) ** 2)),
+            }
+        )
+    return out
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, float]:
+    gt = np.array([r["count_gt"] for r in rows], float)
+    pred = np.array([r["count_pred"] for r in rows], float)
+    err = pred - gt
+    return {
+        "scenes": len(rows),
+        "density_mse": float(np.mean([r["mse"] for r in rows])),
+        "count_mae": float(np.mean(np.abs(err))),
+        "count_bias": float(np.mean(err)),
+        "relative_count_error": float(np.mean(np.abs(err) / np.maximum(gt, 1.0))),
+        "mean_count_gt": float(np.mean(gt)),
+    }
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    epochs: int = 14
+    crops_per_scene: int = 4
+    batch: int = 8
+    crop_px: int = 64
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    ema_decay: float = 0.995
+    base: int = 16
+    val_fraction: float = 0.1
+    seed: int = 0
+    max_minutes: float = 25.0
+    threads: int = 1
+
+
+def train(
+    data_dir: Path,
+    out_path: Path,
+    settings: TrainSettings,
+    *,
+    device: str = "cpu",
+    extra_meta: dict[str, Any] | None = None,
+    on_step: Callable[[int, int, float], None] | None = None,
+    on_epoch: Callable[[int, dict[str, float]], None] | None = None,
+) -> dict[str, Any]:
+    """Train on every scene of `data_dir` (the last `val_fraction` validate) and save a checkpoint.
+
+    Args:
+        on_step: called with (step, total steps, loss) after every step.
+        on_epoch: called with (epoch, validation summary) after every epoch.
+
+    Returns:
+        the checkpoint's metadata (includes the loss history and validation figures).
+    """
+    t_start = time.perf_counter()
+    torch.set_num_threads(settings.threads)
+    torch.manual_seed(settings.seed)
+    rng = np.random.default_rng(settings.seed)
+    manifest, digest = read_manifest(data_dir)
+    records = manifest["records"]
+    if len(records) < 2:
+        raise PerceptionError(f"{data_dir}: {len(records)} scene(s); training needs at least 2")
+    n_val = max(1, int(round(len(records) * settings.val_fraction)))
+    scenes = [load_scene(data_dir, r) for r in records]
+    train_scenes, val_scenes = scenes[:-n_val], scenes[-n_val:]
+    log.info(
+        "loaded %d training and %d validation scenes in %.1f s",
+        len(train_scenes),
+        len(val_scenes),
+        time.perf_counter() - t_start,
+    )
+
+    t_train = time.perf_counter()
+    load_min = (t_train - t_start) / 60
+    net = DensityUNet(base=settings.base).to(device)
+    ema = copy.deepcopy(net).eval()
+    for p in ema.parameters():
+        p.requires_grad_(False)
+    opt = torch.optim.AdamW(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
+    steps_per_epoch = max(1, len(train_scenes) * settings.crops_per_scene // settings.batch)
+    total = steps_per_epoch * settings.epochs
+    warmup = min(100, total // 10)
+
+    def lr_at(step: int) -> float:
+        """Warm-up, then cosine over whichever runs out first: the steps or the wall-time budget."""
+        if step < warmup:
+            return settings.lr * (step + 1) / warmup
+        elapsed = (time.perf_counter() - t_train) / 60 / max(1e-6, settings.max_minutes - load_min)
+        t = min(1.0, max((step - warmup) / max(1, total - warmup), elapsed))
+        return 1e-4 + (settings.lr - 1e-4) * 0.5 * (1 + math.cos(math.pi * t))
+
+    history: list[dict[str, float]] = []
+    losses: list[float] = []
+    step = 0
+    stopped_early = False
+    for epoch in range(settings.epochs):
+        net.train()
+        order = rng.permutation(np.repeat(np.arange(len(train_scenes)), settings.crops_per_scene))
+        for b in range(steps_per_epoch):
+            idx = order[b * settings.batch : (b + 1) * settings.batch]
+            crops = [sample_crop(train_scenes[i], settings.crop_px, rng) for i in idx]
+            x = torch.from_numpy(np.stack([normalise_rgb(c[0]) for c in crops])).to(device)
+            y = torch.from_numpy(np.stack([c[1] for c in crops])[:, None]).to(device)
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step)
+            loss, _, _ = density_loss(net(x), y)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+            opt.step()
+            decay = min(settings.ema_decay, (1 + step) / (10 + step))
+            with torch.no_grad():
+                for pe, pn in zip(ema.parameters(), net.parameters(), strict=True):
+                    pe.mul_(decay).add_(pn.detach(), alpha=1 - decay)
+            losses.append(loss.item())
+            step += 1
+            if on_step is not None:
+                on_step(step, total, losses[-1])
+            if (time.perf_counter() - t_start) / 60 > settings.max_minutes:
+                stopped_early = True
+                break
+        summary = summarise(evaluate_scenes(DensityModel(copy.deepcopy(ema), {}, device), val_scenes))
+        summary.update(
+            {"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(losses[-steps_per_epoch:]))}
+        )
+        history.append(summary)
+        log.info("epoch %d: %s", epoch + 1, json.dumps(summary))
+        if on_epoch is not None:
+            on_epoch(epoch + 1, summary)
+        if stopped_early:
+            log.warning(
+                "stopped after %.1f min (max_minutes); %d of %d steps", settings.max_minutes, step, total
+            )
+            break
+
+    meta: dict[str, Any] = {
+        "parts": manifest.get("parts", []),
+        "random_fraction": manifest.get("random_fraction"),
+        "data_manifest_sha256_16": digest,
+        "data_scenes": len(records),
+        "validation_scenes": n_val,
+        "image": {
+            "target_part_px": TARGET_PART_PX,
+            "crop_px": settings.crop_px,
+            "source_wh": [manifest["nominal"]["width"], manifest["nominal"]["height"]],
+        },
+        "settings": settings.__dict__,
+        "steps": step,
+        "stopped_early": stopped_early,
+        "train_wall_s": time.perf_counter() - t_start,
+        "loss_first_quarter": float(np.mean(losses[: max(1, len(losses) // 4)])),
+        "loss_last_quarter": float(np.mean(losses[-max(1, len(losses) // 4) :])),
+        "validation": history,
+        "device": device,
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **(extra_meta or {}),
+    }
+    save_checkpoint(out_path, ema.cpu(), meta)
+    return meta
+
+
+def evaluate(
+    model: DensityModel, data_dir: Path, *, held_out: tuple[str, ...] = (), figure_path: Path | None = None
+) -> dict[str, Any]:
+    """Table I on held-out scenes: per part type density MSE, count MAE and relative count error.
+
+    Each scene goes through `DensityModel.predict` exactly as at run time (full frame, bin ROI,
+    size-normalised by the scene's part size).
+    """
+    manifest, digest = read_manifest(data_dir)
+    seen = set(model.meta.get("parts", []))
+    rows = []
+    examples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    for rec in manifest["records"]:
+        rgb = cv2.cvtColor(cv2.imread(str(data_dir / f"{rec['stem']}_rgb.png")), cv2.COLOR_BGR2RGB)
+        with np.load(data_dir / f"{rec['stem']}.npz") as z:
+            dots = z["dots_uv"][z["visible"]].astype(np.float64)
+        view = scene_view(rec)
+        res = model.predict(rgb, view, rec["size_m"])
+        u0, v0, u1, v1 = res.roi
+        h, w = res.density.shape
+        sx, sy = w / (u1 - u0), h / (v1 - v0)
+        dn = np.stack([(dots[:, 0] - u0 + 0.5) * sx - 0.5, (dots[:, 1] - v0 + 0.5) * sy - 0.5], 1)
+        gt = splat_gaussians(dn, (h, w), SIGMA_PER_SIZE * model.target_part_px)
+        rows.append(
+            {
+                "stem": rec["stem"],
+                "part": rec["part"],
+                "count_gt": len(dots),
+                "count_pred": res.count,
+                "mse": float(np.mean(((res.density - gt) * DENSITY_SCALE) ** 2)),
+            }
+        )
+        if rec["part"] not in examples:
+            full_gt = splat_gaussians(dots, rgb.shape[:2], SIGMA_PER_SIZE * rec["part_px_at_floor"])
+            examples[rec["part"]] = (rgb, full_gt, res.frame_density(rgb.shape[:2]))
+    per_part: dict[str, Any] = {}
+    for part in sorted({r["part"] for r in rows}):
+        s = summarise([r for r in rows if r["part"] == part])
+        s["seen_in_training"] = part in seen
+        s["held_out"] = part in held_out
+        per_part[part] = s
+    unseen = [r for r in rows if r["part"] not in seen]
+    seen_rows = [r for r in rows if r["part"] in seen]
+    result: dict[str, Any] = {
+        "data": str(data_dir),
+        "data_manifest_sha256_16": digest,
+        "density_scale": DENSITY_SCALE,
+        "per_part": per_part,
+        "seen": summarise(seen_rows) if seen_rows else None,
+        "unseen": summarise(unseen) if unseen else None,
+        "unseen_parts": sorted({r["part"] for r in unseen}),
+    }
+    if figure_path is not None:
+        write_overlay(examples, figure_path)
+        result["figure"] = str(figure_path)
+    return result
+
+
+def write_overlay(examples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], path: Path) -> None:
+    """Fig. 6-style PNG: one row per part type, image | GT density | predicted density."""
+    rows = []
+    for part, (rgb, gt, pred) in sorted(examples.items()):
+        vmax = max(float(gt.max()), 1e-6)
+
+        def heat(d: np.ndarray, vmax: float = vmax) -> np.ndarray:
+            u8 = np.clip(d / vmax * 255.0, 0, 255).astype(np.uint8)
+            return cv2.cvtColor(cv2.applyColorMap(u8, cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)
+
+        row = np.hstack([rgb, heat(gt), heat(pred)])
+        row = cv2.resize(row, (row.shape[1] // 2, row.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        label = f"{part}: GT {gt.sum():.0f}  pred {pred.sum():.1f}"
+        cv2.putText(row, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 2, cv2.LINE_AA)
+        cv2.putText(row, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        rows.append(row)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
