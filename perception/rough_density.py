@@ -1,0 +1,211 @@
+"""Rough grasp points from the density U-Net: where an open gripper closing would take the most parts.
+
+The predicted density (counts per pixel) is convolved, at several closing-axis angles, with the
+open gripper's footprint seen from above:
+
+- the *gap* between the open fingers (aperture × finger width): its integral is the expected
+  number of parts the closing fingers sweep in;
+- the two *landing zones* under the fingertips (finger thickness + clearance × finger width):
+  parts there are what the fingers land on instead of reaching down, so they are penalised.
+
+Only points whose whole footprint stays `wall_clearance_m` inside the bin walls are kept. The
+fingertips descend one part size below the local top of the pile (from depth), never closer to
+the floor than `min_tip_above_floor_m`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cell.geometry import image_angle_to_base_yaw
+from cell.hal import RGBDFrame
+from perception.density import DensityModel, DensityResult, load_checkpoint
+from perception.rough import RoughGrasp
+from perception.views import ContainerView
+
+
+@dataclass(frozen=True)
+class FootprintSettings:
+    finger_thickness_m: float = 0.002
+    finger_width_m: float = 0.010
+    landing_clearance_m: float = 0.001
+    landing_penalty: float = 1.0
+    wall_clearance_m: float = 0.004
+    angles: int = 6
+    descend_part_sizes: float = 1.0
+    min_tip_above_floor_m: float = 0.001
+    min_expected_count: float = 0.3
+
+
+def _rect_kernel(
+    mpp: float, half_len_m: float, half_wid_m: float, offset_m: float, angle_rad: float, half_px: int
+) -> np.ndarray:
+    """Fraction of each pixel covered by a rectangle (centred `offset_m` along the axis), supersampled."""
+    ss = 4
+    n = 2 * half_px + 1
+    g = (np.arange(n * ss) + 0.5) / ss - n / 2
+    xx, yy = np.meshgrid(g * mpp, g * mpp)
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    along = xx * c + yy * s - offset_m
+    across = -xx * s + yy * c
+    inside = (np.abs(along) <= half_len_m) & (np.abs(across) <= half_wid_m)
+    return inside.reshape(n, ss, n, ss).mean(axis=(1, 3)).astype(np.float32)
+
+
+def footprint_kernels(
+    metres_per_px: float, aperture_m: float, angle_rad: float, fp: FootprintSettings
+) -> tuple[np.ndarray, np.ndarray]:
+    """(gap, landing) coverage kernels for a closing axis at `angle_rad` in the image."""
+    land_len = fp.finger_thickness_m + 2 * fp.landing_clearance_m
+    reach = aperture_m / 2 + land_len
+    half_px = int(math.ceil(math.hypot(reach, fp.finger_width_m / 2) / metres_per_px)) + 1
+    gap = _rect_kernel(metres_per_px, aperture_m / 2, fp.finger_width_m / 2, 0.0, angle_rad, half_px)
+    off = aperture_m / 2 + land_len / 2
+    land = _rect_kernel(metres_per_px, land_len / 2, fp.finger_width_m / 2, off, angle_rad, half_px)
+    land += _rect_kernel(metres_per_px, land_len / 2, fp.finger_width_m / 2, -off, angle_rad, half_px)
+    return gap, land
+
+
+def _floor_xy(view: ContainerView, u: np.ndarray, v: np.ndarray, z_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Base-frame x, y where the rays through frame pixels (u, v) meet the plane z = `z_m`."""
+    intr = view.intrinsics
+    rays = (
+        np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], -1)
+        @ view.t_base_cam[:3, :3].T
+    )
+    origin = view.t_base_cam[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (z_m - origin[2]) / rays[..., 2]
+    return origin[0] + s * rays[..., 0], origin[1] + s * rays[..., 1]
+
+
+def plan_from_density(
+    res: DensityResult,
+    depth_m: np.ndarray | None,
+    view: ContainerView,
+    *,
+    part_size_m: float,
+    open_aperture_m: float,
+    max_candidates: int = 5,
+    settings: FootprintSettings | None = None,
+) -> list[RoughGrasp]:
+    """Rough grasps, best first, from a density estimate (a pure function of arrays)."""
+    fp = settings or FootprintSettings()
+    dens = res.density.astype(np.float32)
+    h, w = dens.shape
+    rel = np.asarray(view.floor_center_m, float) - view.t_base_cam[:3, 3]
+    depth_floor_m = float(rel @ view.t_base_cam[:3, 2])
+    mpp = depth_floor_m / view.intrinsics.fx / res.scale
+
+    u_net, v_net = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+    u_fr, v_fr = res.net_to_frame(u_net, v_net)
+    x, y = _floor_xy(view, u_fr, v_fr, view.floor_z_m + part_size_m)
+    cx, cy, _ = view.floor_center_m
+    reach_len = open_aperture_m / 2 + fp.finger_thickness_m + fp.wall_clearance_m
+    reach_wid = fp.finger_width_m / 2 + fp.wall_clearance_m
+
+    best_score = np.full((h, w), -np.inf, np.float32)
+    best_count = np.zeros((h, w), np.float32)
+    best_angle = np.zeros((h, w), np.float32)
+    for k in range(fp.angles):
+        a = math.pi * k / fp.angles
+        gap, land = footprint_kernels(mpp, open_aperture_m, a, fp)
+        e_gap = cv2.filter2D(dens, -1, gap, borderType=cv2.BORDER_CONSTANT)
+        e_land = cv2.filter2D(dens, -1, land, borderType=cv2.BORDER_CONSTANT)
+        score = e_gap - fp.landing_penalty * e_land
+        yaw = image_angle_to_base_yaw(a, view.t_base_cam)
+        c, s = abs(math.cos(yaw)), abs(math.sin(yaw))
+        hx, hy = c * reach_len + s * reach_wid, s * reach_len + c * reach_wid
+        ok = (np.abs(x - cx) <= view.inner_size_m[0] / 2 - hx) & (
+            np.abs(y - cy) <= view.inner_size_m[1] / 2 - hy
+        )
+        score = np.where(ok, score, -np.inf)
+        better = score > best_score
+        best_score = np.where(better, score, best_score)
+        best_count = np.where(better, e_gap, best_count)
+        best_angle = np.where(better, a, best_angle)
+
+    heights = view.height_above_floor_m(depth_m) if depth_m is not None else None
+    nms_px = max(1, int(round(open_aperture_m / 2 / mpp)))
+    work = best_score.copy()
+    out: list[RoughGrasp] = []
+    while len(out) < max_candidates:
+        idx = int(np.argmax(work))
+        vi, ui = divmod(idx, w)
+        if not np.isfinite(work[vi, ui]) or best_count[vi, ui] < fp.min_expected_count:
+            break
+        work[max(0, vi - nms_px) : vi + nms_px + 1, max(0, ui - nms_px) : ui + nms_px + 1] = -np.inf
+        u, v = float(u_fr[vi, ui]), float(v_fr[vi, ui])
+        top_m = 0.0
+        if heights is not None:
+            r = max(2, int(round(open_aperture_m / 2 / (mpp * res.scale))))
+            ui0, vi0 = int(round(u)), int(round(v))
+            win = heights[max(0, vi0 - r) : vi0 + r + 1, max(0, ui0 - r) : ui0 + r + 1]
+            win = win[(win > 0) & (win < view.wall_height_m + 0.05)]
+            top_m = float(np.percentile(win, 90)) if win.size else 0.0
+        tip_above = max(fp.min_tip_above_floor_m, top_m - fp.descend_part_sizes * part_size_m)
+        tip_z = view.floor_z_m + tip_above
+        gx, gy = _floor_xy(view, np.array(u), np.array(v), tip_z)
+        out.append(
+            RoughGrasp(
+                x_m=float(gx),
+                y_m=float(gy),
+                tip_z_m=float(tip_z),
+                yaw_rad=image_angle_to_base_yaw(float(best_angle[vi, ui]), view.t_base_cam),
+                expected_count=float(best_count[vi, ui]),
+                score=float(best_score[vi, ui]),
+                pixel=(u, v),
+            )
+        )
+    return out
+
+
+class DensityRoughEstimator:
+    """`RoughGraspEstimator` on the density U-Net (perception/density.py)."""
+
+    name = "density"
+
+    def __init__(
+        self,
+        model: DensityModel | None = None,
+        *,
+        checkpoint: Path | str = "models/density.pt",
+        settings: FootprintSettings | None = None,
+    ) -> None:
+        self._model = model
+        self._checkpoint = Path(checkpoint)
+        self.settings = settings or FootprintSettings()
+        self.last_result: DensityResult | None = None
+
+    @property
+    def model(self) -> DensityModel:
+        if self._model is None:
+            self._model = load_checkpoint(self._checkpoint)
+        return self._model
+
+    def propose(
+        self,
+        frame: RGBDFrame,
+        view: ContainerView,
+        *,
+        part_size_m: float,
+        open_aperture_m: float,
+        max_candidates: int = 5,
+    ) -> list[RoughGrasp]:
+        """Candidates best first; an empty list means the bin looks empty."""
+        res = self.model.predict(frame.color, view, part_size_m)
+        self.last_result = res
+        return plan_from_density(
+            res,
+            frame.depth_m,
+            view,
+            part_size_m=part_size_m,
+            open_aperture_m=open_aperture_m,
+            max_candidates=max_candidates,
+            settings=self.settings,
+        )
