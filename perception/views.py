@@ -44,13 +44,22 @@ class ContainerView:
         )
 
     def region_mask(self, margin_m: float = 0.0) -> np.ndarray:
-        """bool H×W: pixels whose ray hits the container's floor inside the walls (less a margin)."""
+        """bool H×W: pixels that see the container's floor inside the walls (less a margin).
+
+        Seen in perspective, the top of a wall closer to the image centre covers part of the
+        floor, so the floor outline at floor height is intersected with the walls' inner outline
+        at wall-top height."""
         import cv2
 
-        uv = project_points(self.floor_corners_base(margin_m), self.intrinsics, self.t_base_cam)[:, :2]
-        mask = np.zeros((self.intrinsics.height, self.intrinsics.width), np.uint8)
-        cv2.fillPoly(mask, [np.round(uv).astype(np.int32)], 1)
-        return mask.astype(bool)
+        shape = (self.intrinsics.height, self.intrinsics.width)
+        mask = np.ones(shape, bool)
+        for dz in (0.0, self.wall_height_m):
+            corners = self.floor_corners_base(margin_m) + np.array([0.0, 0.0, dz])
+            uv = project_points(corners, self.intrinsics, self.t_base_cam)[:, :2]
+            poly = np.zeros(shape, np.uint8)
+            cv2.fillPoly(poly, [np.round(uv).astype(np.int32)], 1)
+            mask &= poly.astype(bool)
+        return mask
 
     def floor_depth_m(self) -> np.ndarray:
         """float32 H×W: the depth each pixel would read on the (infinite) floor plane."""
