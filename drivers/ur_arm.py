@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
@@ -157,14 +158,24 @@ class URArm:
             try:
                 if rtde_c.isConnected():
                     rtde_c.stopScript()
-                rtde_c.disconnect()
             except SDK_ERRORS as exc:
-                log.warning("%s: closing RTDE control: %s", self.name, exc)
-        if rtde_r is not None:
-            try:
-                rtde_r.disconnect()
-            except SDK_ERRORS as exc:
-                log.warning("%s: closing RTDE receive: %s", self.name, exc)
+                log.warning("%s: stopping the control script: %s", self.name, exc)
+        # Each disconnect sleeps 0.5 s inside ur_rtde (with the GIL released): do both at once.
+        closers = [
+            threading.Thread(target=self._disconnect, args=(obj, what), daemon=True)
+            for obj, what in ((rtde_c, "control"), (rtde_r, "receive"))
+            if obj is not None
+        ]
+        for t in closers:
+            t.start()
+        for t in closers:
+            t.join(30.0)
+
+    def _disconnect(self, interface: Any, what: str) -> None:
+        try:
+            interface.disconnect()
+        except SDK_ERRORS as exc:
+            log.warning("%s: closing RTDE %s: %s", self.name, what, exc)
 
     def __enter__(self) -> URArm:
         self.connect()
