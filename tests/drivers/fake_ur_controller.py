@@ -499,9 +499,11 @@ def main() -> None:
     logging.getLogger("fake_ur").warning(
         "listening on %s: RTDE %d, dashboard %d, script %d", args.host, RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT
     )
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(SystemExit(0)))
-    while True:
-        time.sleep(3600)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    while not stop.wait(0.2):
+        pass
 
 
 if __name__ == "__main__":
