@@ -139,11 +139,13 @@ def _grid(reach_px: float, half_w_px: float) -> tuple[np.ndarray, np.ndarray]:
 
 def _principal_axes(xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, float]:
     """Unit principal axis p (u, v) and the ratio of the standard deviations (≥ 1)."""
-    cov = np.cov(np.stack([xs, ys]).astype(float))
-    evals, evecs = np.linalg.eigh(cov)
-    p = evecs[:, 1]
-    ratio = math.sqrt(max(evals[1], 1e-9) / max(evals[0], 1e-9))
-    return p / np.linalg.norm(p), ratio
+    dx, dy = xs - xs.mean(), ys - ys.mean()
+    sxx, syy, sxy = float(dx @ dx), float(dy @ dy), float(dx @ dy)
+    # Closed form for the 2×2 covariance: the major axis is at ½·atan2(2sxy, sxx − syy).
+    angle = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    half_trace, root = (sxx + syy) / 2.0, math.hypot((sxx - syy) / 2.0, sxy)
+    ratio = math.sqrt(max(half_trace + root, 1e-9) / max(half_trace - root, 1e-9))
+    return np.array([math.cos(angle), math.sin(angle)]), ratio
 
 
 def _narrow_axis(contour: np.ndarray) -> np.ndarray:
@@ -302,16 +304,27 @@ def _grasp_instance(
         return out
 
     core_a, core_n = grid(0.0)
+    ring_a, ring_n = grid(iso_px)
+    ring_core = np.abs(ring_n) <= half_w_px
     n_cand = len(turns)
     hits, outside = np.ones(n_cand, bool), np.ones(n_cand, bool)
-    # Most parts take their first candidate: test it alone, then a few, then the rest.
+    first_crowded = True
+    # Most parts take their first candidate: test it alone (its isolation ring with it), then a
+    # few more, then the rest.
     chunks = [np.arange(1)] if base_reason != "ok" else [np.arange(1), np.arange(1, 5), np.arange(5, n_cand)]
     for sel in chunks:
         sel = sel[sel < n_cand]
         if sel.size == 0:
             break
-        within = core_a[None, :] <= (clearance_px[sel] + thickness_px)[:, None]
-        c1, c2 = sample(sel, core_a, core_n)
+        if sel[0] == 0:
+            ga, gn = ring_a, ring_n
+            within = (ring_a <= clearance_px[0] + thickness_px)[None, :] & ring_core[None, :]
+        else:
+            ga, gn = core_a, core_n
+            within = core_a[None, :] <= (clearance_px[sel] + thickness_px)[:, None]
+        c1, c2 = sample(sel, ga, gn)
+        if sel[0] == 0:
+            first_crowded = bool(((c1 & 1) != 0).any() or ((c2 & 1) != 0).any())
         hits[sel] = (((c1 & 1) != 0) & within).any(axis=1) | (((c2 & 1) != 0) & within).any(axis=1)
         outside[sel] = (((c1 & 2) != 0) & within).any(axis=1) | (((c2 & 2) != 0) & within).any(axis=1)
         if (~(hits[sel] | outside[sel])).any():
@@ -368,8 +381,9 @@ def _grasp_instance(
     half_len = max(1.0, float(np.abs(along_p).max()))
     score = math.cos(turns[k]) if aspect >= params.round_aspect else 1.0
     score += -0.1 * abs(offsets[k]) / half_len + 0.2 * inst.type_confidence
-    ring_a, ring_n = grid(iso_px)
-    crowded = any(((c & 1) != 0).any() for c in sample(np.array([k]), ring_a, ring_n))
+    crowded = (
+        first_crowded if k == 0 else any(((c & 1) != 0).any() for c in sample(np.array([k]), ring_a, ring_n))
+    )
     score += 0.0 if crowded else 0.3
     reach = clearance_px[k] + thickness_px
     fingers = tuple(
