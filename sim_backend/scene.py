@@ -35,6 +35,9 @@ LIFT_RANGE_M = 0.004
 LIFT_STIFFNESS_NPM = 400.0
 LIFT_PRELOAD_N = 0.8
 HOUSING_HALF_M = (0.024, 0.012, 0.015)
+# No multisampling: in Mesa's software GL 4× MSAA cost 2.4× per frame (240 vs 100 ms CPU at
+# 640×480), and it blends the id colours of segmentation renders at part edges.
+OFFSAMPLES = 0
 
 
 @dataclass(frozen=True)
@@ -256,8 +259,8 @@ def build_mjcf(
   <visual>
     <global offwidth="{w_max}" offheight="{h_max}"/>
     <map znear="0.01" zfar="4"/>
-    <quality shadowsize="0"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0.1 0.1 0.1"/>
+    <quality shadowsize="0" offsamples="{OFFSAMPLES}"/>
+    <headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3" specular="0.1 0.1 0.1"/>
   </visual>
   <default>
     <geom condim="3" friction="0.4 0.005 0.0001"/>
@@ -275,7 +278,7 @@ def build_mjcf(
              rgb1="0.32 0.33 0.35" rgb2="0.28 0.29 0.31"/>
     <material name="ground_mat" texture="grid" texrepeat="8 8" reflectance="0"/>
     <material name="bin_mat" rgba="0.16 0.30 0.52 1"/>
-    <material name="tray_mat" rgba="0.86 0.86 0.84 1"/>
+    <material name="tray_mat" rgba="0.12 0.13 0.15 1"/>
     <material name="place_mat" rgba="0.25 0.55 0.30 1"/>
     <material name="shelf_mat" rgba="0.2 0.2 0.2 1"/>
     <material name="finger_mat" rgba="0.95 0.45 0.12 1"/>
@@ -283,7 +286,7 @@ def build_mjcf(
     {"".join(assets)}
   </asset>
   <worldbody>
-    <light name="top" directional="true" pos="0.45 0 1.5" dir="0 0 -1" diffuse="0.6 0.6 0.6"
+    <light name="top" directional="true" pos="0.45 0 1.5" dir="0.2 0.3 -1" diffuse="0.5 0.5 0.5"
            castshadow="false"/>
     <geom name="ground" type="box" class="static" pos="0.45 0 {GROUND_Z_M - 0.05}" size="1 1 0.05"
           material="ground_mat"/>

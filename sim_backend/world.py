@@ -236,6 +236,77 @@ class PneumaticFingers:
         return (self.aperture_for(st.pressure_kpa) - self.neutral_aperture_m) / 2.0
 
 
+# --------------------------------------------------------------------------- rendering
+
+
+class CameraRenderer:
+    """One offscreen GL context per camera, reused for every frame (creating one is slow).
+
+    Colour and depth come from a single render pass (MuJoCo's `Renderer` renders twice for
+    the two); segmentation is a separate pass with MuJoCo's id colours."""
+
+    def __init__(self, model: mujoco.MjModel, camera_id: int, width: int, height: int) -> None:
+        self.model = model
+        self.width, self.height = width, height
+        self._gl = mujoco.GLContext(width, height)
+        self._gl.make_current()
+        self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
+        self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._scene = mujoco.MjvScene(model, maxgeom=max(1000, 2 * model.ngeom))
+        self._option = mujoco.MjvOption()
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = camera_id
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._rgb = np.empty((height, width, 3), dtype=np.uint8)
+        self._depth = np.empty((height, width), dtype=np.float32)
+        extent = model.stat.extent
+        near = np.float32(model.vis.map.znear * extent)
+        far = np.float32(model.vis.map.zfar * extent)
+        # Reverse-Z (mjDEPTH_ZEROFAR) back to metric z-depth, as mujoco.Renderer does it.
+        c = -(far + near) / (far - near)
+        d = -(np.float32(2) * far * near) / (far - near)
+        self._c = float(np.float32(-0.5) * c - np.float32(0.5))
+        self._d = float(np.float32(-0.5) * d)
+
+    def _render(self, data: mujoco.MjData, segmentation: bool) -> None:
+        self._gl.make_current()
+        mujoco.mjv_updateScene(
+            self.model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene
+        )
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = segmentation
+        self._scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = segmentation
+        mujoco.mjr_render(self._rect, self._scene, self._ctx)
+
+    def rgbd(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """Colour (uint8 RGB) and z-depth (float32 m), from one pass."""
+        self._render(data, segmentation=False)
+        mujoco.mjr_readPixels(self._rgb, self._depth, self._rect, self._ctx)
+        depth = (self._d / (self._depth.astype(np.float64) + self._c)).astype(np.float32)
+        return np.flipud(self._rgb).copy(), np.flipud(depth).copy()
+
+    def segmentation(self, data: mujoco.MjData) -> np.ndarray:
+        """H×W×2 int32 (object id, object type); (-1, -1) for background."""
+        self._render(data, segmentation=True)
+        mujoco.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
+        img = self._rgb.astype(np.uint32)
+        segid = img[..., 0] + img[..., 1] * 256 + img[..., 2] * 65536
+        n = self._scene.ngeom
+        lut = np.full((n + 1, 2), -1, dtype=np.int32)
+        for g in self._scene.geoms[:n]:
+            if g.segid != -1:
+                lut[g.segid + 1] = (g.objid, g.objtype)
+        return np.flipud(lut[np.minimum(segid, n)]).copy()
+
+    def close(self) -> None:
+        if self._gl is not None:
+            self._gl.make_current()
+            self._ctx.free()
+            self._gl.free()
+            self._gl = None
+
+
 # --------------------------------------------------------------------------- the world
 
 
@@ -288,7 +359,7 @@ class SimWorld:
         self._time_debt_s = 0.0
         self._phys = config.sim.physics
         self._big_island_mode = False
-        self._renderers: dict[str, mujoco.Renderer] = {}
+        self._renderers: dict[str, CameraRenderer] = {}
         self._ids = self._lookup_ids()
         self.in_use = np.zeros(len(layout.pool), dtype=bool)
         home = Pose.from_list(config.geometry.home_pose)
@@ -630,38 +701,24 @@ class SimWorld:
 
     # ------------------------------------------------------------------ rendering
 
-    def renderer(self, camera_name: str) -> mujoco.Renderer:
+    def renderer(self, camera_name: str) -> CameraRenderer:
         """The one renderer of a camera (creating a renderer is slow; reuse it)."""
         if camera_name not in self._ids.cameras:
             raise ConfigError(f"unknown camera '{camera_name}'; known: {', '.join(self._ids.cameras)}")
         r = self._renderers.get(camera_name)
         if r is None:
             intr = self.config.cameras[camera_name].intrinsics  # type: ignore[index]
-            r = mujoco.Renderer(self.model, height=intr.height, width=intr.width)
+            r = CameraRenderer(self.model, self._ids.cameras[camera_name], intr.width, intr.height)
             self._renderers[camera_name] = r
         return r
 
     def render_rgbd(self, camera_name: str) -> tuple[np.ndarray, np.ndarray]:
         """Colour (uint8 RGB) and z-depth (float32 m) from a camera."""
-        r = self.renderer(camera_name)
-        r.update_scene(self.data, camera=camera_name)
-        rgb = r.render()
-        r.enable_depth_rendering()
-        try:
-            depth = r.render()
-        finally:
-            r.disable_depth_rendering()
-        return rgb, depth
+        return self.renderer(camera_name).rgbd(self.data)
 
     def render_segmentation(self, camera_name: str) -> np.ndarray:
         """H×W×2 int32 (object id, object type) from MuJoCo's segmentation rendering."""
-        r = self.renderer(camera_name)
-        r.update_scene(self.data, camera=camera_name)
-        r.enable_segmentation_rendering()
-        try:
-            return r.render()
-        finally:
-            r.disable_segmentation_rendering()
+        return self.renderer(camera_name).segmentation(self.data)
 
     def close(self) -> None:
         for r in self._renderers.values():
