@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import statistics
 import time
 from collections.abc import Sequence
@@ -76,6 +77,7 @@ class GraspParams:
     tip_below_floor_m: float = 0.0005
     round_aspect: float = 1.3
     max_match_d2: float = 4.0
+    max_tilt_deg: float = 12.0
     angle_step_deg: float = 15.0
     max_turn_elongated_deg: float = 30.0
     shift_fraction: float = 0.2
@@ -275,6 +277,8 @@ def _grasp_instance(
         base_reason = (
             f"shape fits {inst.part_type} only loosely (d² {inst.match_distance2:.1f}): may be several parts"
         )
+    elif inst.tilt_rad > math.radians(params.max_tilt_deg):
+        base_reason = f"part tilted {math.degrees(inst.tilt_rad):.0f}°: leaning on another part"
     elif inst.height_m > gcfg.finger_length_m:
         base_reason = f"part {inst.height_m * 1e3:.1f} mm tall: taller than the fingers"
 
@@ -485,7 +489,9 @@ def bench_fine_detect_ms(
 
     Without `frame`, draws a synthetic 640×480 depth frame (`perception.part_types.
     synthetic_tray_frame`) of `n_parts` library parts scattered on the tray of
-    `config/cell.yaml`. Reports the median (and best, p90) over `repeats` after one warm-up.
+    `config/cell.yaml`. Reports the wall-clock median (and best, p90) over `repeats` after one
+    warm-up, the median CPU time of this process, and the machine's load average (on a shared
+    machine wall time grows with the load; CPU time much less).
     """
     from perception.part_types import PartClassifier, synthetic_tray_frame
     from perception.segmentation import segment
@@ -500,19 +506,24 @@ def bench_fine_detect_ms(
     classifier = PartClassifier(library)
     seg_ms: list[float] = []
     total_ms: list[float] = []
+    cpu_ms: list[float] = []
     n_inst = n_feasible = 0
+    load_before = os.getloadavg()[0]
     for k in range(repeats + 1):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         seg = segment(frame, view, library, classifier=classifier)
         t1 = time.perf_counter()
         grasps = detect_grasps(frame, view, seg, gripper, gripper_config, library)
         t2 = time.perf_counter()
+        c2 = time.process_time()
         if k == 0:
             n_inst = len(seg.instances)
             n_feasible = sum(g.feasible for g in grasps)
             continue
         seg_ms.append((t1 - t0) * 1e3)
         total_ms.append((t2 - t0) * 1e3)
+        cpu_ms.append((c2 - c0) * 1e3)
     ordered = sorted(total_ms)
     return {
         "fine_detect_ms": statistics.median(total_ms),
@@ -520,6 +531,10 @@ def bench_fine_detect_ms(
         "fine_detect_p90_ms": ordered[int(0.9 * (len(ordered) - 1))],
         "segment_ms": statistics.median(seg_ms),
         "grasps_ms": statistics.median(t - s for t, s in zip(total_ms, seg_ms, strict=True)),
+        # CPU time of this process: what the code costs when the machine's cores are shared.
+        "fine_detect_cpu_ms": statistics.median(cpu_ms),
+        "load_average_1min": round(max(load_before, os.getloadavg()[0]), 2),
+        "cpus": os.cpu_count() or 0,
         "n_parts": n_parts,
         "instances": n_inst,
         "feasible": n_feasible,

@@ -59,6 +59,8 @@ class Instance:
         type_confidence: posterior of `part_type` over the library (0 when None).
         centre_base_m: (x, y, z) of the part's centre in the base frame: the centroid's ray
             intersected with the plane at half the part's height.
+        tilt_rad: slope of the plane fitted to the heights inside the mask: about 0 for a part
+            lying flat (domes of rolled pins are symmetric), large for one leaning on another.
         descriptor: the measured silhouette length, width, height and area (mm).
         match_distance2: scaled squared distance to the matched library pose (inf without
             a library); large values mean the instance may be several parts.
@@ -76,6 +78,7 @@ class Instance:
     centre_base_m: tuple[float, float, float]
     descriptor: Descriptor
     match_distance2: float
+    tilt_rad: float = 0.0
 
     def full_mask(self, shape: tuple[int, int]) -> np.ndarray:
         """The mask as a full-frame bool image of `shape` (H, W)."""
@@ -417,6 +420,12 @@ def _merge_by_library(
         seeds = [int(v) for v in np.unique(sub[blobs[sl] == b]) if v > 0]
         masks = {v: sub == v for v in seeds}
         known = {v: _describe(0, masks[v], sl, h_crop, x0, y0, view, classifier) for v in seeds}
+        if any(known[v].part_type is None for v in seeds):
+            # A part cut into several pieces (a bolt's head split in two, plus its shank).
+            whole = _describe(0, blobs[sl] == b, sl, h_crop, x0, y0, view, classifier)
+            if whole.part_type is not None and whole.match_distance2 <= _SPLIT_MAX_D2:
+                sub[blobs[sl] == b] = seeds[0]
+                continue
         changed = True
         while changed:
             changed = False
@@ -476,6 +485,24 @@ def _split_by_library(
     return None
 
 
+def _tilt_rad(sub: np.ndarray, h: np.ndarray, m_per_px: float) -> float:
+    """Tilt of the least-squares plane through the heights of the mask's interior."""
+    inner = cv2.erode(sub.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    if inner.sum() < 6:
+        return 0.0
+    ys, xs = np.nonzero(inner)
+    z = h[ys, xs].astype(float)
+    du, dv, dz = xs - xs.mean(), ys - ys.mean(), z - z.mean()
+    suu, svv, suv = du @ du, dv @ dv, du @ dv
+    det = suu * svv - suv * suv
+    if det <= 1e-9:
+        return 0.0
+    suz, svz = du @ dz, dv @ dz
+    a = (svv * suz - suv * svz) / det
+    b = (suu * svz - suv * suz) / det
+    return math.atan(math.hypot(a, b) / m_per_px)
+
+
 def _describe(
     idx: int,
     sub: np.ndarray,
@@ -514,6 +541,7 @@ def _describe(
         part_type, conf, d2 = None, 0.0, math.inf
     centre = pixel_to_plane(cu, cv_, view.floor_z_m + height / 2.0, view.intrinsics, view.t_base_cam)
     return Instance(
+        tilt_rad=_tilt_rad(sub, h_crop[sl], mm_per_px * 1e-3),
         index=idx,
         bbox_px=(ox + x0, oy + y0, sub.shape[1], sub.shape[0]),
         mask=sub,

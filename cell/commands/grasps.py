@@ -11,6 +11,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from cell.cli import bench_app, console, eval_app
+from cell.errors import CellError
 
 log = logging.getLogger(__name__)
 _SIM_CONFIG = Path("config/sim.yaml")
@@ -77,16 +78,21 @@ def bench_perception(
     else:
         figures = dict(bench_fine_detect_ms(parts, repeats))
     try:
-        from perception.density import bench_density_ms  # type: ignore[attr-defined]
+        from perception.density import bench_density_ms
     except ImportError:
         log.info("perception.density.bench_density_ms is not available: density_ms skipped")
     else:
-        figures["density_ms"] = bench_density_ms()
+        try:
+            figures.update(bench_density_ms())
+        except CellError as exc:
+            figures["density_ms"] = None
+            figures["density_skipped"] = str(exc)
     if json_out:
         typer.echo(json.dumps(figures, indent=2))
     else:
         for key, value in figures.items():
-            console.print(f"{key:>22}: {value:.2f}" if isinstance(value, float) else f"{key:>22}: {value}")
+            text = f"{value:.2f}" if isinstance(value, float) else str(value)
+            console.print(f"{key:>22}: {text}")
 
 
 def _bench_on_sim_frame(config: Path, parts: int, repeats: int) -> dict[str, Any]:

@@ -329,6 +329,8 @@ def _score_scene(
     speeds: Speeds,
     tick_s: float,
     tally: _Tally,
+    *,
+    scene: int,
 ) -> dict[str, Any]:
     world = cell.world
     assert world is not None
@@ -393,12 +395,16 @@ def _score_scene(
     if len(held) != 1:
         tally.failures.append(
             {
+                "scene": scene,
                 "held": len(held),
                 "part_type": best.part_type,
                 "truth": states[target].part if target in states else None,
                 "width_mm": round(best.width_m * 1e3, 2),
                 "yaw_deg": round(math.degrees(best.yaw_rad), 1),
                 "error": record.get("error"),
+                "match_d2": round(seg.instances[best.instance].match_distance2, 2),
+                "tilt_deg": round(math.degrees(seg.instances[best.instance].tilt_rad), 1),
+                "height_mm": round(seg.instances[best.instance].height_m * 1e3, 2),
             }
         )
     return record
