@@ -1,6 +1,13 @@
 """MJCF generation for the work cell: containers, cameras, the soft gripper on a carriage, and
 a fixed pool of part bodies.
 
+The gripper: two finger boxes (config.gripper thickness × width × length), each one continuous
+contact box whose bottom edge is the nail, with stiff contact parameters and priority 1 so they
+win their pairs while part–part and part–container contacts keep MuJoCo's defaults. Each finger
+has a slide along the closing axis (the carriage's local x) driven by a position actuator, and a
+passive vertical slide (0–4 mm, 400 N/m, 0.8 N preload) so the tips can ride on a tray floor.
+The TCP (carriage body origin) is the bottom centre of the fingertips at rest.
+
 The pool: every part type gets `pool[type]` free bodies, created once at build time (MuJoCo
 cannot add bodies to a compiled model). A body not in use is *parked*: it rests flat in its own
 slot on a shelf far below the floor (z = `PARK_Z_M`), out of every camera's view (the ground is a slab,
