@@ -27,8 +27,13 @@ Per segmented instance:
    part (1.6–8 mm high, fingers 25 mm long) at or below its widest section, and the tip's
    vertical compliance absorbs the rest. A part taller than the fingers is infeasible.
 
-An instance whose shape matches no library part (likely several parts the segmentation could
-not split, or a part resting on another) is never marked feasible.
+With a library, an instance is never marked feasible when its shape matches no part, or fits
+its part only loosely (`max_match_d2`: likely several parts the segmentation could not split),
+or when its top is tilted more than `max_tilt_deg` (a part leaning on another).
+
+One grasp per instance comes back, feasible first, best score first. The score prefers the
+PCA axis (turns cost cos θ for elongated parts, nothing for round ones), an unshifted contact
+line, a confident type, and +0.3 when nothing lies within `isolation_margin_m` of the fingers.
 """
 
 from __future__ import annotations

@@ -3,16 +3,22 @@
 The parts are small and metallic: their colour and highlights depend on the light, their depth
 does not. Everything here works on the height above the tray floor:
 
-1. foreground = height above `min_height_m`, inside the tray region; small enclosed floor
-   patches (the bore of a nut or washer) are filled, so a mask is the part's outline;
-2. height steps *between* foreground pixels (a part lying on another, two rolled pins side by
-   side, touching parts of different heights) cut the foreground into cores;
+1. foreground = height above `min_height_m`, inside the tray region less a 1 mm rim (the
+   wall's foot); small enclosed floor patches (the bore of a nut or washer) are filled, so a
+   mask is the part's outline;
+2. height steps *between* foreground pixels (a part lying on another, touching parts of
+   different heights) and grooves (two rolled pins side by side) cut the foreground into cores,
+   inside blobs only;
 3. the distance transform of the cores has one ridge or peak per part; peaks whose connecting
-   line stays within `saddle_fraction` of the lower peak are one part (a bolt's head and shank,
-   the ridge of a pin), the others seed a watershed on the inverted distance, which splits
+   line stays within `saddle_fraction` of the lower peak are one part (the ridge of a pin), the
+   others seed a watershed (flooding the inverted distance level by level), which splits
    touching parts along their neck;
-4. each instance gets descriptors (silhouette rectangle, area, height) and a part type from
-   `perception.part_types`.
+4. the part library arbitrates what depth alone cannot: pieces of one blob that match no part
+   but whose union does are merged (a bolt's head stands higher than its shank, a cut the steps
+   make), and a blob that matches no part is split by k-means into the fewest pieces that all
+   match one (two nuts flat to flat leave no neck);
+5. each instance gets descriptors (silhouette rectangle, area, height, tilt of its top) and a
+   part type from `perception.part_types`.
 
 Masks are stored as a crop (`Instance.mask`) at `Instance.bbox_px` = (x0, y0, width, height)
 in full-frame pixels; `Instance.full_mask(shape)` expands one; `Segmentation.labels` is the

@@ -308,7 +308,7 @@ def run_grasp_eval(
             world.restore_state(base)
             world.place_on_tray(layout)
             record = _score_scene(
-                cell, view, region, m_per_px, library, classifier, speeds, cfg.sim.tick_s, tally
+                cell, view, region, m_per_px, library, classifier, speeds, cfg.sim.tick_s, tally, scene=i
             )
             record.update(scene=i, kind=kind, placed=len(layout))
             if on_scene is not None:
