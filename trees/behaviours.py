@@ -152,7 +152,11 @@ class Sense(CellBehaviour):
         self.stage(f"sense {self.view_name}")
         self.runner = None
         cam_cfg = self.ctx.cell.config.cameras[camera_of_view(self.view_name)]
-        if arm_occludes(self.ctx, self.view_name):
+        # One tray-camera frame serves both trays (DetectGrasps and VerifyPlaced), so keep both clear.
+        watched = (
+            ("tray", "placing") if camera_of_view(self.view_name) == "tray_camera" else (self.view_name,)
+        )
+        if any(arm_occludes(self.ctx, v) for v in watched):
             clear = Pose.from_list(cam_cfg.clear_pose_in_base or self.ctx.cell.config.geometry.home_pose)
             from cell.geometry import yaw_of_pose
 
@@ -258,6 +262,9 @@ class PlaceOnTray(MotionBehaviour):
     def plan(self) -> list[Step] | str:
         tray = self.ctx.cell.config.geometry.manipulation_tray
         return release_steps(self.ctx.cell, tray, speeds=self.ctx.speeds, drop_height_m=0.012, label="tray")
+
+    def on_start(self) -> None:
+        self.set(keys.TRAY_SINGULATIONS, 0)  # a new tray load gets the whole singulation budget
 
 
 class DetectGrasps(CellBehaviour):
@@ -372,9 +379,9 @@ class VerifyPlaced(CellBehaviour):
 
 class SingulationBudgetLeft(CellBehaviour):
     def update(self) -> Status:
-        used = int(self.get(keys.SINGULATIONS))
+        used = int(self.get(keys.TRAY_SINGULATIONS))
         budget = self.ctx.cell.config.task.singulation_budget
-        self.feedback_message = f"{used}/{budget} singulations used"
+        self.feedback_message = f"{used}/{budget} singulations used on this tray load"
         if used >= budget:
             self.set(keys.GAVE_UP, f"singulation budget of {budget} spent")
             return Status.FAILURE
@@ -427,6 +434,7 @@ class Push(MotionBehaviour):
 
     def on_start(self) -> None:
         self.set(keys.SINGULATIONS, int(self.get(keys.SINGULATIONS)) + 1)
+        self.set(keys.TRAY_SINGULATIONS, int(self.get(keys.TRAY_SINGULATIONS)) + 1)
 
 
 def reflow_lanes(centres_xy: np.ndarray, tray: Any, lane_width_m: float, margin_m: float) -> list[float]:

@@ -34,9 +34,10 @@ def _reader(name: str) -> py_trees.blackboard.Client:
 
 
 def _with_safe_state(name: str, cycle: Behaviour) -> Behaviour:
+    # memory=True: once the cycle has failed and SafeState runs, the cycle must not restart.
     return Selector(
         name=name,
-        memory=False,
+        memory=True,
         children=[
             cycle,
             py_trees.decorators.SuccessIsFailure(name="ThenFail", child=b.SafeState("SafeState")),

@@ -12,6 +12,7 @@ GRASPS = "/cycle/grasps"  # list[Grasp] on the tray (feasible first)
 SELECTED_GRASP = "/cycle/selected_grasp"  # Grasp | None
 PUSH_PLAN = "/cycle/push_plan"  # perception.singulation.PushPlan
 SINGULATIONS = "/cycle/singulations"  # int: pushes this cycle
+TRAY_SINGULATIONS = "/cycle/tray_singulations"  # int: pushes since parts were last put on the tray
 FINE_PICKS = "/cycle/fine_picks"  # int: fine picks attempted this cycle
 PLACED_COUNT = "/cycle/placed_count"  # int: parts VerifyPlaced saw in the placing tray
 TRAY_COUNT = "/cycle/tray_count"  # int: instances on the manipulation tray at the last look
@@ -30,6 +31,7 @@ ALL = [
     SELECTED_GRASP,
     PUSH_PLAN,
     SINGULATIONS,
+    TRAY_SINGULATIONS,
     FINE_PICKS,
     PLACED_COUNT,
     TRAY_COUNT,
@@ -43,6 +45,7 @@ ALL = [
 INITIAL = {
     ROUGH_ATTEMPT: 0,
     SINGULATIONS: 0,
+    TRAY_SINGULATIONS: 0,
     FINE_PICKS: 0,
     PLACED_COUNT: 0,
     TRAY_COUNT: 0,
