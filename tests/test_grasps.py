@@ -225,3 +225,26 @@ def test_pressure_map_monotonic_and_within_regulator_range(setup) -> None:
     widths = np.linspace(gripper.min_aperture_m, gripper.max_aperture_m, 50)
     pressures = [gripper.pressure_for_aperture(float(w)) for w in widths]
     assert all(b < a for a, b in zip(pressures, pressures[1:], strict=False))
+
+
+def test_leaning_part_is_not_feasible(setup) -> None:
+    view, library, gripper, gcfg = setup
+    cx, cy, _ = view.floor_center_m
+    frame, _ = synthetic_tray_frame(view, [(library["m6_washer"], cx, cy, 0.0)])
+    # Lean the washer 20° about the base y axis (as if propped on a neighbour): its top rises
+    # towards +x; the heights above the floor are what the camera would measure.
+    seg_flat = segment(frame, view, library)
+    (flat,) = detect_grasps(frame, view, seg_flat, gripper, gcfg, library)
+    assert flat.feasible, flat.reason
+    floor = view.floor_depth_m()
+    on_part = frame.depth_m < floor - 1e-4
+    u = np.arange(floor.shape[1])[None, :] - _tray_centre_px(view)[0]
+    rise = np.tan(math.radians(20.0)) * (u * view.metres_per_pixel() + 0.006)
+    depth = np.where(on_part, frame.depth_m - rise, floor).astype(np.float32)
+    from cell.hal import RGBDFrame
+
+    leaning = RGBDFrame(frame.color, depth, frame.intrinsics, 0.0)
+    seg = segment(leaning, view, library)
+    grasps = detect_grasps(leaning, view, seg, gripper, gcfg, library)
+    assert grasps and not any(g.feasible for g in grasps)
+    assert any("tilted" in g.reason for g in grasps), [g.reason for g in grasps]
