@@ -294,9 +294,9 @@ class DetectGrasps(CellBehaviour):
         ctx = self.ctx
         frame = self.get(self.frame_key)
         try:
-            seg = segment(frame, ctx.views[self.view_name], ctx.library)
+            seg = segment(frame, ctx.views[self.view_name], ctx.known_parts)
             grasps = detect_grasps(
-                frame, ctx.views[self.view_name], seg, ctx.cell.gripper, ctx.cell.config.gripper, ctx.library
+                frame, ctx.views[self.view_name], seg, ctx.cell.gripper, ctx.cell.config.gripper, ctx.known_parts
             )
         except CellError as exc:
             return self.fail(str(exc))
@@ -368,7 +368,7 @@ class VerifyPlaced(CellBehaviour):
         self.stage("verify placed")
         frame = self.get(keys.TRAY_FRAME)
         try:
-            seg = segment(frame, self.ctx.views["placing"], self.ctx.library)
+            seg = segment(frame, self.ctx.views["placing"], self.ctx.known_parts)
         except CellError as exc:
             return self.fail(str(exc))
         n = len(seg.instances)

@@ -42,6 +42,11 @@ class CycleContext:
     def library(self) -> dict[str, PartSpec]:
         return self.cell.library
 
+    @property
+    def known_parts(self) -> dict[str, PartSpec]:
+        """What can be on the trays: the bin's part type (one type per bin, as in the paper)."""
+        return {self.part.name: self.part}
+
 
 def container_views(cell: Cell) -> dict[str, ContainerView]:
     cfg = cell.config
