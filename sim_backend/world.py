@@ -658,13 +658,14 @@ class SimWorld:
 
     def clear_tray(self) -> int:
         """Park every part on the manipulation tray; returns how many."""
-        return self._clear("tray")
+        return self.clear_container("tray")
 
     def clear_placing_tray(self) -> int:
-        """Park every part in the placing tray (between cycles); returns how many."""
-        return self._clear("placing_tray")
+        """Park every part in the placing tray (the output taken away between cycles)."""
+        return self.clear_container("placing_tray")
 
-    def _clear(self, container: str) -> int:
+    def clear_container(self, container: str) -> int:
+        """Park every part whose ground-truth container is `container`; returns how many."""
         found = [s.index for s in self.part_states() if s.container == container]
         self._park(np.array(found, dtype=int))
         mujoco.mj_forward(self.model, self.data)
