@@ -294,10 +294,9 @@ class DetectGrasps(CellBehaviour):
         ctx = self.ctx
         frame = self.get(self.frame_key)
         try:
-            seg = segment(frame, ctx.views[self.view_name], ctx.known_parts)
-            grasps = detect_grasps(
-                frame, ctx.views[self.view_name], seg, ctx.cell.gripper, ctx.cell.config.gripper, ctx.known_parts
-            )
+            view = ctx.views[self.view_name]
+            seg = segment(frame, view, ctx.known_parts)
+            grasps = detect_grasps(frame, view, seg, ctx.cell.gripper, ctx.cell.config.gripper, ctx.known_parts)
         except CellError as exc:
             return self.fail(str(exc))
         best = best_feasible(grasps)
