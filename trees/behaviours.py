@@ -296,7 +296,9 @@ class DetectGrasps(CellBehaviour):
         try:
             view = ctx.views[self.view_name]
             seg = segment(frame, view, ctx.known_parts)
-            grasps = detect_grasps(frame, view, seg, ctx.cell.gripper, ctx.cell.config.gripper, ctx.known_parts)
+            grasps = detect_grasps(
+                frame, view, seg, ctx.cell.gripper, ctx.cell.config.gripper, ctx.known_parts
+            )
         except CellError as exc:
             return self.fail(str(exc))
         best = best_feasible(grasps)
