@@ -40,16 +40,25 @@ def singulation(
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON on stdout")] = False,
 ) -> None:
     """Count singulation actions until a random touching cluster is picked empty, per method."""
-    from cell.experiments.singulation import run_experiment, save_outputs, trial_specs
+    from cell.experiments.singulation import TrialResult, run_experiment, save_outputs, trial_specs, write_csv
 
     method_list = [m.strip() for m in methods.split(",") if m.strip()]
     specs = trial_specs(_ints(sizes, "--sizes"), trials, method_list, seed)
+    out.mkdir(parents=True, exist_ok=True)
+    partial = out / "trials.partial.csv"
+    partial.unlink(missing_ok=True)
     t0 = time.perf_counter()
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=console) as progress:
         task = progress.add_task("singulation trials", total=len(specs))
-        results = run_experiment(config, specs, jobs=jobs, on_result=lambda _r: progress.advance(task))
+
+        def done(result: TrialResult) -> None:
+            write_csv([result], partial, append=True)  # survives an interrupted run
+            progress.advance(task)
+
+        results = run_experiment(config, specs, jobs=jobs, on_result=done)
     summary = save_outputs(results, out, time.perf_counter() - t0)
+    partial.unlink()
     if as_json:
         typer.echo(json.dumps(summary, indent=2))
         return

@@ -452,10 +452,13 @@ def run_experiment(
 CSV_FIELDS = [f for f in TrialResult.__dataclass_fields__ if f != "used"]
 
 
-def write_csv(results: Iterable[TrialResult], path: Path) -> None:
-    with path.open("w", newline="") as fh:
+def write_csv(results: Iterable[TrialResult], path: Path, *, append: bool = False) -> None:
+    """Write trial rows; with `append`, add to the file (header only when it is new)."""
+    new = not (append and path.exists())
+    with path.open("a" if append else "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
-        w.writeheader()
+        if new:
+            w.writeheader()
         for r in results:
             row = asdict(r)
             row.pop("used")
