@@ -10,7 +10,8 @@ open gripper's footprint seen from above:
 
 Only points whose whole footprint stays `wall_clearance_m` inside the bin walls are kept. The
 fingertips descend one part size below the local top of the pile (from depth), never closer to
-the floor than `min_tip_above_floor_m`.
+the floor than `min_tip_above_floor_m` (the local top: the 90th percentile of the height within
+one part size of the grasp centre).
 """
 
 from __future__ import annotations
@@ -143,7 +144,7 @@ def plan_from_density(
         u, v = float(u_fr[vi, ui]), float(v_fr[vi, ui])
         top_m = 0.0
         if heights is not None:
-            r = max(2, int(round(open_aperture_m / 2 / (mpp * res.scale))))
+            r = max(2, int(round(part_size_m / 2 / (mpp * res.scale))))
             ui0, vi0 = int(round(u)), int(round(v))
             win = heights[max(0, vi0 - r) : vi0 + r + 1, max(0, ui0 - r) : ui0 + r + 1]
             win = win[(win > 0) & (win < view.wall_height_m + 0.05)]
@@ -181,6 +182,14 @@ class DensityRoughEstimator:
         self._checkpoint = Path(checkpoint)
         self.settings = settings or FootprintSettings()
         self.last_result: DensityResult | None = None
+
+    @classmethod
+    def from_checkpoint(
+        cls, path: Path | str, *, finger_thickness_m: float, finger_width_m: float
+    ) -> DensityRoughEstimator:
+        """Load the checkpoint now (a missing or bad one is a `CheckpointError` at start-up)."""
+        fp = FootprintSettings(finger_thickness_m=finger_thickness_m, finger_width_m=finger_width_m)
+        return cls(load_checkpoint(path), checkpoint=path, settings=fp)
 
     @property
     def model(self) -> DensityModel:

@@ -1,0 +1,248 @@
+"""Density estimation: synthetic scenes, GT density, U-Net training, checkpoints, rough grasp points."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cell.errors import CheckpointError, PerceptionError
+from cell.hal import Intrinsics, RGBDFrame
+from cell.parts import load_library
+from perception.density import (
+    DENSITY_SCALE,
+    SIGMA_PER_SIZE,
+    TARGET_PART_PX,
+    DensityModel,
+    DensityResult,
+    DensityUNet,
+    bench_density_ms,
+    load_checkpoint,
+    save_checkpoint,
+    size_scale,
+    splat_gaussians,
+)
+from perception.rough_density import DensityRoughEstimator, plan_from_density
+from perception.train_density import TrainSettings, evaluate, load_scene, read_manifest, scene_view, train
+from perception.views import ContainerView
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _top_view(height_m: float = 0.36) -> ContainerView:
+    """The cell's bin camera looking straight down at a 0.13 × 0.10 m bin centred at the origin."""
+    t = np.eye(4)
+    t[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    t[:3, 3] = [0.0, 0.0, height_m]
+    return ContainerView(
+        intrinsics=Intrinsics(640, 480, 615.0, 615.0, 320.0, 240.0),
+        t_base_cam=t,
+        floor_center_m=(0.0, 0.0, 0.0),
+        inner_size_m=(0.13, 0.10),
+        wall_height_m=0.06,
+    )
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Three rendered scenes of 100–110 M5 nuts / random shapes (one process, one renderer)."""
+    from sim_backend.synth_density import SynthSettings, generate
+
+    out = tmp_path_factory.mktemp("synth")
+    library = load_library(REPO / "config" / "parts")
+    settings = SynthSettings(parts=("m5_nut",), random_fraction=0.34, count_range=(100, 110), settle_s=0.3)
+    generate(out, 3, 7, settings, library, workers=1)
+    return out
+
+
+def test_gaussians_integrate_to_the_count() -> None:
+    rng = np.random.default_rng(0)
+    dots = rng.uniform(20, 100, size=(37, 2))
+    d = splat_gaussians(dots, (120, 130), sigma_px=2.5)
+    assert d.sum() == pytest.approx(37, rel=1e-4)
+    assert d.min() >= 0
+    # the mass sits on the dots: the peak is within a pixel of one of them
+    v, u = np.unravel_index(np.argmax(d), d.shape)
+    assert np.min(np.hypot(dots[:, 0] - u, dots[:, 1] - v)) < 1.5
+
+
+def test_size_scale_makes_the_part_target_px() -> None:
+    view = _top_view()
+    part_px = 0.009 * 615.0 / 0.36
+    assert size_scale(0.009, view) == pytest.approx(TARGET_PART_PX / part_px)
+    assert size_scale(0.018, view) == pytest.approx(size_scale(0.009, view) / 2)
+
+
+def test_synthetic_scenes_and_manifest(tiny_set: Path) -> None:
+    manifest, digest = read_manifest(tiny_set)
+    assert len(digest) == 16 and manifest["scenes"] == 3
+    for rec in manifest["records"]:
+        assert 100 <= rec["count_total"] <= 110
+        assert 0 < rec["count_visible"] <= rec["count_total"]
+        assert rec["sigma_px"] == pytest.approx(SIGMA_PER_SIZE * rec["part_px_at_floor"])
+        with np.load(tiny_set / f"{rec['stem']}.npz") as z:
+            assert z["dots_uv"].shape == (rec["count_total"], 2)
+            assert int(z["visible"].sum()) == rec["count_visible"]
+            # the stored GT density integrates to the visible count (the bin is far from the border)
+            assert float(z["density"].sum()) == pytest.approx(rec["count_visible"], rel=0.02)
+        assert (tiny_set / f"{rec['stem']}_rgb.png").stat().st_size > 10_000
+    # resumable: a second run renders nothing new and keeps the scene files
+    before = {p.name: p.stat().st_mtime_ns for p in tiny_set.glob("scene_*_rgb.png")}
+    from sim_backend.synth_density import SynthSettings, generate
+
+    generate(
+        tiny_set, 3, 7, SynthSettings(parts=("m5_nut",)), load_library(REPO / "config" / "parts"), workers=1
+    )
+    assert {p.name: p.stat().st_mtime_ns for p in tiny_set.glob("scene_*_rgb.png")} == before
+
+
+def test_loaded_scene_keeps_the_count(tiny_set: Path) -> None:
+    manifest, _ = read_manifest(tiny_set)
+    rec = manifest["records"][0]
+    scene = load_scene(tiny_set, rec)
+    h, w = scene.image.shape[:2]
+    inside = (
+        (scene.dots[:, 0] >= 0) & (scene.dots[:, 0] < w) & (scene.dots[:, 1] >= 0) & (scene.dots[:, 1] < h)
+    )
+    assert inside.all()
+    assert scene.count == rec["count_visible"]
+
+
+def test_tiny_training_lowers_the_loss_and_round_trips(tiny_set: Path, tmp_path: Path) -> None:
+    out = tmp_path / "d.pt"
+    settings = TrainSettings(epochs=2, crops_per_scene=12, batch=4, crop_px=48, lr=3e-3, base=4, seed=1)
+    meta = train(tiny_set, out, settings)
+    assert meta["steps"] == 2 * (2 * 12 // 4)
+    assert meta["loss_last_quarter"] < meta["loss_first_quarter"]
+    assert len(meta["validation"]) == 2
+
+    model = load_checkpoint(out)
+    assert model.meta["data_manifest_sha256_16"] == read_manifest(tiny_set)[1]
+    assert model.meta["density_scale"] == DENSITY_SCALE
+    x = np.random.default_rng(0).integers(0, 255, (40, 56, 3), dtype=np.uint8)
+    reloaded = load_checkpoint(out)
+    np.testing.assert_allclose(model.predict_net(x), reloaded.predict_net(x), rtol=0, atol=0)
+
+    result = evaluate(model, tiny_set, held_out=("m4x12_bolt",), figure_path=tmp_path / "fig.png")
+    assert (tmp_path / "fig.png").stat().st_size > 1000
+    for s in result["per_part"].values():
+        assert s["scenes"] >= 1 and s["count_mae"] >= 0
+
+
+def test_checkpoint_errors_name_the_command(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="cell train density"):
+        load_checkpoint(tmp_path / "missing.pt")
+    bad = tmp_path / "corrupt.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CheckpointError, match="cell train density"):
+        load_checkpoint(bad)
+    other = tmp_path / "other.pt"
+    torch.save({"format": "something-else"}, other)
+    with pytest.raises(CheckpointError, match="not a twostage-density"):
+        load_checkpoint(other)
+    mismatched = tmp_path / "mismatched.pt"
+    save_checkpoint(mismatched, DensityUNet(base=4), {"parts": []})
+    payload = torch.load(mismatched, weights_only=True)
+    payload["arch"]["base"] = 8
+    torch.save(payload, mismatched)
+    with pytest.raises(CheckpointError, match="do not match"):
+        load_checkpoint(mismatched)
+
+
+def _blob_result(
+    view: ContainerView, centres_m: list[tuple[float, float]], counts: list[float]
+) -> DensityResult:
+    """A density of Gaussian blobs at base-frame points, as the model would return it."""
+    from perception.density import ROI_MARGIN_PX, container_roi, part_px_at_floor
+
+    part = 0.009
+    scale = TARGET_PART_PX / part_px_at_floor(part, view)
+    u0, v0, u1, v1 = container_roi(view, int(math.ceil(ROI_MARGIN_PX / scale)))
+    h, w = round((v1 - v0) * scale), round((u1 - u0) * scale)
+    from cell.geometry import project_points
+
+    dens = np.zeros((h, w), np.float32)
+    for (x, y), n in zip(centres_m, counts, strict=True):
+        uv = project_points(np.array([[x, y, 0.0]]), view.intrinsics, view.t_base_cam)[0, :2]
+        net = ((uv[0] - u0 + 0.5) * w / (u1 - u0) - 0.5, (uv[1] - v0 + 0.5) * h / (v1 - v0) - 0.5)
+        dens += n * splat_gaussians(np.array([net]), (h, w), 4.0)
+    return DensityResult(density=dens, count=float(dens.sum()), roi=(u0, v0, u1, v1), scale=scale)
+
+
+def test_rough_grasp_goes_to_the_pile_and_keeps_off_the_walls() -> None:
+    view = _top_view()
+    res = _blob_result(view, [(0.02, -0.01), (-0.05, 0.04)], [6.0, 9.0])  # the bigger pile is in a corner
+    depth = np.full((480, 640), 0.36, np.float32)
+    grasps = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036, max_candidates=3)
+    assert grasps
+    best = grasps[0]
+    # the whole open footprint (fingers' outer faces, finger width) stays 4 mm inside the walls
+    c, s_ = abs(math.cos(best.yaw_rad)), abs(math.sin(best.yaw_rad))
+    half_len, half_wid = 0.036 / 2 + 0.002 + 0.004, 0.005 + 0.004
+    assert abs(best.x_m) + c * half_len + s_ * half_wid <= 0.065 + 1e-3
+    assert abs(best.y_m) + s_ * half_len + c * half_wid <= 0.05 + 1e-3
+    assert best.expected_count > 0.5
+    assert best.tip_z_m == pytest.approx(0.001)  # a flat floor: tips 1 mm above it
+    scores = [g.score for g in grasps]
+    assert scores == sorted(scores, reverse=True)
+    # the free-standing pile is among the candidates, within a few mm of its centre
+    assert min(math.hypot(g.x_m - 0.02, g.y_m + 0.01) for g in grasps) < 0.005
+    # the corner pile (-0.05, 0.04) is only grabbed from reachable points beside it
+    assert all(math.hypot(g.x_m + 0.05, g.y_m - 0.04) > 0.005 for g in grasps)
+
+
+def test_rough_grasp_descends_into_a_heap() -> None:
+    view = _top_view()
+    res = _blob_result(view, [(0.0, 0.0)], [12.0])
+    depth = np.full((480, 640), 0.36 - 0.025, np.float32)  # a 25 mm high heap everywhere
+    g = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036)[0]
+    assert g.tip_z_m == pytest.approx(0.025 - 0.009, abs=1e-3)
+
+
+def test_empty_bin_gives_no_candidates() -> None:
+    view = _top_view()
+    res = _blob_result(view, [], [])
+    assert plan_from_density(res, None, view, part_size_m=0.009, open_aperture_m=0.036) == []
+
+
+def test_estimator_on_a_frame_and_the_benchmark() -> None:
+    view = _top_view()
+    model = DensityModel(DensityUNet(base=4), {"parts": []})
+    rng = np.random.default_rng(0)
+    frame = RGBDFrame(
+        color=rng.integers(0, 255, (480, 640, 3), dtype=np.uint8),
+        depth_m=np.full((480, 640), 0.36, np.float32),
+        intrinsics=view.intrinsics,
+        timestamp_s=0.0,
+    )
+    est = DensityRoughEstimator(model)
+    est.propose(frame, view, part_size_m=0.009, open_aperture_m=0.036)
+    assert est.last_result is not None and est.last_result.density.ndim == 2
+    with pytest.raises(PerceptionError):
+        model.predict(frame.color[:100], view, 0.009)
+    bench = bench_density_ms(model, repeats=2, view=view)
+    assert bench["density_ms"] > 0
+
+
+def test_committed_checkpoint_loads_and_names_held_out_types() -> None:
+    path = REPO / "models" / "density.pt"
+    if not path.exists():
+        pytest.skip("models/density.pt not built yet")
+    model = load_checkpoint(path)
+    held_out = set(model.meta["held_out"])
+    assert len(held_out) >= 2
+    assert not held_out & set(model.meta["parts"])
+    assert path.stat().st_size < 5_000_000
+    assert json.dumps(model.meta)  # metadata is plain data
+
+
+def test_scene_view_matches_the_manifest(tiny_set: Path) -> None:
+    manifest, _ = read_manifest(tiny_set)
+    rec = manifest["records"][0]
+    view = scene_view(rec)
+    assert view.inner_size_m == tuple(rec["bin_inner_size_m"])
+    assert np.allclose(view.t_base_cam, rec["t_base_cam"])
