@@ -179,6 +179,45 @@ class SimGripperTruth(_Model):
     finger_damping_nspm: float = Field(default=10.0, gt=0.0)
 
 
+class FaultSpec(_Model):
+    """When one injected fault fires: at the listed opportunities (0-based: the Nth time its hook
+    is reached), and/or with `probability` at each opportunity (seeded)."""
+
+    probability: float = Field(default=0.0, ge=0.0, le=1.0)
+    at: list[int] = Field(default_factory=list, description="opportunity indices at which it fires")
+    repeat: int = Field(
+        default=1, ge=1, le=1000, description="device calls that fail once fired (timeouts, exceptions)"
+    )
+
+    @field_validator("at")
+    @classmethod
+    def _non_negative(cls, v: list[int]) -> list[int]:
+        if any(i < 0 for i in v):
+            raise ValueError("opportunity indices must be >= 0")
+        return v
+
+
+class FaultsConfig(_Model):
+    """Fault injection in the sim backends (`sim_backend.faults`); a fault left out never fires."""
+
+    seed: int = 0
+    slip: FaultSpec | None = None
+    drop_at_pick: FaultSpec | None = None
+    empty_bin: FaultSpec | None = None
+    tray_overflow: FaultSpec | None = None
+    camera_timeout: FaultSpec | None = None
+    depth_corruption: FaultSpec | None = None
+    regulator_timeout: FaultSpec | None = None
+    regulator_exception: FaultSpec | None = None
+    pressure_drift: FaultSpec | None = None
+    protective_stop: FaultSpec | None = None
+    arm_disconnect: FaultSpec | None = None
+    overflow_parts: int = Field(default=25, ge=1, le=200, description="parts tray_overflow pours on")
+    depth_hole_fraction: float = Field(default=0.3, gt=0.0, le=1.0)
+    depth_noise_m: float = Field(default=0.002, ge=0.0, le=0.05)
+    drift_kpa: float = Field(default=12.0, gt=0.0, le=100.0, description="regulator output offset")
+
+
 class SimConfig(_Model):
     seed: int = 0
     bin_part: str = "m5_nut"
@@ -188,6 +227,7 @@ class SimConfig(_Model):
     tick_s: float = Field(default=0.02, gt=0.0, le=0.5, description="sim time advanced per tree tick")
     render_depth_noise_m: float = Field(default=0.0, ge=0.0, le=0.01)
     sensing_latency_s: float = Field(default=0.1, ge=0.0, le=2.0, description="sim time a capture takes")
+    faults: FaultsConfig | None = None
 
 
 class TaskConfig(_Model):

@@ -113,6 +113,7 @@ class Cell:
     clock: Clock
     world: SimWorld | None = None
     backends: dict[str, str] = field(default_factory=dict)
+    faults: Any = None  # sim_backend.faults.FaultInjector when `sim.faults` is configured
 
     @property
     def config(self) -> CellConfig:
@@ -176,6 +177,11 @@ def build_cell(
         backends[name] = getattr(cfg.devices, name).backend
     any_real = any(b != "sim" for b in backends.values())
     world = ctx._world
+    faults = None
+    if world is not None and cfg.sim.faults is not None:
+        from sim_backend.faults import wrap_devices
+
+        faults = wrap_devices(devices, world, cfg.sim.faults)
     clock: Clock = SimClock(world, realtime=any_real) if world is not None else WallClock()
     arm = SafeArm(devices["arm"], cfg.safety)
     regulator = SafeRegulator(devices["regulator"], cfg.safety)
@@ -189,4 +195,5 @@ def build_cell(
         clock=clock,
         world=world,
         backends=backends,
+        faults=faults,
     )

@@ -671,6 +671,16 @@ class SimWorld:
         mujoco.mj_forward(self.model, self.data)
         return len(found)
 
+    def park_parts(self, indices: list[int]) -> None:
+        """Take these parts out of the cell (back to the shelf); a hook for fault injection."""
+        self._park(np.array(indices, dtype=int))
+        mujoco.mj_forward(self.model, self.data)
+
+    def put_part(self, index: int, position_m: np.ndarray, quat_wxyz: np.ndarray) -> None:
+        """Put one pool part at a pose, at rest (it falls from there); a hook for fault injection."""
+        self._set_part_pose(index, np.asarray(position_m, dtype=float), np.asarray(quat_wxyz, dtype=float))
+        mujoco.mj_forward(self.model, self.data)
+
     def tray_pool_free(self) -> dict[str, int]:
         """Bodies per part type that `place_on_tray(..., clear=True)` can use now: parked ones
         plus those on the tray (the pool minus what the bin, gripper, placing tray and floor hold)."""
