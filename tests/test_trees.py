@@ -62,6 +62,7 @@ def test_interrupt_runs_safe_state_and_vents(tmp_path: Path) -> None:
     with pytest.raises(RunInterrupted):
         run.run(on_tick=on_tick)
     cell = run.cell
+    cell.connect()  # run() closed the devices; reopen them to read the state it left
     assert cell.gripper.setpoint_kpa == 0.0
     assert abs(cell.regulator.inner.pressure()) < 3.0  # vented through the lag before retreat ended
     home = cell.config.geometry.home_pose
@@ -78,7 +79,7 @@ def test_replay_reads_a_run_log(tmp_path: Path) -> None:
     nodes, ticks = load_tick_log(log)
     assert {n["name"] for n in nodes} >= {"RoughGrab", "FinePick", "SafeState"}
     assert len(ticks) > 10
-    frame = replay(log, tick=5)
+    frame = replay(log, 5)
     assert len(frame) == 1 and "tick 5" in frame[0] and "RoughStage" in frame[0]
     assert len(replay(log)) == len(ticks)
 
