@@ -29,7 +29,10 @@ Per segmented instance:
 
 With a library, an instance is never marked feasible when its shape matches no part, or fits
 its part only loosely (`max_match_d2`: likely several parts the segmentation could not split),
-or when its top is tilted more than `max_tilt_deg` (a part leaning on another).
+or when its top should be flat but is tilted more than `max_tilt_deg` (a nut or washer leaning
+on another part). As in the paper, only isolated parts survive: another instance within
+`min_gap_m` of the silhouette (touching, or lying on it) makes a part infeasible, whatever the
+fingers' orientation — touching parts were measured to come up in pairs or jam.
 
 One grasp per instance comes back, feasible first, best score first. The score prefers the
 PCA axis (turns cost cos θ for elongated parts, nothing for round ones), an unshifted contact
@@ -83,6 +86,7 @@ class GraspParams:
     round_aspect: float = 1.3
     max_match_d2: float = 4.0
     max_tilt_deg: float = 12.0
+    min_gap_m: float = 0.002
     angle_step_deg: float = 15.0
     max_turn_elongated_deg: float = 30.0
     shift_fraction: float = 0.2
@@ -282,8 +286,10 @@ def _grasp_instance(
         base_reason = (
             f"shape fits {inst.part_type} only loosely (d² {inst.match_distance2:.1f}): may be several parts"
         )
-    elif inst.tilt_rad > math.radians(params.max_tilt_deg):
+    elif inst.flat_top and inst.tilt_rad > math.radians(params.max_tilt_deg):
         base_reason = f"part tilted {math.degrees(inst.tilt_rad):.0f}°: leaning on another part"
+    elif (near := _near_neighbour(inst, labels, params.min_gap_m / m_per_px)) is not None:
+        base_reason = f"part {near} touches it or lies within {params.min_gap_m * 1e3:.0f} mm (not isolated)"
     elif inst.height_m > gcfg.finger_length_m:
         base_reason = f"part {inst.height_m * 1e3:.1f} mm tall: taller than the fingers"
 
@@ -421,6 +427,22 @@ def _grasp_instance(
         part_type=inst.part_type,
         fingers_px=(fingers[0], fingers[1]),
     )
+
+
+def _near_neighbour(inst: Instance, labels: np.ndarray, gap_px: float) -> int | None:
+    """Another instance within `gap_px` of this one's mask, if any (the nearest label found)."""
+    import cv2
+
+    r = int(math.ceil(gap_px))
+    x0, y0, bw, bh = inst.bbox_px
+    hgt, wid = labels.shape
+    ys0, ys1, xs0, xs1 = max(y0 - r, 0), min(y0 + bh + r, hgt), max(x0 - r, 0), min(x0 + bw + r, wid)
+    lab = labels[ys0:ys1, xs0:xs1]
+    own = (lab == inst.index).astype(np.uint8)
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    around = lab[cv2.dilate(own, disk).astype(bool)]
+    others = around[(around >= 0) & (around != inst.index)]
+    return int(np.bincount(others).argmax()) if others.size else None
 
 
 def _obstacle_crop(

@@ -35,12 +35,14 @@ UNRECOGNISED_D2 = 9.0
 
 @dataclass(frozen=True)
 class Descriptor:
-    """What the tray camera sees of a part: silhouette rectangle, area, height (all mm)."""
+    """What the tray camera sees of a part: silhouette rectangle, area, height (all mm), and
+    whether the pose shows a flat top (a nut or washer lying flat, a spacer on its end)."""
 
     length_mm: float
     width_mm: float
     height_mm: float
     area_mm2: float
+    flat_top: bool = False
 
 
 @dataclass(frozen=True)
@@ -69,15 +71,19 @@ def expected_descriptors(spec: PartSpec) -> list[Descriptor]:
     d = spec.dimensions_mm
     if isinstance(d, HexNut):
         across_corners = d.across_flats * 2.0 / math.sqrt(3.0)
-        return [Descriptor(across_corners, d.across_flats, d.thickness, _hex_area_mm2(d.across_flats))]
+        return [Descriptor(across_corners, d.across_flats, d.thickness, _hex_area_mm2(d.across_flats), True)]
     if isinstance(d, Washer):
         return [
-            Descriptor(d.outer_diameter, d.outer_diameter, d.thickness, math.pi / 4 * d.outer_diameter**2)
+            Descriptor(
+                d.outer_diameter, d.outer_diameter, d.thickness, math.pi / 4 * d.outer_diameter**2, True
+            )
         ]
     if isinstance(d, Pin):
         return [Descriptor(d.length, d.diameter, d.diameter, d.length * d.diameter)]
     if isinstance(d, Spacer):
-        on_end = Descriptor(d.outer_diameter, d.outer_diameter, d.length, math.pi / 4 * d.outer_diameter**2)
+        on_end = Descriptor(
+            d.outer_diameter, d.outer_diameter, d.length, math.pi / 4 * d.outer_diameter**2, True
+        )
         on_side = Descriptor(
             max(d.length, d.outer_diameter),
             min(d.length, d.outer_diameter),

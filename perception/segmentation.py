@@ -65,8 +65,11 @@ class Instance:
         type_confidence: posterior of `part_type` over the library (0 when None).
         centre_base_m: (x, y, z) of the part's centre in the base frame: the centroid's ray
             intersected with the plane at half the part's height.
-        tilt_rad: slope of the plane fitted to the heights inside the mask: about 0 for a part
-            lying flat (domes of rolled pins are symmetric), large for one leaning on another.
+        tilt_rad: slope of the plane fitted to the heights inside the mask: about 0 for a
+            flat-topped part lying flat, large for one leaning on another (meaningless for
+            curved tops: a rolled pin, a bolt propped on its head).
+        flat_top: the matched pose has a flat top (nut, washer, spacer on end), so `tilt_rad`
+            tells whether it lies flat.
         descriptor: the measured silhouette length, width, height and area (mm).
         match_distance2: scaled squared distance to the matched library pose (inf without
             a library); large values mean the instance may be several parts.
@@ -85,6 +88,7 @@ class Instance:
     descriptor: Descriptor
     match_distance2: float
     tilt_rad: float = 0.0
+    flat_top: bool = False
 
     def full_mask(self, shape: tuple[int, int]) -> np.ndarray:
         """The mask as a full-frame bool image of `shape` (H, W)."""
@@ -540,14 +544,17 @@ def _describe(
         height_mm=height * 1e3,
         area_mm2=ys.size * mm_per_px**2,
     )
+    flat_top = False
     if classifier is not None:
         match = classifier.classify(desc)
         part_type, conf, d2 = match.part_type, match.confidence, match.distance2
+        flat_top = match.expected is not None and match.expected.flat_top
     else:
         part_type, conf, d2 = None, 0.0, math.inf
     centre = pixel_to_plane(cu, cv_, view.floor_z_m + height / 2.0, view.intrinsics, view.t_base_cam)
     return Instance(
         tilt_rad=_tilt_rad(sub, h_crop[sl], mm_per_px * 1e-3),
+        flat_top=flat_top,
         index=idx,
         bbox_px=(ox + x0, oy + y0, sub.shape[1], sub.shape[0]),
         mask=sub,

@@ -121,7 +121,7 @@ def test_touching_pins_have_no_feasible_grasp(setup) -> None:
     assert len(seg.instances) == 2
     grasps = detect_grasps(frame, view, seg, gripper, gcfg, library)
     assert [g.feasible for g in grasps] == [False, False]
-    assert all("collides" in g.reason for g in grasps)
+    assert all("touches" in g.reason for g in grasps)
 
 
 def test_touching_nuts_no_finger_between_them(setup) -> None:
@@ -134,15 +134,30 @@ def test_touching_nuts_no_finger_between_them(setup) -> None:
     assert len(seg.instances) == 2
     grasps = detect_grasps(frame, view, seg, gripper, gcfg, library)
     assert len(grasps) == 2
-    for g in grasps:
-        other = 1 - g.instance
-        other_mask = seg.labels == other
-        if g.feasible:
-            assert not _footprint_overlaps(g, other_mask)
-            # The closing axis runs along the seam, never across it (yaw near ±90°).
-            assert abs(abs(g.yaw_rad) - math.pi / 2) < math.radians(35)
-        else:
-            assert "collides" in g.reason
+    # Only isolated parts survive (paper §III-C): a touching neighbour rules a part out, even
+    # with the fingers along the seam; the PCA candidate would put a finger in the seam.
+    assert not any(g.feasible for g in grasps)
+    assert all("touches" in g.reason for g in grasps)
+
+
+def test_a_near_part_turns_the_fingers_away(setup) -> None:
+    view, library, gripper, gcfg = setup
+    x, y = view.floor_center_m[0], view.floor_center_m[1]
+    pin, nut = library["pin_4x16"], library["m5_nut"]
+    # A nut 3 mm beside the pin's flank: the PCA grasp (across the pin) would land a finger on
+    # it; turning does not help an elongated part, shifting along the pin does.
+    frame, _ = synthetic_tray_frame(
+        view, [(pin, x, y, 0.0), (nut, x + 0.005, y + 0.002 + 0.003 + 0.004, 0.0)]
+    )
+    seg = segment(frame, view, library)
+    assert len(seg.instances) == 2
+    pin_idx = next(i.index for i in seg.instances if i.part_type == "pin_4x16")
+    (g,) = [g for g in detect_grasps(frame, view, seg, gripper, gcfg, library) if g.instance == pin_idx]
+    assert g.feasible, g.reason
+    assert not _footprint_overlaps(g, seg.labels == 1 - pin_idx)
+    # Still across the pin (base y), shifted away from the nut (towards −x).
+    assert abs(abs(g.yaw_rad) - math.pi / 2) < math.radians(35)
+    assert g.pose.x < x - 0.001
 
 
 def test_isolated_beats_crowded(setup) -> None:
@@ -180,9 +195,8 @@ def test_pins_end_to_end_are_split_and_grasped_clear_of_each_other(setup) -> Non
     frame, _ = synthetic_tray_frame(view, [(pin, x - 0.008, y, 0.0), (pin, x + 0.008, y, 0.0)])
     seg = segment(frame, view, library)
     assert [i.part_type for i in seg.instances] == ["pin_4x16", "pin_4x16"]
-    for g in detect_grasps(frame, view, seg, gripper, gcfg, library):
-        if g.feasible:
-            assert not _footprint_overlaps(g, seg.labels == 1 - g.instance)
+    # Touching end to end: neither is isolated.
+    assert not any(g.feasible for g in detect_grasps(frame, view, seg, gripper, gcfg, library))
 
 
 def test_foreign_object_is_never_feasible(setup) -> None:
@@ -194,7 +208,7 @@ def test_foreign_object_is_never_feasible(setup) -> None:
     grasps = detect_grasps(frame, view, seg, gripper, gcfg, library)
     # Whether it stays one unknown blob or splits into part-sized pieces that touch, no grasp.
     assert grasps and not any(g.feasible for g in grasps)
-    assert all("no library part" in g.reason or "collides" in g.reason for g in grasps)
+    assert all(any(w in g.reason for w in ("no library part", "collides", "touches")) for g in grasps)
 
 
 def test_pressure_map_monotonic_and_within_regulator_range(setup) -> None:
