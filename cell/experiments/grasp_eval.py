@@ -79,6 +79,12 @@ class _Tally:
     detect_ms: list[float] = field(default_factory=list)
     failures: list[dict[str, Any]] = field(default_factory=list)
     confusion: dict[str, dict[str, int]] = field(default_factory=dict)
+    by_kind: dict[str, dict[str, int]] = field(default_factory=dict)
+
+    def kind(self, kind: str) -> dict[str, int]:
+        return self.by_kind.setdefault(
+            kind, {"scenes": 0, "typed": 0, "typed_correct": 0, "executed": 0, "lifted_one": 0}
+        )
 
     def ratio(self, num: int | float, den: int) -> float | None:
         return None if den == 0 else float(num) / den
@@ -308,7 +314,17 @@ def run_grasp_eval(
             world.restore_state(base)
             world.place_on_tray(layout)
             record = _score_scene(
-                cell, view, region, m_per_px, library, classifier, speeds, cfg.sim.tick_s, tally, scene=i
+                cell,
+                view,
+                region,
+                m_per_px,
+                library,
+                classifier,
+                speeds,
+                cfg.sim.tick_s,
+                tally,
+                scene=i,
+                kind=kind,
             )
             record.update(scene=i, kind=kind, placed=len(layout))
             if on_scene is not None:
@@ -331,6 +347,7 @@ def _score_scene(
     tally: _Tally,
     *,
     scene: int,
+    kind: str,
 ) -> dict[str, Any]:
     world = cell.world
     assert world is not None
@@ -346,6 +363,8 @@ def _score_scene(
     tally.detect_ms.append((time.perf_counter() - t0) * 1e3)
 
     tally.scenes += 1
+    per_kind = tally.kind(kind)
+    per_kind["scenes"] += 1
     tally.count_correct += int(len(seg.instances) == len(tray_ids))
     matches = _match(seg, gt, tray_ids)
     tally.gt_parts += len(tray_ids)
@@ -355,6 +374,8 @@ def _score_scene(
             tally.typed += 1
             truth, guess = states[k].part, seg.instances[idx].part_type or "none"
             tally.typed_correct += int(guess == truth)
+            per_kind["typed"] += 1
+            per_kind["typed_correct"] += int(guess == truth)
             row = tally.confusion.setdefault(truth, {})
             row[guess] = row.get(guess, 0) + 1
     isolated = _isolated_parts(gt, region, tray_ids, m_per_px)
@@ -378,6 +399,7 @@ def _score_scene(
     under = under[under >= 0]
     target = int(np.bincount(under).argmax()) if under.size else -1
     tally.executed += 1
+    per_kind["executed"] += 1
     try:
         _execute(cell, best, speeds, tick_s)
     except CellError as exc:
@@ -387,6 +409,7 @@ def _score_scene(
     record.update(target=target, held=held, part_type=best.part_type, width_mm=round(best.width_m * 1e3, 2))
     if len(held) == 1:
         tally.lifted_one += 1
+        per_kind["lifted_one"] += 1
         tally.lifted_one_target += int(held[0] == target)
     elif not held:
         tally.lifted_none += 1
@@ -435,6 +458,14 @@ def _summary(tally: _Tally, scenes: int, seed: int, config_path: Path, wall_s: f
             "lifted_none": tally.lifted_none,
             "lifted_several": tally.lifted_several,
             "motion_errors": tally.motion_errors,
+        },
+        "by_kind": {
+            k: {
+                **v,
+                "type_accuracy": r(v["typed_correct"], v["typed"]),
+                "feasible_precision": r(v["lifted_one"], v["executed"]),
+            }
+            for k, v in tally.by_kind.items()
         },
         "detect_ms_median": ms[len(ms) // 2] if ms else None,
         "type_confusion": tally.confusion,
