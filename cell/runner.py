@@ -162,7 +162,9 @@ class RunOptions:
 class CellRun:
     """One run of N cycles on one cell. `on_tick(stage, cycle)` and `on_cycle(record)` report progress."""
 
-    def __init__(self, loaded: LoadedConfig, options: RunOptions) -> None:
+    def __init__(self, loaded: LoadedConfig, options: RunOptions, *, cell: Cell | None = None) -> None:
+        """`cell`: drive this already-built cell (e.g. one whose world the caller reset with
+        `world.reset_bin`) instead of building a new one; its bin must hold `options.part`."""
         self.loaded = loaded
         self.options = options
         cfg = loaded.config
@@ -174,7 +176,11 @@ class CellRun:
                     f"`cell run --resume {options.log_dir}` or choose another --log-dir"
                 )
             self.previous = read_cycle_log(options.log_dir / "cycles.jsonl")
-        self.cell = build_cell(loaded, seed=options.seed, bin_part=options.part, bin_count=options.bin_count)
+        self.cell = (
+            cell
+            if cell is not None
+            else build_cell(loaded, seed=options.seed, bin_part=options.part, bin_count=options.bin_count)
+        )
         part_name = options.part or cfg.sim.bin_part
         rough = options.rough
         if rough == "auto":
