@@ -5,10 +5,11 @@ the bin's region of the image is rescaled until that part is `TARGET_PART_PX` pi
 (`size_scale`). The network then always sees parts of one apparent size whatever the part,
 which is what lets it count part types it never saw in training.
 
-The network regresses `DENSITY_SCALE` × density (counts per pixel of its input); the density of
-a scene's ground truth is a Gaussian per visible part with σ = `SIGMA_PER_SIZE` × part size in
-pixels (`sim_backend.synth_density`), i.e. σ = 0.25 × 6 = 1.5 px at the network's resolution.
-Its integral is the (visible) part count.
+The network regresses `DENSITY_SCALE` × density (counts per pixel of its input). Its ground
+truth is a Gaussian per visible part, each summing to 1, so the integral is the (visible) part
+count: σ = `NET_SIGMA_PER_SIZE` × `TARGET_PART_PX` = 0.4 × 6 = 2.4 px at the network's
+resolution (a smoother target than the full-resolution maps `sim_backend.synth_density` saves
+with σ = `SIGMA_PER_SIZE` × part size = 0.25 × size; the counts are identical).
 """
 
 from __future__ import annotations
@@ -34,8 +35,12 @@ log = logging.getLogger(__name__)
 TARGET_PART_PX = 6.0
 DENSITY_SCALE = 100.0
 SIGMA_PER_SIZE = 0.25
+NET_SIGMA_PER_SIZE = 0.4
 CHECKPOINT_FORMAT = "twostage-density/1"
 ROI_MARGIN_PX = 16
+HEAD_GAIN = 3.0
+"""Fixed gain on the head: scaled densities reach ~3 per pixel in a pile, and Adam moves a weight
+by ~lr per step, so without it the output needs thousands of steps just to reach the right scale."""
 MAKE_ONE = "make one with `cell train density --data DIR --out models/density.pt` (see docs/density.md)"
 _MEAN, _STD = 0.5, 0.25
 
@@ -85,7 +90,7 @@ class DensityUNet(nn.Module):
         d3 = self.dec3(torch.cat([self._up(m), e3], 1))
         d2 = self.dec2(torch.cat([self._up(d3), e2], 1))
         d1 = self.dec1(torch.cat([self._up(d2), e1], 1))
-        return self.head(d1)
+        return self.head(d1) * HEAD_GAIN
 
 
 def normalise_rgb(rgb_u8: np.ndarray) -> np.ndarray:
@@ -120,6 +125,28 @@ def container_roi(view: ContainerView, margin_px: int = 0) -> tuple[int, int, in
     if u1 - u0 < 8 or v1 - v0 < 8:
         raise PerceptionError(f"the container is not in the camera's view (ROI {u0},{v0}–{u1},{v1})")
     return u0, v0, u1, v1
+
+
+def container_mask(
+    view: ContainerView, roi: tuple[int, int, int, int], shape_hw: tuple[int, int]
+) -> np.ndarray:
+    """bool mask over an ROI resampled to `shape_hw`: where the container's inside (floor to rim) is seen.
+
+    Parts can only lie there, so density elsewhere (walls' outer faces, background) is not counted:
+    a small bias spread over a large background would otherwise add tens of phantom parts.
+    """
+    floor = view.floor_corners_base()
+    rim = floor + np.array([0.0, 0.0, view.wall_height_m])
+    uv = project_points(np.vstack([floor, rim]), view.intrinsics, view.t_base_cam)[:, :2]
+    h, w = shape_hw
+    u0, v0, u1, v1 = roi
+    net = np.stack(
+        [(uv[:, 0] - u0 + 0.5) * w / (u1 - u0) - 0.5, (uv[:, 1] - v0 + 0.5) * h / (v1 - v0) - 0.5], 1
+    )
+    hull = cv2.convexHull(np.round(net * 16).astype(np.int32))
+    mask = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(mask, [hull], 1, lineType=cv2.LINE_8, shift=4)
+    return mask.astype(bool)
 
 
 def resize_to_scale(image: np.ndarray, scale: float) -> np.ndarray:
@@ -158,7 +185,8 @@ class DensityResult:
     """A density estimate of the container's region.
 
     Attributes:
-        density: float32 counts per pixel at the network's resolution over the ROI (sums to `count`).
+        density: float32 counts per pixel at the network's resolution over the ROI, zero outside the
+            container's inside (`container_mask`); sums to `count`.
         count: estimated number of (visible) parts.
         roi: (u0, v0, u1, v1) of the full frame that `density` covers.
         scale: network pixels per frame pixel.
@@ -228,6 +256,7 @@ class DensityModel:
         u0, v0, u1, v1 = container_roi(view, margin)
         net_img = resize_to_scale(np.ascontiguousarray(rgb[v0:v1, u0:u1]), scale)
         density = self.predict_net(net_img)
+        density *= container_mask(view, (u0, v0, u1, v1), density.shape)
         return DensityResult(density=density, count=float(density.sum()), roi=(u0, v0, u1, v1), scale=scale)
 
 
@@ -245,6 +274,7 @@ def save_checkpoint(path: Path, net: DensityUNet, meta: dict[str, Any]) -> None:
             "target_part_px": TARGET_PART_PX,
             "density_scale": DENSITY_SCALE,
             "sigma_per_size": SIGMA_PER_SIZE,
+            "net_sigma_per_size": NET_SIGMA_PER_SIZE,
             **meta,
         },
     }

@@ -31,10 +31,11 @@ from cell.errors import PerceptionError
 from cell.hal import Intrinsics
 from perception.density import (
     DENSITY_SCALE,
-    SIGMA_PER_SIZE,
+    NET_SIGMA_PER_SIZE,
     TARGET_PART_PX,
     DensityModel,
     DensityUNet,
+    container_mask,
     container_roi,
     normalise_rgb,
     part_px_at_floor,
@@ -46,8 +47,9 @@ from perception.views import ContainerView
 
 log = logging.getLogger(__name__)
 
-COUNT_WEIGHT = 2.0
+COUNT_WEIGHT = 1.0
 TRAIN_MARGIN_PX = 40
+BACKGROUND_CROP_FRACTION = 0.3
 SYNTH_COMMAND = "cell synth density --out DIR --scenes N --seed S"
 
 
@@ -61,6 +63,7 @@ class Scene:
     dots: np.ndarray
     bin_box: tuple[float, float, float, float]
     count: int
+    mask: np.ndarray
 
 
 def scene_view(record: dict[str, Any]) -> ContainerView:
@@ -96,7 +99,19 @@ def load_scene(data_dir: Path, record: dict[str, Any], margin_px: int = TRAIN_MA
     dots_net = np.stack([(dots[:, 0] - u0 + 0.5) * sx - 0.5, (dots[:, 1] - v0 + 0.5) * sy - 0.5], 1)
     bu0, bv0, bu1, bv1 = container_roi(view, 0)
     box = ((bu0 - u0) * sx, (bv0 - v0) * sy, (bu1 - u0) * sx, (bv1 - v0) * sy)
-    return Scene(record["stem"], record["part"], image, dots_net.reshape(-1, 2), box, len(dots))
+    mask = container_mask(view, (u0, v0, u1, v1), image.shape[:2])
+    return Scene(record["stem"], record["part"], image, dots_net.reshape(-1, 2), box, len(dots), mask)
+
+
+def _inside(dots: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """The dots (N×2, pixel coordinates) that fall on true pixels of `mask`."""
+    h, w = mask.shape
+    u = np.round(dots[:, 0]).astype(int)
+    v = np.round(dots[:, 1]).astype(int)
+    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    keep = np.zeros(len(dots), bool)
+    keep[ok] = mask[v[ok], u[ok]]
+    return dots[keep]
 
 
 def _jitter_colour(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -118,6 +133,8 @@ def sample_crop(scene: Scene, crop_px: int, rng: np.random.Generator) -> tuple[n
     zoom = math.exp(rng.uniform(math.log(0.8), math.log(1.25)))
     angle = rng.uniform(0.0, 360.0)
     bu0, bv0, bu1, bv1 = scene.bin_box
+    if rng.random() < BACKGROUND_CROP_FRACTION:  # walls, rim and background: learn to say zero there
+        bu0, bv0, bu1, bv1 = 0.0, 0.0, float(scene.image.shape[1]), float(scene.image.shape[0])
     centre = (rng.uniform(bu0, bu1), rng.uniform(bv0, bv1))
     m = cv2.getRotationMatrix2D(centre, angle, zoom)
     m[:, 2] += np.array([crop_px / 2 - centre[0], crop_px / 2 - centre[1]])
@@ -134,7 +151,7 @@ def sample_crop(scene: Scene, crop_px: int, rng: np.random.Generator) -> tuple[n
         borderValue=fill,
     )
     dots = scene.dots @ m[:, :2].T + m[:, 2] if len(scene.dots) else scene.dots
-    density = splat_gaussians(dots, (crop_px, crop_px), SIGMA_PER_SIZE * TARGET_PART_PX * zoom)
+    density = splat_gaussians(dots, (crop_px, crop_px), NET_SIGMA_PER_SIZE * TARGET_PART_PX * zoom)
     return _jitter_colour(img, rng), density * DENSITY_SCALE
 
 
@@ -152,7 +169,7 @@ def evaluate_scenes(model: DensityModel, scenes: list[Scene]) -> list[dict[str, 
     out = []
     for s in scenes:
         pred = model.predict_net(s.image)
-        gt = splat_gaussians(s.dots, s.image.shape[:2], SIGMA_PER_SIZE * TARGET_PART_PX)
+        gt = splat_gaussians(s.dots, s.image.shape[:2], NET_SIGMA_PER_SIZE * TARGET_PART_PX)
         out.append(
             {
                 "stem": s.stem,
@@ -343,18 +360,21 @@ def evaluate(
         h, w = res.density.shape
         sx, sy = w / (u1 - u0), h / (v1 - v0)
         dn = np.stack([(dots[:, 0] - u0 + 0.5) * sx - 0.5, (dots[:, 1] - v0 + 0.5) * sy - 0.5], 1)
-        gt = splat_gaussians(dn, (h, w), SIGMA_PER_SIZE * model.target_part_px)
+        mask = container_mask(view, res.roi, (h, w))
+        inside = _inside(dn, mask)
+        dots = (inside + 0.5) / np.array([sx, sy]) - 0.5 + np.array([u0, v0])
+        gt = splat_gaussians(inside, (h, w), NET_SIGMA_PER_SIZE * model.target_part_px) * mask
         rows.append(
             {
                 "stem": rec["stem"],
                 "part": rec["part"],
-                "count_gt": len(dots),
+                "count_gt": len(inside),
                 "count_pred": res.count,
-                "mse": float(np.mean(((res.density - gt) * DENSITY_SCALE) ** 2)),
+                "mse": float(np.mean(((res.density - gt) * DENSITY_SCALE)[mask] ** 2)),
             }
         )
         if rec["part"] not in examples:
-            full_gt = splat_gaussians(dots, rgb.shape[:2], SIGMA_PER_SIZE * rec["part_px_at_floor"])
+            full_gt = splat_gaussians(dots, rgb.shape[:2], NET_SIGMA_PER_SIZE * rec["part_px_at_floor"])
             examples[rec["part"]] = (rgb, full_gt, res.frame_density(rgb.shape[:2]))
     per_part: dict[str, Any] = {}
     for part in sorted({r["part"] for r in rows}):
