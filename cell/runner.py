@@ -33,7 +33,7 @@ from trees.context import CycleContext, container_views
 
 logger = logging.getLogger(__name__)
 
-OUTCOMES = ("success", "multi-pick", "nothing", "dropped", "gave up", "fault")
+OUTCOMES = ("success", "multi-pick", "nothing", "dropped", "gave up", "fault", "safe-stopped")
 
 
 @dataclass
@@ -53,6 +53,8 @@ class CycleRecord:
     part: str
     seed: int
     stage_s: dict[str, float] = field(default_factory=dict)
+    message: str = ""  # a safe stop's reason: the fault and what to check
+    dropped_truth: int | None = None  # parts that reached the floor this cycle (ground truth)
 
 
 @dataclass
@@ -211,6 +213,7 @@ class CellRun:
         self.blackboard = py_trees.blackboard.Client(name="runner")
         for key in keys.ALL:
             self.blackboard.register_key(key=key, access=py_trees.common.Access.WRITE)
+        self.on_operator: Callable[[str], bool] | None = None
         self.tick_log: TickLog | None = None
         self.cycle_log: JsonlWriter | None = None
         if options.log_dir is not None:
@@ -239,6 +242,8 @@ class CellRun:
     def _outcome(
         self, placed_camera: int, placed_truth: int | None, floor_before: int, saw_parts: bool
     ) -> str:
+        if self.blackboard.get(keys.SAFE_STOP):
+            return "safe-stopped"
         target = self.ctx.target_count
         placed = placed_truth if placed_truth is not None else placed_camera
         if placed == target:
@@ -270,6 +275,7 @@ class CellRun:
             saw_parts = saw_parts or int(self.blackboard.get(keys.TRAY_COUNT)) > 0
             if on_tick is not None:
                 on_tick(stage, cycle)
+            self._answer_operator()
             if self.root.status in (Status.SUCCESS, Status.FAILURE):
                 break
         placed_camera = int(self.blackboard.get(keys.PLACED_COUNT))
@@ -292,10 +298,25 @@ class CellRun:
             part=self.ctx.part.name,
             seed=self.options.seed,
             stage_s={k: round(v, 3) for k, v in stage_s.items()},
+            message=str(self.blackboard.get(keys.SAFE_STOP)),
+            dropped_truth=world.count_in("floor") - floor_before if world is not None else None,
         )
         if self.cycle_log is not None:
             self.cycle_log.write({"type": "cycle", **asdict(record)})
         return record
+
+    def _answer_operator(self) -> None:
+        """Answer the tree's request to the operator: `on_operator(request)` (the CLI prompts) says
+        whether it was done; without one (an unattended run) the tree safe-stops."""
+        request = str(self.blackboard.get(keys.OPERATOR_REQUEST))
+        if not request or self.blackboard.get(keys.OPERATOR_REPLY):
+            return
+        done = self.on_operator is not None and self.on_operator(request)
+        if done and self.cell.faults is not None:
+            self.cell.faults.refill_bin()  # in simulation the injected empty bin gets its parts back
+        self.blackboard.set(keys.OPERATOR_REPLY, "done" if done else "unattended", overwrite=True)
+        if self.tick_log is not None:
+            self.tick_log.note(event="operator", request=request, reply="done" if done else "unattended")
 
     def safe_state(self) -> None:
         """Stop whatever runs, then run SafeState (vent, retreat) to completion on the cell's clock."""
@@ -313,8 +334,12 @@ class CellRun:
         self,
         on_tick: Callable[[str, int], None] | None = None,
         on_cycle: Callable[[CycleRecord], None] | None = None,
+        on_operator: Callable[[str], bool] | None = None,
     ) -> RunSummary:
+        """Run the remaining cycles. `on_operator(request)`: ask the operator (True when done);
+        None for an unattended run, where a request to the operator safe-stops the cycle."""
         t0 = time.perf_counter()
+        self.on_operator = on_operator
         records = list(self.previous)
         self.cell.connect()
         try:

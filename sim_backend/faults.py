@@ -129,9 +129,7 @@ class FaultInjector:
         hx, hy = tray.inner_size_m[0] / 2 - 0.012, tray.inner_size_m[1] / 2 - 0.012
         moved = 0
         for s in states[:count]:
-            pos = np.array(
-                [cx + rng.uniform(-hx, hx), cy + rng.uniform(-hy, hy), cz + 0.01 + 0.006 * moved]
-            )
+            pos = np.array([cx + rng.uniform(-hx, hx), cy + rng.uniform(-hy, hy), cz + 0.01 + 0.006 * moved])
             quat = rng.normal(size=4)
             self.world.put_part(s.index, pos, quat / np.linalg.norm(quat))
             moved += 1

@@ -15,11 +15,11 @@ import numpy as np
 import py_trees
 from py_trees.common import Access, Status
 
-from cell.errors import CellError
+from cell.errors import CellError, DeviceFaultError, DeviceTimeoutError
 from cell.geometry import project_points
 from cell.hal import Pose
 from cell.motions import MotionRunner, RunState, Step, grasp_steps, release_steps, retreat_steps, transfer_to
-from trees import keys
+from trees import keys, recovery
 from trees.context import CycleContext, camera_of_view
 
 logger = logging.getLogger(__name__)
@@ -59,6 +59,12 @@ class CellBehaviour(py_trees.behaviour.Behaviour):
     def stage(self, text: str) -> None:
         self.set(keys.STAGE, text)
 
+    def fault(self, exc: CellError) -> Status:
+        """Fail on `exc`; a device fault also asks for a safe stop that names it (trees.recovery)."""
+        if recovery.safe_stops(exc) and not self.get(keys.SAFE_STOP):
+            self.set(keys.SAFE_STOP, recovery.explain(exc))
+        return self.fail(str(exc))
+
 
 class MotionBehaviour(CellBehaviour):
     """Runs the steps `plan()` returns. `plan()` returns None (with a reason) to fail at once."""
@@ -69,6 +75,8 @@ class MotionBehaviour(CellBehaviour):
         super().__init__(name)
         self.runner: MotionRunner | None = None
         self._error = ""
+        self._exc: CellError | None = None
+        self._retries = 0
 
     def plan(self) -> list[Step] | str:
         raise NotImplementedError
@@ -80,7 +88,7 @@ class MotionBehaviour(CellBehaviour):
         return Status.SUCCESS
 
     def initialise(self) -> None:
-        self.runner, self._error = None, ""
+        self.runner, self._error, self._exc, self._retries = None, "", None, 0
         self.stage(self.stage_name)
         try:
             steps = self.plan()
@@ -91,17 +99,37 @@ class MotionBehaviour(CellBehaviour):
             self.runner.start()
             self.on_start()
         except CellError as exc:
-            self._error = str(exc)
+            self._error, self._exc = str(exc), exc
 
     def update(self) -> Status:
+        if self._exc is not None and self.runner is not None:
+            exc, self._exc, self._error = self._exc, None, ""
+            return self._device_error(exc)
+        if self._exc is not None:
+            return self.fault(self._exc)
         if self._error or self.runner is None:
             return self.fail(self._error or "nothing to do")
         try:
             state = self.runner.poll()
         except CellError as exc:
-            return self.fail(str(exc))
+            return self._device_error(exc)
         self.feedback_message = self.runner.feedback
         return self.on_done() if state is RunState.DONE else Status.RUNNING
+
+    def _device_error(self, exc: CellError) -> Status:
+        """Re-send the step a device dropped (a timeout, an exception response), a bounded number
+        of times; otherwise fail (a device fault safe-stops)."""
+        if self.runner is None or not recovery.retryable(exc) or self._retries >= recovery.MAX_DEVICE_RETRIES:
+            return self.fault(exc)
+        self._retries += 1
+        logger.warning("%s: retry %d after: %s", self.name, self._retries, exc)
+        self.runner = recovery.resumed(self.runner)
+        try:
+            self.runner.start()
+        except CellError as again:
+            return self._device_error(again)
+        self.feedback_message = f"retry {self._retries} after: {exc}"
+        return Status.RUNNING
 
     def terminate(self, new_status: Status) -> None:
         if new_status == Status.INVALID and self.runner is not None:
@@ -147,10 +175,19 @@ class Sense(CellBehaviour):
         self.frame_key = frame_key
         self.runner: MotionRunner | None = None
         self._t0 = 0.0
+        self._tries = 0
+        self._exc: CellError | None = None
 
     def initialise(self) -> None:
         self.stage(f"sense {self.view_name}")
-        self.runner = None
+        self.runner, self._tries, self._exc = None, 0, None
+        try:
+            self._clear_view()
+        except CellError as exc:
+            self._exc = exc
+        self._t0 = self.ctx.cell.clock.now_s()
+
+    def _clear_view(self) -> None:
         cam_cfg = self.ctx.cell.config.cameras[camera_of_view(self.view_name)]
         # One tray-camera frame serves both trays (DetectGrasps and VerifyPlaced), so keep both clear.
         watched = (
@@ -166,9 +203,10 @@ class Sense(CellBehaviour):
                 self.runner.start()
             except CellError as exc:
                 self.feedback_message = str(exc)
-        self._t0 = self.ctx.cell.clock.now_s()
 
     def update(self) -> Status:
+        if self._exc is not None:
+            return self.fault(self._exc)
         try:
             if self.runner is not None:
                 if self.runner.poll() is RunState.RUNNING:
@@ -180,15 +218,40 @@ class Sense(CellBehaviour):
                 self.feedback_message = "exposing"
                 return Status.RUNNING
             frame = self.ctx.cell.cameras[camera_of_view(self.view_name)].capture()
+        except DeviceTimeoutError as exc:
+            return self._capture_again(exc, str(exc))
         except CellError as exc:
-            return self.fail(str(exc))
+            return self.fault(exc)
+        valid = recovery.valid_depth_fraction(frame)
+        if valid < recovery.MIN_VALID_DEPTH:
+            return self._capture_again(
+                DeviceFaultError(
+                    f"only {valid:.0%} of the depth image is valid (holes): check the lens and the "
+                    "IR projector",
+                    device=camera_of_view(self.view_name),
+                ),
+                f"depth {valid:.0%} valid",
+            )
         self.set(self.frame_key, frame)
         self.feedback_message = f"frame {frame.frame_number} at {frame.timestamp_s:.2f} s"
         return Status.SUCCESS
 
+    def _capture_again(self, exc: CellError, why: str) -> Status:
+        """Expose and capture once more, up to MAX_CAPTURE_TRIES captures; then a safe stop."""
+        self._tries += 1
+        if self._tries >= recovery.MAX_CAPTURE_TRIES:
+            return self.fault(exc)
+        logger.warning("%s: capture %d failed (%s); capturing again", self.name, self._tries, why)
+        self.feedback_message = f"capture {self._tries} failed ({why}): again"
+        self._t0 = self.ctx.cell.clock.now_s()
+        return Status.RUNNING
+
     def terminate(self, new_status: Status) -> None:
         if new_status == Status.INVALID and self.runner is not None:
-            self.runner.cancel()
+            try:
+                self.runner.cancel()
+            except CellError as exc:
+                logger.warning("%s: cancel failed: %s", self.name, exc)
 
 
 def SenseBin(name: str = "SenseBin") -> Sense:  # noqa: N802 - a behaviour constructor

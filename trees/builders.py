@@ -15,12 +15,14 @@ when the cycle fails; the run loop runs `safe_state_tree` on interrupt.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import py_trees
 from py_trees.behaviour import Behaviour
 from py_trees.composites import Selector, Sequence
 
 from trees import behaviours as b
-from trees import keys
+from trees import keys, recovery
 from trees.decorators import RepeatUntil, SimTimeout
 
 STRATEGIES = ("two-stage", "one-stage")
@@ -39,10 +41,26 @@ def _with_safe_state(name: str, cycle: Behaviour) -> Behaviour:
         name=name,
         memory=True,
         children=[
-            cycle,
+            recovery.SafeStopGuard(name="SafeStopGuard", child=cycle),
             py_trees.decorators.SuccessIsFailure(name="ThenFail", child=b.SafeState("SafeState")),
         ],
     )
+
+
+def reflow_overflow(tray_empty: Callable[[], bool]) -> Behaviour:
+    """Sweep an overflowing tray into the bin (until it looks empty, 3 passes), then FAILURE so
+    the rough stage grabs again."""
+    sweep = RepeatUntil(
+        name="ReflowOverflowUntilEmpty",
+        child=Sequence(
+            name="ReflowOverflowPass",
+            memory=True,
+            children=[b.SenseTray("LookAtOverflow"), b.DetectGrasps("FindOverflow"), b.Reflow("Sweep")],
+        ),
+        done=tray_empty,
+        max_iterations=3,
+    )
+    return Sequence(name="ReflowOverflow", memory=True, children=[sweep, recovery.Overflowed("Overflowed")])
 
 
 def two_stage_tree(
@@ -64,11 +82,23 @@ def two_stage_tree(
             memory=True,
             children=[
                 b.SenseBin(),
-                b.EstimateRoughGrasp("EstimateRoughGrasp"),
+                Selector(
+                    name="EstimateOrRefill",
+                    memory=True,
+                    children=[b.EstimateRoughGrasp("EstimateRoughGrasp"), recovery.OperatorRefillsBin()],
+                ),
                 b.RoughGrab("RoughGrab"),
                 b.PlaceOnTray("PlaceOnTray"),
                 b.SenseTray("LookAtTray"),
                 b.DetectGrasps("DetectOnTray"),
+                Selector(
+                    name="TrayOverflow",
+                    memory=True,
+                    children=[
+                        recovery.TrayFits("TrayFits?"),
+                        reflow_overflow(tray_empty),
+                    ],
+                ),
                 b.TrayHasParts("GrabbedSomething?"),
             ],
         ),

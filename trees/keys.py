@@ -20,6 +20,9 @@ ROUGH_GRABS = "/cycle/rough_grabs"  # int: rough grabs executed
 STAGE = "/cycle/stage"  # str: what the cell is doing, for the operator
 FAULT = "/cycle/fault"  # str: the last device or planning fault ("" when none)
 GAVE_UP = "/cycle/gave_up"  # str: why the cycle stopped trying ("" when it did not)
+SAFE_STOP = "/cycle/safe_stop"  # str: the fault that safe-stops the cycle, and what to check
+OPERATOR_REQUEST = "/cycle/operator_request"  # str: what the operator is asked to do ("" when none)
+OPERATOR_REPLY = "/cycle/operator_reply"  # str: "done" or "unattended" ("" until answered)
 
 ALL = [
     BIN_FRAME,
@@ -39,6 +42,9 @@ ALL = [
     STAGE,
     FAULT,
     GAVE_UP,
+    SAFE_STOP,
+    OPERATOR_REQUEST,
+    OPERATOR_REPLY,
 ]
 
 # Initial values written at the start of every cycle.
@@ -53,5 +59,8 @@ INITIAL = {
     STAGE: "start",
     FAULT: "",
     GAVE_UP: "",
+    SAFE_STOP: "",
+    OPERATOR_REQUEST: "",
+    OPERATOR_REPLY: "",
     SELECTED_GRASP: None,
 }
