@@ -71,7 +71,11 @@ def expected_descriptors(spec: PartSpec) -> list[Descriptor]:
     d = spec.dimensions_mm
     if isinstance(d, HexNut):
         across_corners = d.across_flats * 2.0 / math.sqrt(3.0)
-        return [Descriptor(across_corners, d.across_flats, d.thickness, _hex_area_mm2(d.across_flats), True)]
+        flat = Descriptor(across_corners, d.across_flats, d.thickness, _hex_area_mm2(d.across_flats), True)
+        # Standing on one of its six side flats, a stable pose a dropped nut often lands in: seen
+        # from above a thickness-wide strip as long as the corners, as high as the flats.
+        on_side = Descriptor(across_corners, d.thickness, d.across_flats, across_corners * d.thickness)
+        return [flat, on_side]
     if isinstance(d, Washer):
         return [
             Descriptor(
