@@ -459,7 +459,7 @@ def per_part_table(res: CompareResult) -> Table:
         row = [part, str(res.summary[res.strategies[0]]["per_part"][part]["trials"])]
         for s in res.strategies:
             e = res.summary[s]["per_part"][part]
-            row += [_pct(e["success_rate"]), _num(e["mean_cycle_s"])]
+            row += [_pct(e["success_rate"]), _num(e["mean_cycle_s"])] if e["trials"] else ["—", "—"]
         e2 = two.get(part)
         row += (
             [
@@ -467,7 +467,7 @@ def per_part_table(res: CompareResult) -> Table:
                 str(e2["empty_rough_grabs"]),
                 _num(e2["mean_singulations"], ".2f"),
             ]
-            if e2
+            if e2 and e2["trials"]
             else ["—", "—", "—"]
         )
         rows.append(row)

@@ -67,6 +67,7 @@ def _rec(strategy: str, part: str, trial: int, outcome: str, cycle_s: float, **k
         landed_per_grab=kw.pop("landed", []),
         stage_s=kw.pop("stage_s", {"rough grab": cycle_s / 2, "reflow": cycle_s / 2}),
         rough_estimator="depth" if strategy == "two-stage" else "",
+        placed_at=kw.pop("placed_at", {"place in output": 1} if outcome == "success" else {}),
     )
 
 
@@ -101,7 +102,7 @@ def _records(speed: float = 0.3) -> list[TrialRecord]:
             last_stage="fine pick",
             speed=speed,
         ),
-        _rec(one, "pin_4x16", 0, "multi-pick", 25.0, speed=speed),
+        _rec(one, "pin_4x16", 0, "multi-pick", 25.0, placed_at={"place in output": 2}, speed=speed),
         _rec(
             one,
             "pin_4x16",
@@ -175,6 +176,7 @@ def test_aggregate_on_hand_made_records():
     assert one["success_rate"] == pytest.approx(0.25)
     assert one["parts_per_rough_grab"] is None
     assert one["failures"] == {"protective stop": 2, "multi-pick": 1}
+    assert one["failure_reasons"]["multi-pick at 2 in place in output"] == 1
     # the two protective stops (165 N and 201 N) are one pattern
     assert (
         one["failure_reasons"][

@@ -152,6 +152,20 @@ class TrialRecord:
     landed_per_grab: list[int] = field(default_factory=list)
     stage_s: dict[str, float] = field(default_factory=dict)
     rough_estimator: str = ""
+    placed_at: dict[str, int] = field(default_factory=dict)  # stage -> parts into the placing tray
+    dropped_at: dict[str, int] = field(default_factory=dict)  # stage -> parts onto the floor
+
+    @property
+    def failed_at(self) -> str:
+        """The stage that lost the cycle: where parts entered the placing tray (multi-pick) or fell
+        (dropped), else the last stage before SafeState."""
+        if self.outcome == "multi-pick" and self.placed_at:
+            return " + ".join(f"{n} in {s}" for s, n in self.placed_at.items())
+        if self.outcome == "dropped" and self.dropped_at:
+            return " + ".join(f"{n} in {s}" for s, n in self.dropped_at.items())
+        if self.outcome in ("multi-pick", "dropped"):
+            return f"a cycle that ended in {self.last_stage or '?'}"
+        return self.last_stage or "?"
 
     @property
     def success(self) -> bool:
@@ -209,12 +223,13 @@ def reason_pattern(reason: str) -> str:
 
 
 class GrabObserver:
-    """`on_tick` hook: ground truth per rough grab, read from the world at stage changes.
+    """`on_tick` hook: ground truth read from the world at every stage change.
 
     `held_per_grab`: parts in the fingers when RoughGrab ends (the tick PlaceOnTray starts);
     `landed_per_grab`: the tray's count when PlaceOnTray ends minus its count when the grab began
-    (leftovers of an earlier attempt are not counted again). `last_stage`: the last stage before
-    SafeState."""
+    (leftovers of an earlier attempt are not counted again); `placed_at` / `dropped_at`: parts that
+    reached the placing tray / the floor during each stage (where a multi-pick or a drop happened);
+    `last_stage`: the last stage before SafeState."""
 
     def __init__(self, cell: Cell) -> None:
         if cell.world is None:
@@ -222,22 +237,39 @@ class GrabObserver:
         self.world = cell.world
         self.held_per_grab: list[int] = []
         self.landed_per_grab: list[int] = []
+        self.placed_at: dict[str, int] = {}
+        self.dropped_at: dict[str, int] = {}
         self.last_stage = ""
         self._stage = ""
         self._tray_before = 0
+        self._placed = self.world.count_in("placing_tray")
+        self._floor = self.world.count_in("floor")
 
     def __call__(self, stage: str, _cycle: int) -> None:
-        if stage == self._stage:
-            return
-        if self._stage == "rough grab":
-            self.held_per_grab.append(self.world.count_in("gripper"))
-        elif self._stage == "place on tray":
-            self.landed_per_grab.append(self.world.count_in("tray") - self._tray_before)
+        if stage != self._stage:
+            self._stage_ended(self._stage)
+            if stage == "rough grab":
+                self._tray_before = self.world.count_in("tray")
+            if stage != "safe state":
+                self.last_stage = stage
+            self._stage = stage
+
+    def finish(self) -> None:
+        """Account the last stage (call once the cycle is over)."""
+        self._stage_ended(self._stage)
+        self._stage = ""
+
+    def _stage_ended(self, stage: str) -> None:
         if stage == "rough grab":
-            self._tray_before = self.world.count_in("tray")
-        if stage != "safe state":
-            self.last_stage = stage
-        self._stage = stage
+            self.held_per_grab.append(self.world.count_in("gripper"))
+        elif stage == "place on tray":
+            self.landed_per_grab.append(self.world.count_in("tray") - self._tray_before)
+        placed, floor = self.world.count_in("placing_tray"), self.world.count_in("floor")
+        if placed > self._placed:
+            self.placed_at[stage] = self.placed_at.get(stage, 0) + placed - self._placed
+        if floor > self._floor:
+            self.dropped_at[stage] = self.dropped_at.get(stage, 0) + floor - self._floor
+        self._placed, self._floor = placed, floor
 
 
 def task_config(config_path: Path) -> LoadedConfig:
@@ -299,6 +331,7 @@ class CompareBench:
             cpu0_s = time.process_time()
             cycle = run.run(on_tick=observer).cycles[0]
             cpu_s = time.process_time() - cpu0_s
+            observer.finish()
             records.append(
                 TrialRecord(
                     strategy=strategy,
@@ -320,6 +353,8 @@ class CompareBench:
                     placed_truth=int(cycle.placed_truth if cycle.placed_truth is not None else -1),
                     held_per_grab=observer.held_per_grab,
                     landed_per_grab=observer.landed_per_grab,
+                    placed_at=observer.placed_at,
+                    dropped_at=observer.dropped_at,
                     stage_s=dict(cycle.stage_s),
                     rough_estimator=run.rough_name,
                 )
@@ -431,9 +466,7 @@ def aggregate(records: Sequence[TrialRecord]) -> dict[str, Any]:
     for r in records:
         if not r.success:
             failures[r.failure] = failures.get(r.failure, 0) + 1
-            text = f"{r.failure} at {r.last_stage or '?'}" + (
-                f": {reason_pattern(r.reason)}" if r.reason else ""
-            )
+            text = f"{r.failure} at {r.failed_at}" + (f": {reason_pattern(r.reason)}" if r.reason else "")
             reasons[text] = reasons.get(text, 0) + 1
     stages = sorted({s for r in records for s in r.stage_s})
     return {
