@@ -78,6 +78,15 @@ class FaultInjector:
     _rngs: dict[str, np.random.Generator] = field(default_factory=dict)
     _restore: tuple[float, float] | None = None  # setpoint to give back after a slip, and when
 
+    def reconfigure(self, config: FaultsConfig) -> None:
+        """Start over with other faults (counts and records cleared); the devices' own fault
+        state clears on their next connect()."""
+        self.config = config
+        self.events.clear()
+        self._opportunities.clear()
+        self._rngs.clear()
+        self._restore = None
+
     def spec(self, fault: str) -> FaultSpec | None:
         return getattr(self.config, fault)
 
@@ -129,7 +138,9 @@ class FaultInjector:
         hx, hy = tray.inner_size_m[0] / 2 - 0.012, tray.inner_size_m[1] / 2 - 0.012
         moved = 0
         for s in states[:count]:
-            pos = np.array([cx + rng.uniform(-hx, hx), cy + rng.uniform(-hy, hy), cz + 0.01 + 0.006 * moved])
+            pos = np.array(
+                [cx + rng.uniform(-hx, hx), cy + rng.uniform(-hy, hy), cz + 0.008 + 0.003 * (moved % 6)]
+            )
             quat = rng.normal(size=4)
             self.world.put_part(s.index, pos, quat / np.linalg.norm(quat))
             moved += 1
@@ -195,7 +206,7 @@ class FaultyArm:
             self._lost = True
 
     def connect(self) -> None:
-        self._lost = False
+        self._lost, self._pending = False, None
         self.inner.connect()
 
     def close(self) -> None:

@@ -63,10 +63,11 @@ def explain(exc: CellError) -> str:
     if isinstance(exc, DeviceNotConnectedError):
         check = _CHECK.get(device, "its cable")
         return f"{device or 'device'} connection lost: {exc}. Check {check}, then restart"
+    check = "" if "check" in str(exc).lower() else f". Check {_CHECK.get(device, 'the device')}"
     if isinstance(exc, DeviceTimeoutError):
-        return f"{device or 'device'} timeout: {exc}. Check {_CHECK.get(device, 'the device')}"
+        return f"{device or 'device'} timeout: {exc}{check}"
     if isinstance(exc, DeviceFaultError):
-        return f"{device or 'device'} fault: {exc}. Check {_CHECK.get(device, 'the device')}"
+        return f"{device or 'device'} fault: {exc}{check}"
     return f"fault: {exc}"
 
 

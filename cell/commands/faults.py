@@ -30,6 +30,7 @@ def faults(
     fault: Annotated[
         list[str] | None, typer.Option("--fault", help=f"only these faults (of {', '.join(SCENARIOS)})")
     ] = None,
+    baseline: Annotated[bool, typer.Option(help="also run each seed without a fault, to compare")] = True,
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object on stdout")] = False,
     out: Annotated[Path | None, typer.Option(help="write faults.json here")] = None,
 ) -> None:
@@ -40,6 +41,7 @@ def faults(
         cycles_per_fault=cycles_per_fault,
         seed=seed,
         bin_count=bin_count,
+        baseline=baseline,
         on_run=lambda r: console.print(_run_line(r), highlight=False),
     )
     table = Table(title="fault × outcome")

@@ -63,6 +63,7 @@ NAMES: dict[str, tuple[str, ...]] = {
 }
 
 CLASSES = ("recovered", "safe-stopped", "crashed", "not fired")
+BASELINE = "none"  # the same cycle with no fault: what "recovered" cycles are compared with
 CONTAINERS = ("bin", "tray", "placing_tray", "gripper", "floor")
 
 # A short task, so a fault's cycle ends soon after its recovery shows.
@@ -91,7 +92,7 @@ class FaultRun:
 def fault_config(loaded: LoadedConfig, fault: str, seed: int) -> LoadedConfig:
     """`loaded` with one fault scheduled (`sim.faults`) and the experiment's short task."""
     data = loaded.config.model_dump(mode="json")
-    data["sim"]["faults"] = {"seed": seed, fault: SCENARIOS[fault]}
+    data["sim"]["faults"] = {"seed": seed, **({fault: SCENARIOS[fault]} if fault in SCENARIOS else {})}
     data["task"] = {**data["task"], **EXPERIMENT_TASK}
     return LoadedConfig(CellConfig.model_validate(data), loaded.path, loaded.sources)
 
@@ -132,12 +133,14 @@ def run_fault(loaded: LoadedConfig, fault: str, *, seed: int, bin_count: int, ro
     record = summary.cycles[0]
     result.cycle_outcome, result.message, result.sim_s = record.outcome, record.message, record.sim_s
     result.dropped_reported = record.dropped_truth or 0
-    result.names_fault = names_fault(fault, record.message)
+    result.names_fault = fault in NAMES and names_fault(fault, record.message)
     if result.unaccounted != 0 or end["floor"] - floor_start != result.dropped_reported:
         result.error = (
             f"parts do not add up: {start} at the start ({floor_start} on the floor), {end} at the end, "
             f"{result.held_back} held back, {result.dropped_reported} reported dropped"
         )
+    elif fault == BASELINE:
+        result.outcome = record.outcome
     elif not result.fired:
         result.outcome = "not fired"
     elif record.outcome == "safe-stopped":
@@ -155,15 +158,22 @@ def run_matrix(
     seed: int = 0,
     bin_count: int = 40,
     rough: str = "depth",
+    baseline: bool = True,
     on_run: Callable[[FaultRun], None] | None = None,
 ) -> dict[str, Any]:
-    """Every fault × `cycles_per_fault` runs; the matrix, each run, and whether the targets hold."""
+    """Every fault × `cycles_per_fault` runs; the matrix, each run, and whether the targets hold.
+    With `baseline`, the same seeds also run without a fault (`baseline` in the result)."""
     names = faults or list(SCENARIOS)
     unknown = sorted(set(names) - set(SCENARIOS))
     if unknown:
         raise CellError(f"unknown fault(s) {', '.join(unknown)}; known: {', '.join(SCENARIOS)}")
     t0 = time.perf_counter()
     runs: list[FaultRun] = []
+    base: list[FaultRun] = []
+    for k in range(cycles_per_fault if baseline else 0):
+        base.append(run_fault(loaded, BASELINE, seed=seed + k, bin_count=bin_count, rough=rough))
+        if on_run is not None:
+            on_run(base[-1])
     for fault in names:
         for k in range(cycles_per_fault):
             run = run_fault(loaded, fault, seed=seed + k, bin_count=bin_count, rough=rough)
@@ -171,8 +181,8 @@ def run_matrix(
             if on_run is not None:
                 on_run(run)
     matrix = {f: {c: sum(r.fault == f and r.outcome == c for r in runs) for c in CLASSES} for f in names}
-    crashes = sum(r.outcome == "crashed" for r in runs)
-    unaccounted = sum(abs(r.unaccounted) for r in runs)
+    crashes = sum(r.outcome == "crashed" for r in runs + base)
+    unaccounted = sum(abs(r.unaccounted) for r in runs + base)
     unexplained = [
         f"{r.fault} (seed {r.seed})" for r in runs if r.outcome == "safe-stopped" and not r.names_fault
     ]
@@ -180,6 +190,7 @@ def run_matrix(
     return {
         "matrix": matrix,
         "runs": [asdict(r) for r in runs],
+        "baseline": [asdict(r) for r in base],
         "totals": {
             "runs": len(runs),
             "crashes": crashes,
