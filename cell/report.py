@@ -444,6 +444,38 @@ def targets_table(results: Sequence[CompareResult]) -> Table:
     return Table(["target", "goal", "measured", ""], rows)
 
 
+def wall_table(results: Sequence[CompareResult]) -> Table:
+    """Wall time of each run beside the CPU its cycles used: on a shared machine the ratio shows
+    the load, and Σ CPU / jobs what the run would take on free cores."""
+    rows = []
+    for res in results:
+        recs = res.records
+        wall = sum(r.wall_s for r in recs)
+        cpu = sum(r.cpu_s for r in recs)
+        n = len(recs)
+        rows.append(
+            [
+                _speed_label(res.speed),
+                str(n),
+                f"{res.summary['wall_s']:.0f}",
+                f"{wall / n:.1f}" if n else "—",
+                f"{cpu / n:.1f}" if n else "—",
+                f"{wall / cpu:.1f}" if cpu > 0 else "—",
+                f"{cpu / 2:.0f}",
+            ]
+        )
+    header = [
+        "run",
+        "cycles",
+        "wall (s)",
+        "wall per cycle (s)",
+        "CPU per cycle (s)",
+        "wall / CPU",
+        "Σ CPU / 2 cores (s)",
+    ]
+    return Table(header, rows)
+
+
 def _met(ok: bool) -> str:
     return "met" if ok else "**not met**"
 
@@ -656,6 +688,15 @@ def build_blocks(inputs: Inputs, *, report_command: str = "") -> list[Block]:
                 f"minus before the grab, ground truth). Made by {made}{then}.",
             )
         )
+    blocks += [
+        Heading("Wall time"),
+        Para(
+            "Per-cycle wall and CPU seconds of the worker processes (cell build and pile settling "
+            "excluded); wall / CPU above 1 means the machine was shared. The last column is the "
+            "cycles' CPU time spread over two free cores (`--jobs 2`)."
+        ),
+        wall_table(results),
+    ]
     for res in results:
         blocks += [
             Heading(f"Per part, {_speed_label(res.speed)}"),

@@ -290,6 +290,8 @@ def test_report_markdown_tables_and_figures(report_dir: Path):
     assert "singulation budget of # spent" in md
     assert "**Time (30% speed)**" in md and "singulate 11.2 s" in md
     assert "**Parts (30% speed)**" in md
+    # wall time against the cycles' CPU time (wall_s = 2 × cycle_s, cpu_s = cycle_s / 2 above)
+    assert "| 30% speed | 8 | 60 | 58.5 | 14.6 | 4.0 |" in md
     # singulation and density sections
     assert "Singulation (Fig. 7 in simulation)" in md and "| algorithm1 | 1.2 | 4.0 |" in md
     assert "| m5_nut | seen | 6 | 0.0812 |" in md
