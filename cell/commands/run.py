@@ -12,6 +12,7 @@ from typing import Annotated
 import py_trees
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.prompt import Confirm
 
 from cell.cli import app, console
 from cell.config import load_config
@@ -45,7 +46,8 @@ ConfigOpt = Annotated[Path, typer.Option("--config", "-c", help="cell config YAM
 
 def _cycle_line(r: CycleRecord) -> str:
     colour = "green" if r.outcome == "success" else "red"
-    extra = f" ({r.gave_up or r.fault})" if r.outcome != "success" and (r.gave_up or r.fault) else ""
+    why = r.message or r.gave_up or r.fault
+    extra = f" ({why})" if r.outcome != "success" and why else ""
     return (
         f"cycle {r.cycle + 1:3d}: [{colour}]{r.outcome:<10}[/]{extra}  sim {r.sim_s:6.1f} s  "
         f"wall {r.wall_s:6.1f} s  singulations {r.singulations}  rough grabs {r.rough_grabs}  "
@@ -82,6 +84,9 @@ def run(
     resume: Annotated[
         Path | None, typer.Option(help="continue the run logged in this --log-dir (its totals and settings)")
     ] = None,
+    unattended: Annotated[
+        bool, typer.Option(help="nobody to ask: what needs the operator (an empty bin) safe-stops the cycle")
+    ] = False,
 ) -> None:
     """Run pick cycles and report each one; Ctrl-C runs SafeState and keeps the logs."""
     if resume is not None:
@@ -92,7 +97,7 @@ def run(
         runner = CellRun(
             load_config(config), _options(strategy, cycles or 1, seed, part, bin_count, speed, rough, log_dir)
         )
-    _run_and_report(runner, json_out)
+    _run_and_report(runner, json_out, unattended=unattended)
 
 
 def _options(
@@ -117,7 +122,7 @@ def _options(
     )
 
 
-def _run_and_report(runner: CellRun, json_out: bool) -> None:
+def _run_and_report(runner: CellRun, json_out: bool, *, unattended: bool = False) -> None:
     options = runner.options
     log_dir = options.log_dir
     successes = sum(r.outcome == "success" for r in runner.previous)
@@ -149,6 +154,13 @@ def _run_and_report(runner: CellRun, json_out: bool) -> None:
         progress.advance(task)
         progress.console.print(_cycle_line(record), highlight=False)
 
+    def on_operator(request: str) -> bool:
+        progress.stop()
+        try:
+            return Confirm.ask(f"[bold yellow]operator:[/] {request}. Done?", console=console)
+        finally:
+            progress.start()
+
     console.print(
         f"[bold]{options.strategy}[/] on {runner.ctx.part.name} (rough: {runner.rough_name}), "
         f"backends {runner.cell.backends}",
@@ -156,7 +168,9 @@ def _run_and_report(runner: CellRun, json_out: bool) -> None:
     )
     try:
         with progress:
-            summary = runner.run(on_tick=on_tick, on_cycle=on_cycle)
+            summary = runner.run(
+                on_tick=on_tick, on_cycle=on_cycle, on_operator=None if unattended else on_operator
+            )
     except RunInterrupted as exc:
         console.print(f"[bold yellow]interrupted[/]: {exc}. {_summary_lines(exc.summary)}")
         if json_out:
