@@ -55,6 +55,7 @@ def tick(run: CellRun, root: py_trees.behaviour.Behaviour, max_sim_s: float = 20
     end = clock.now_s() + max_sim_s
     while root.status not in (Status.SUCCESS, Status.FAILURE) and clock.now_s() < end:
         root.tick_once()
+        run._answer_operator()
         clock.advance(run.cell.config.sim.tick_s)
     return root.status
 
@@ -226,3 +227,33 @@ def test_fault_matrix_command_json() -> None:
     (run,) = data["runs"]
     assert run["names_fault"] and run["unaccounted"] == 0 and run["parts_start"] == 20
     assert data["targets_met"] is True
+
+
+def test_attended_empty_bin_asks_the_operator_then_senses_again(run: CellRun) -> None:
+    injector = inject(run, empty_bin={"at": [0]})
+    parts = counts(run)["bin"]
+    asked: list[str] = []
+    run.on_operator = lambda request: asked.append(request) is None
+    rough = py_trees.decorators.Retry(
+        name="RoughStage",
+        num_failures=2,
+        child=py_trees.composites.Sequence(
+            name="Sense",
+            memory=True,
+            children=[
+                b.SenseBin(),
+                py_trees.composites.Selector(
+                    name="EstimateOrRefill",
+                    memory=True,
+                    children=[b.EstimateRoughGrasp("EstimateRoughGrasp"), recovery.OperatorRefillsBin()],
+                ),
+            ],
+        ),
+    )
+    try:
+        assert tick(run, rough) == Status.SUCCESS
+    finally:
+        run.on_operator = None
+    assert asked == [recovery.OperatorRefillsBin.REQUEST] and injector.fired("empty_bin")
+    assert counts(run)["bin"] == parts and run.blackboard.get(keys.ROUGH_CANDIDATES)
+    assert run.blackboard.get(keys.SAFE_STOP) == ""
