@@ -104,6 +104,17 @@ def read_cycle_log(path: Path) -> list[CycleRecord]:
     return records
 
 
+def drop_cut_short_tail(path: Path) -> None:
+    """Cut a log back to its last complete line: what a kill left half-written would otherwise
+    glue itself to the first record the resumed run appends."""
+    if not path.exists():
+        return
+    with path.open("rb+") as fh:
+        data = fh.read()
+        if data and not data.endswith(b"\n"):
+            fh.truncate(data.rfind(b"\n") + 1)
+
+
 def resume_options(log_dir: Path, cycles: int | None = None) -> tuple[Path, RunOptions]:
     """The config path and options of the run recorded in `log_dir` (run.json), to continue it."""
     meta_path = log_dir / "run.json"
@@ -178,6 +189,8 @@ class CellRun:
                     f"`cell run --resume {options.log_dir}` or choose another --log-dir"
                 )
             self.previous = read_cycle_log(options.log_dir / "cycles.jsonl")
+            for name in ("cycles.jsonl", "ticks.jsonl"):
+                drop_cut_short_tail(options.log_dir / name)
         self.cell = (
             cell
             if cell is not None
