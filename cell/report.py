@@ -24,6 +24,7 @@ import numpy as np
 
 from cell.errors import CellError
 from cell.experiments.compare import (
+    DEFAULT_PARTS,
     KIND,
     PAPER_TABLE_II,
     RESULTS_FILE,
@@ -31,8 +32,11 @@ from cell.experiments.compare import (
     TARGET_CYCLE_S,
     TARGET_PICKS_PER_HOUR,
     TARGET_SUCCESS_RATE,
+    Protocol,
     TrialRecord,
     read_records,
+    summarise,
+    trial_specs,
 )
 
 log = logging.getLogger(__name__)
@@ -83,8 +87,44 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 
 
 def _is_compare(folder: Path) -> bool:
-    s = _read_json(folder / SUMMARY_FILE)
-    return s is not None and s.get("protocol", {}).get("kind") == KIND
+    s = _read_json(folder / "protocol.json")
+    return s is not None and s.get("kind") == KIND
+
+
+def load_compare(folder: Path) -> CompareResult:
+    """A compare folder, summarised afresh from its trials.jsonl (so an unfinished run reports what
+    it has). Wall time and command come from summary.json when the run finished; otherwise the
+    wall time is the elapsed time from protocol.json's creation to the last record."""
+    protocol = Protocol.from_json(_read_json(folder / "protocol.json") or {})
+    records = read_records(folder / RESULTS_FILE)
+    saved = _read_json(folder / SUMMARY_FILE) or {}
+    expected = len(trial_specs(protocol)) * len(protocol.strategies)
+    finished = bool(saved) and saved.get("cycles") == len(records)
+    if finished:
+        wall_s = float(saved["wall_s"])
+    else:
+        last = (
+            (folder / RESULTS_FILE).stat().st_mtime if records else (folder / "protocol.json").stat().st_mtime
+        )
+        wall_s = last - (folder / "protocol.json").stat().st_mtime
+    command = saved.get("command") or _command_of(protocol, folder)
+    summary = summarise(records, protocol, wall_s, command=command)
+    summary["complete"] = len(records) >= expected
+    summary["expected_cycles"] = expected
+    summary["wall_from"] = "summary.json" if finished else "protocol.json to the last record"
+    summary["code_at_start"] = saved.get("code_at_start", "")
+    return CompareResult(folder, summary, records)
+
+
+def _command_of(protocol: Protocol, folder: Path) -> str:
+    """The `cell experiment compare` command line of a protocol (for an unfinished run)."""
+    args = ["cell experiment compare", f"--trials {protocol.trials}", f"--speed {protocol.speed}"]
+    args += [f"--seed {protocol.seed}", f"--rough {protocol.rough}", f"--out {folder}"]
+    if tuple(protocol.parts) != DEFAULT_PARTS and not protocol.quick:
+        args.append(f"--parts {','.join(protocol.parts)}")
+    if protocol.quick:
+        args.append("--quick")
+    return " ".join(args)
 
 
 def _is_singulation(folder: Path) -> bool:
@@ -118,11 +158,7 @@ def find_inputs(root: Path, *, singulation: Path | None = None, density: Path | 
         raise CellError(
             f"{root}: no compare results (summary.json of `cell experiment compare`) here or below"
         )
-    compare = []
-    for f in folders:
-        summary = _read_json(f / SUMMARY_FILE)
-        assert summary is not None
-        compare.append(CompareResult(f, summary, read_records(f / RESULTS_FILE)))
+    compare = [load_compare(f) for f in folders]
     compare.sort(key=lambda c: c.speed)
     neighbours = [p for base in (root, root.parent) for p in sorted(base.iterdir()) if p.is_dir()]
     inputs = Inputs(compare)
@@ -660,8 +696,16 @@ def build_blocks(inputs: Inputs, *, report_command: str = "") -> list[Block]:
                 f"**{_speed_label(res.speed)}**: {len(p['parts'])} part types × {p['trials']} trials, "
                 f"piles of {lo}–{hi} parts, seed {p['seed']}, rough estimator `{est}`, "
                 f"{res.summary['cycles']} cycles in "
-                f"{res.summary['wall_s']:.0f} s wall — {res.provenance}, results `{res.path}`."
+                f"{res.summary['wall_s']:.0f} s wall (from {res.summary['wall_from']}) — {res.provenance}, "
+                f"results `{res.path}`."
                 + (" **Quick smoke test, not the protocol.**" if p.get("quick") else "")
+                + (
+                    ""
+                    if res.summary["complete"]
+                    else f" **Unfinished: {res.summary['cycles']} of {res.summary['expected_cycles']} "
+                    "cycles.**"
+                )
+                + (f" Code: `{res.summary['code_at_start']}`." if res.summary.get("code_at_start") else "")
             )
         )
     blocks += [Heading("Table II"), table_ii(results), Heading("Targets"), targets_table(results)]

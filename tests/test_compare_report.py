@@ -23,7 +23,7 @@ from cell.experiments.compare import (
     summarise,
     trial_specs,
 )
-from cell.report import find_inputs
+from cell.report import find_inputs, load_compare
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -312,6 +312,20 @@ def test_report_html_is_self_contained(report_dir: Path):
     assert all(base64.b64decode(i).startswith(PNG_MAGIC) for i in images)
     assert "figures/" not in page and "<table>" in page and "92.5 %" in page
     assert "<code>cell experiment compare --speed 0.3</code>" in page
+
+
+def test_unfinished_folder_is_summarised_from_its_records(tmp_path: Path):
+    out = tmp_path / "unfinished"
+    prepare_out(out, _protocol())
+    recs = _records()[:3]
+    (out / "trials.jsonl").write_text("".join(json.dumps(r.to_json()) + "\n" for r in recs))
+    res = load_compare(out)
+    assert res.summary["complete"] is False
+    assert res.summary["cycles"] == 3 and res.summary["expected_cycles"] == 8
+    assert res.summary["two-stage"]["successes"] == 3
+    assert res.summary["wall_from"] == "protocol.json to the last record" and res.summary["wall_s"] >= 0
+    assert "--trials 2 --speed 0.3 --seed 7" in res.summary["command"]
+    assert "--parts m5_nut,pin_4x16" in res.summary["command"]
 
 
 def test_report_rejects_a_folder_without_results(tmp_path: Path):

@@ -14,9 +14,10 @@ the parts each rough grab held when it ended and the parts that landed on the ma
 (the tray's count when PlaceOnTray ends, minus its count when the grab began).
 
 This module is a composition root: it builds the sim cell through `cell.factory` and drives it
-with `cell.runner.CellRun`. Each worker process builds one cell per part type and reuses it
+with `cell.runner.CellRun`. Each worker process builds one cell per part type and keeps it
 (`CellRun(cell=...)`), restoring the world to its post-build snapshot before each new pile so a
-trial's result does not depend on what the worker ran before.
+trial's result does not depend on what the worker ran before. Trials are handed out trial-major,
+so a run stopped early still covers every part type.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import py_trees
@@ -42,6 +43,9 @@ from cell.errors import CellError, ConfigError
 from cell.factory import Cell, build_cell
 from cell.runner import CellRun, RunOptions
 from trees.builders import STRATEGIES
+
+if TYPE_CHECKING:
+    from sim_backend.world import SimState
 
 log = logging.getLogger(__name__)
 
@@ -184,11 +188,11 @@ def trial_seed(seed: int, part: str, trial: int) -> int:
 
 
 def trial_specs(protocol: Protocol) -> list[TrialSpec]:
-    """Every (part, trial), part-major (so a worker keeps building one world per part)."""
+    """Every (part, trial), trial-major: a run stopped early still covers every part type."""
     lo, hi = protocol.bin_count_range
     specs = []
-    for part in protocol.parts:
-        for t in range(protocol.trials):
+    for t in range(protocol.trials):
+        for part in protocol.parts:
             s = trial_seed(protocol.seed, part, t)
             count = int(np.random.default_rng(s).integers(lo, hi + 1))
             specs.append(TrialSpec(part=part, trial=t, seed=s, bin_count=count, speed=protocol.speed))
@@ -285,31 +289,28 @@ def task_config(config_path: Path) -> LoadedConfig:
 
 
 class CompareBench:
-    """One worker's cell: rebuilt only when the part type changes."""
+    """One worker's cells: one per part type, built on first use and kept (with a snapshot of
+    the world right after the build, restored before every new pile)."""
 
     def __init__(self, protocol: Protocol) -> None:
         self.protocol = protocol
         self.loaded = task_config(Path(protocol.config))
-        self._cell: Cell | None = None
-        self._part = ""
-        self._fresh: Any = None
+        self._cells: dict[str, tuple[Cell, SimState]] = {}
 
-    def cell_for(self, part: str) -> Cell:
-        if self._cell is None or self._part != part:
-            if self._cell is not None and self._cell.world is not None:
-                self._cell.world.close()
+    def cell_for(self, part: str) -> tuple[Cell, SimState]:
+        if part not in self._cells:
             # The pool holds the protocol's largest pile, so every trial of this part fits the same model.
             cell = build_cell(self.loaded, seed=0, bin_part=part, bin_count=self.protocol.bin_count_range[1])
             if cell.world is None:
                 raise CellError("the compare experiment needs every device on the sim backend")
-            self._cell, self._part, self._fresh = cell, part, cell.world.save_state()
-        return self._cell
+            self._cells[part] = (cell, cell.world.save_state())
+        return self._cells[part]
 
     def run_trial(self, spec: TrialSpec) -> list[TrialRecord]:
-        cell = self.cell_for(spec.part)
+        cell, fresh = self.cell_for(spec.part)
         world = cell.world
         assert world is not None
-        world.restore_state(self._fresh)
+        world.restore_state(fresh)
         world.reset_bin(spec.part, spec.bin_count, spec.seed)
         scene = world.save_state()
         records = []
