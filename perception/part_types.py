@@ -36,13 +36,16 @@ UNRECOGNISED_D2 = 9.0
 @dataclass(frozen=True)
 class Descriptor:
     """What the tray camera sees of a part: silhouette rectangle, area, height (all mm), and
-    whether the pose shows a flat top (a nut or washer lying flat, a spacer on its end)."""
+    whether the pose shows a flat top (a nut or washer lying flat, a spacer on its end). A
+    `rare` pose (a nut standing on a side flat) names a part but does not justify splitting or
+    merging blobs: thin strips fit fragments of other parts too well."""
 
     length_mm: float
     width_mm: float
     height_mm: float
     area_mm2: float
     flat_top: bool = False
+    rare: bool = False
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,9 @@ def expected_descriptors(spec: PartSpec) -> list[Descriptor]:
         flat = Descriptor(across_corners, d.across_flats, d.thickness, _hex_area_mm2(d.across_flats), True)
         # Standing on one of its six side flats, a stable pose a dropped nut often lands in: seen
         # from above a thickness-wide strip as long as the corners, as high as the flats.
-        on_side = Descriptor(across_corners, d.thickness, d.across_flats, across_corners * d.thickness)
+        on_side = Descriptor(
+            across_corners, d.thickness, d.across_flats, across_corners * d.thickness, rare=True
+        )
         return [flat, on_side]
     if isinstance(d, Washer):
         return [
@@ -132,6 +137,7 @@ class PartClassifier:
         self._names = sorted(library)
         self._entry_type = np.array([self._names.index(name) for name, _ in entries])
         self._entry_desc = [desc for _, desc in entries]
+        self._rare = np.array([desc.rare for desc in self._entry_desc])
         e = np.array(
             [[d.length_mm, d.width_mm, d.height_mm, math.sqrt(d.area_mm2)] for d in self._entry_desc]
         )
@@ -149,11 +155,14 @@ class PartClassifier:
     def min_area_mm2(self) -> float:
         return min(desc.area_mm2 for desc in self._entry_desc)
 
-    def classify(self, measured: Descriptor) -> TypeMatch:
+    def classify(self, measured: Descriptor, *, common_only: bool = False) -> TypeMatch:
+        """The nearest part and pose; with `common_only`, rare poses are left out."""
         m = np.array(
             [measured.length_mm, measured.width_mm, measured.height_mm, math.sqrt(measured.area_mm2)]
         )
         d2 = (((m - self._expected) / self._sigma) ** 2).sum(axis=1)
+        if common_only:
+            d2 = np.where(self._rare, np.inf, d2)
         per_type = np.full(len(self._names), np.inf)
         np.minimum.at(per_type, self._entry_type, d2)
         best_entry = int(np.argmin(d2))

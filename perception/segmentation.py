@@ -429,10 +429,10 @@ def _merge_by_library(
         sub = lab[sl]
         seeds = [int(v) for v in np.unique(sub[blobs[sl] == b]) if v > 0]
         masks = {v: sub == v for v in seeds}
-        known = {v: _describe(0, masks[v], sl, h_crop, x0, y0, view, classifier) for v in seeds}
+        known = {v: _describe(0, masks[v], sl, h_crop, x0, y0, view, classifier, True) for v in seeds}
         if any(known[v].part_type is None for v in seeds):
             # A part cut into several pieces (a bolt's head split in two, plus its shank).
-            whole = _describe(0, blobs[sl] == b, sl, h_crop, x0, y0, view, classifier)
+            whole = _describe(0, blobs[sl] == b, sl, h_crop, x0, y0, view, classifier, common_only=True)
             if whole.part_type is not None and whole.match_distance2 <= _SPLIT_MAX_D2:
                 sub[blobs[sl] == b] = seeds[0]
                 continue
@@ -444,7 +444,9 @@ def _merge_by_library(
                     continue
                 if not (cv2.dilate(masks[a].astype(np.uint8), kernel).astype(bool) & masks[c]).any():
                     continue
-                union = _describe(0, masks[a] | masks[c], sl, h_crop, x0, y0, view, classifier)
+                union = _describe(
+                    0, masks[a] | masks[c], sl, h_crop, x0, y0, view, classifier, common_only=True
+                )
                 if union.part_type is not None and union.match_distance2 <= _SPLIT_MAX_D2:
                     sub[masks[c]] = a
                     masks[a] = masks[a] | masks.pop(c)
@@ -486,7 +488,9 @@ def _split_by_library(
             )
             piece = np.zeros((int(py.max() - py.min()) + 1, int(px.max() - px.min()) + 1), bool)
             piece[py - py.min(), px - px.min()] = True
-            inst = _describe(first_index + j, piece, piece_sl, h_crop, x0, y0, view, classifier)
+            inst = _describe(
+                first_index + j, piece, piece_sl, h_crop, x0, y0, view, classifier, common_only=True
+            )
             if inst.part_type is None or inst.match_distance2 > _SPLIT_MAX_D2:
                 break
             out.append((piece_sl, piece, inst))
@@ -522,6 +526,7 @@ def _describe(
     y0: int,
     view: ContainerView,
     classifier: PartClassifier | None,
+    common_only: bool = False,
 ) -> Instance:
     ys, xs = np.nonzero(sub)
     oy, ox = sl[0].start, sl[1].start
@@ -546,7 +551,7 @@ def _describe(
     )
     flat_top = False
     if classifier is not None:
-        match = classifier.classify(desc)
+        match = classifier.classify(desc, common_only=common_only)
         part_type, conf, d2 = match.part_type, match.confidence, match.distance2
         flat_top = match.expected is not None and match.expected.flat_top
     else:
