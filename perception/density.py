@@ -63,10 +63,10 @@ class DensityUNet(nn.Module):
     per-image statistics do not depend on the batch's content.
     """
 
-    def __init__(self, base: int = 8, groups: int = 4) -> None:
+    def __init__(self, base: int = 16, groups: int = 4, head_gain: float = HEAD_GAIN) -> None:
         super().__init__()
         b = base
-        self.base, self.groups = base, groups
+        self.base, self.groups, self.head_gain = base, groups, head_gain
         self.enc1 = _block(3, b, groups)
         self.enc2 = _block(b, 2 * b, groups)
         self.enc3 = _block(2 * b, 4 * b, groups)
@@ -90,7 +90,7 @@ class DensityUNet(nn.Module):
         d3 = self.dec3(torch.cat([self._up(m), e3], 1))
         d2 = self.dec2(torch.cat([self._up(d3), e2], 1))
         d1 = self.dec1(torch.cat([self._up(d2), e1], 1))
-        return self.head(d1) * HEAD_GAIN
+        return self.head(d1) * self.head_gain
 
 
 def normalise_rgb(rgb_u8: np.ndarray) -> np.ndarray:
@@ -268,7 +268,7 @@ def save_checkpoint(path: Path, net: DensityUNet, meta: dict[str, Any]) -> None:
     }
     payload = {
         "format": CHECKPOINT_FORMAT,
-        "arch": {"base": net.base, "groups": net.groups},
+        "arch": {"base": net.base, "groups": net.groups, "head_gain": net.head_gain},
         "state_dict": state,
         "meta": {
             "target_part_px": TARGET_PART_PX,
@@ -308,7 +308,8 @@ def load_checkpoint(path: Path | str, device: str = "cpu") -> DensityModel:
         )
     try:
         arch = payload["arch"]
-        net = DensityUNet(base=int(arch["base"]), groups=int(arch["groups"]))
+        gain = float(arch.get("head_gain", HEAD_GAIN))
+        net = DensityUNet(base=int(arch["base"]), groups=int(arch["groups"]), head_gain=gain)
         net.load_state_dict(
             {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
         )
@@ -339,13 +340,14 @@ def bench_density_ms(
     *,
     part_size_m: float = 0.00635,
     repeats: int = 20,
-    threads: int = 2,
+    threads: int = 1,
     view: ContainerView | None = None,
 ) -> dict[str, float]:
     """Wall time of `DensityModel.predict` on a 640×480 frame: crop, rescale, network, read-back.
 
     The default part size is the library's smallest part (M3 nut, 6.35 mm), whose rescale makes
-    the network's input largest: the worst case.
+    the network's input largest: the worst case. One thread by default: on a busy 2-core machine
+    two OpenMP threads thrash (measured 810 ms against 109 ms with one, load average 10).
 
     Returns:
         {"density_ms": median, "density_p90_ms": 90th percentile, "input_px": W×H of the network input}.

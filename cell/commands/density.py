@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -101,11 +102,11 @@ def synth_density(
 def train_density(
     data: Annotated[Path, typer.Option(help="folder written by `cell synth density`")],
     out: Annotated[Path, typer.Option(help="checkpoint to write")] = DEFAULT_MODEL,
-    epochs: Annotated[int, typer.Option(min=1, help="passes over the training scenes")] = 10,
+    epochs: Annotated[int, typer.Option(min=1, help="passes over the training scenes")] = 30,
     crops_per_scene: Annotated[int, typer.Option(min=1, help="augmented crops per scene and epoch")] = 2,
     device: Annotated[str, typer.Option(help="cpu or cuda")] = "cpu",
     threads: Annotated[int, typer.Option(min=1, help="torch CPU threads (1: fastest when busy)")] = 1,
-    max_minutes: Annotated[float, typer.Option(help="stop (and save) after this wall time")] = 24.0,
+    max_minutes: Annotated[float, typer.Option(help="stop (and save) after this wall time")] = 22.0,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Train the density U-Net; prints validation figures per epoch and saves a checkpoint with metadata."""
@@ -146,7 +147,7 @@ def eval_density(
     data: Annotated[Path, typer.Option(help="held-out scenes from `cell synth density`")] = DEFAULT_EVAL_DATA,
     figure: Annotated[Path, typer.Option(help="PNG: image | GT | prediction")] = DEFAULT_FIGURE,
     as_json: Annotated[bool, typer.Option("--json", help="print the figures as JSON on stdout")] = False,
-    threads: Annotated[int, typer.Option(min=1)] = 2,
+    threads: Annotated[int, typer.Option(min=1, help="torch CPU threads")] = 1,
 ) -> None:
     """Table I: per part type density MSE, count MAE and relative count error on held-out scenes."""
     import torch
@@ -169,3 +170,157 @@ def eval_density(
             f"  rel {100 * s['relative_count_error']:5.1f} %  bias {s['count_bias']:+6.1f}"
         )
     console.print(f"figure: {figure}; density_ms {result['bench']['density_ms']:.1f}")
+
+
+def run_rough_grabs(
+    config_path: Path,
+    model_path: Path,
+    *,
+    part: str,
+    count: int,
+    piles: int,
+    per_pile: int,
+    seed: int,
+    on_grab: Callable[[dict], None] | None = None,
+) -> dict:
+    """Rough grabs in the sim cell at the density estimator's candidates; parts held counted from truth.
+
+    Each pile is a fresh settled bin (`reset_bin`); its top `per_pile` candidates are each grabbed
+    from the same saved state, so a pile's grabs are independent.
+    """
+    import time
+
+    import numpy as np
+
+    from cell.errors import CellError, DeviceError, SafetyLimitError
+    from cell.factory import build_cell
+    from cell.motions import MotionRunner, RunState, Speeds, grasp_steps
+    from perception.rough_density import DensityRoughEstimator
+    from perception.views import view_of
+
+    wall0 = time.perf_counter()
+    loaded = load_config(config_path)
+    cfg = loaded.config
+    cell = build_cell(loaded, seed=seed, bin_part=part, bin_count=count)
+    world = cell.world
+    if world is None:
+        raise CellError(f"{config_path}: rough grabs need the sim backend for every device")
+    est = DensityRoughEstimator.from_checkpoint(
+        model_path,
+        finger_thickness_m=cfg.gripper.finger_thickness_m,
+        finger_width_m=cfg.gripper.finger_width_m,
+    )
+    spec = cell.library[part]
+    cam = cfg.cameras["bin_camera"]
+    view = view_of(cam.intrinsics.to_intrinsics(), cam.t_base_cam, cfg.geometry.bin)
+    g = cell.gripper
+    grabs: list[dict] = []
+    cell.connect()
+    try:
+        speeds = Speeds.from_cell(cell, 1.0)
+        for pile in range(piles):
+            world.reset_bin(part, count, seed + pile)
+            base = world.save_state()
+            frame = cell.cameras["bin_camera"].capture()
+            cands = est.propose(
+                frame,
+                view,
+                part_size_m=spec.size_m,
+                open_aperture_m=g.max_aperture_m,
+                max_candidates=per_pile,
+            )
+            predicted = est.last_result.count if est.last_result is not None else float("nan")
+            for rank, cand in enumerate(cands):
+                world.restore_state(base)
+                steps = grasp_steps(
+                    cell,
+                    cand.x_m,
+                    cand.y_m,
+                    cand.yaw_rad,
+                    grasp_z_m=cand.tip_z_m,
+                    open_pressure_kpa=g.pressure_for_aperture(g.max_aperture_m),
+                    close_pressure_kpa=g.pressure_for_aperture(g.min_aperture_m),
+                    speeds=speeds,
+                    label="rough",
+                )
+                runner = MotionRunner(cell, steps, name="rough grab")
+                runner.start()
+                t0 = cell.clock.now_s()
+                stopped = ""
+                try:
+                    while runner.poll() is RunState.RUNNING:
+                        if cell.clock.now_s() - t0 > 30.0:
+                            runner.cancel()
+                            stopped = "timeout"
+                            break
+                        cell.clock.advance(cfg.sim.tick_s)
+                    cell.clock.advance(0.3)
+                except (DeviceError, SafetyLimitError) as exc:
+                    # The fingers met the pile too hard (protective stop): a failed grab. Unlock as
+                    # an operator would and go on with the next candidate.
+                    stopped = str(exc)
+                    cell.arm.inner.unlock_protective_stop()  # type: ignore[attr-defined]
+                    runner.cancel()
+                rec = {
+                    "protective_stop": stopped,
+                    "pile": pile,
+                    "rank": rank,
+                    "held": world.count_in("gripper"),
+                    "expected": cand.expected_count,
+                    "tip_z_m": cand.tip_z_m,
+                    "bin_count_pred": predicted,
+                }
+                grabs.append(rec)
+                if on_grab is not None:
+                    on_grab(rec)
+    finally:
+        cell.close()
+    held = np.array([r["held"] for r in grabs], float)
+    first = np.array([r["held"] for r in grabs if r["rank"] == 0], float)
+    return {
+        "part": part,
+        "bin_count": count,
+        "piles": piles,
+        "grabs": len(grabs),
+        "mean_held": float(held.mean()) if len(held) else 0.0,
+        "empty_fraction": float((held == 0).mean()) if len(held) else 0.0,
+        "mean_held_best_candidate": float(first.mean()) if len(first) else 0.0,
+        "histogram": {int(k): int((held == k).sum()) for k in np.unique(held)},
+        "mean_expected": float(np.mean([r["expected"] for r in grabs])) if grabs else 0.0,
+        "protective_stops": sum(1 for r in grabs if r["protective_stop"]),
+        "wall_s": time.perf_counter() - wall0,
+        "records": grabs,
+    }
+
+
+@eval_app.command("density-grabs")
+def eval_density_grabs(
+    model: Annotated[Path, typer.Option(help="checkpoint from `cell train density`")] = DEFAULT_MODEL,
+    part: Annotated[str, typer.Option(help="part type in the bin")] = "m5_nut",
+    count: Annotated[int, typer.Option(min=1, help="parts in the bin")] = 150,
+    piles: Annotated[int, typer.Option(min=1, help="fresh piles")] = 25,
+    per_pile: Annotated[int, typer.Option(min=1, help="candidates grabbed per pile (best first)")] = 4,
+    seed: Annotated[int, typer.Option()] = 0,
+    config: Annotated[Path, typer.Option(help="sim cell config")] = Path("config/sim.yaml"),
+    as_json: Annotated[bool, typer.Option("--json", help="print the figures as JSON on stdout")] = False,
+) -> None:
+    """Rough grabs in the sim cell at the density candidates: distribution of parts held."""
+    with _progress() as bar:
+        task = bar.add_task("rough grabs", total=piles * per_pile)
+        result = run_rough_grabs(
+            config,
+            model,
+            part=part,
+            count=count,
+            piles=piles,
+            per_pile=per_pile,
+            seed=seed,
+            on_grab=lambda r: bar.advance(task, 1),
+        )
+    if as_json:
+        typer.echo(json.dumps({k: v for k, v in result.items() if k != "records"}, indent=1))
+        return
+    console.print(
+        f"{result['grabs']} grabs: mean held {result['mean_held']:.2f},"
+        f" empty {100 * result['empty_fraction']:.0f} %, histogram {result['histogram']}"
+    )
