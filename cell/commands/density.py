@@ -107,6 +107,7 @@ def train_density(
     device: Annotated[str, typer.Option(help="cpu or cuda")] = "cpu",
     threads: Annotated[int, typer.Option(min=1, help="torch CPU threads (1: fastest when busy)")] = 1,
     max_minutes: Annotated[float, typer.Option(help="stop (and save) after this wall time")] = 22.0,
+    base: Annotated[int, typer.Option(min=2, help="U-Net base width (channels 1-2-4-4 × base)")] = 16,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Train the density U-Net; prints validation figures per epoch and saves a checkpoint with metadata."""
@@ -121,7 +122,12 @@ def train_density(
     if device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda: no CUDA device is available to this torch; use --device cpu")
     settings = TrainSettings(
-        epochs=epochs, crops_per_scene=crops_per_scene, seed=seed, max_minutes=max_minutes, threads=threads
+        epochs=epochs,
+        crops_per_scene=crops_per_scene,
+        base=base,
+        seed=seed,
+        max_minutes=max_minutes,
+        threads=threads,
     )
     with _progress() as bar:
         task = bar.add_task("training", total=None)
