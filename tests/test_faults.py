@@ -257,3 +257,19 @@ def test_attended_empty_bin_asks_the_operator_then_senses_again(run: CellRun) ->
     assert asked == [recovery.OperatorRefillsBin.REQUEST] and injector.fired("empty_bin")
     assert counts(run)["bin"] == parts and run.blackboard.get(keys.ROUGH_CANDIDATES)
     assert run.blackboard.get(keys.SAFE_STOP) == ""
+
+
+def test_drop_at_pick_empties_the_gripper_on_the_lift(run: CellRun) -> None:
+    injector = inject(run, drop_at_pick={"at": [0]})
+    before = counts(run)
+    grab = py_trees.composites.Sequence(
+        name="Grab",
+        memory=True,
+        children=[b.SenseBin(), b.EstimateRoughGrasp("EstimateRoughGrasp"), b.RoughGrab("RoughGrab")],
+    )
+    assert tick(run, grab) == Status.SUCCESS
+    run.cell.clock.advance(0.5)
+    (event,) = injector.fired("drop_at_pick")
+    after = counts(run)
+    assert after["gripper"] == 0, "the parts held at the lift fell out"
+    assert sum(after.values()) == sum(before.values())
