@@ -598,7 +598,8 @@ def shortfalls(res: CompareResult) -> list[str]:
     if two["success_rate"] < TARGET_SUCCESS_RATE:
         lost = two["trials"] - two["successes"]
         reasons = "; ".join(f"{n}× {text}" for text, n in two["failure_reasons"].items())
-        worst = sorted(two["per_part"].items(), key=lambda kv: kv[1]["success_rate"])[:3]
+        tried = [(p, e) for p, e in two["per_part"].items() if e["trials"]]
+        worst = sorted(tried, key=lambda kv: kv[1]["success_rate"])[:3]
         parts = ", ".join(f"{p} {_pct(e['success_rate'])}" for p, e in worst if e["success_rate"] < 1.0)
         lines.append(
             f"**Parts ({speed})**: success {_pct(two['success_rate'])} "

@@ -169,18 +169,18 @@ def test_aggregate_on_hand_made_records():
     assert two["parts_per_rough_grab"] == pytest.approx(2.0)
     assert two["empty_rough_grabs"] == 1
     assert two["failures"] == {"gave up": 1}
-    assert two["failure_reasons"] == {"gave up at choose singulation: singulation budget of # spent": 1}
+    assert two["failure_reasons"] == {"gave up, at choose singulation: singulation budget of # spent": 1}
     assert two["mean_stage_s"]["singulate"] == pytest.approx(45.0 / 4)
 
     one = aggregate([r for r in recs if r.strategy == "one-stage"])
     assert one["success_rate"] == pytest.approx(0.25)
     assert one["parts_per_rough_grab"] is None
     assert one["failures"] == {"protective stop": 2, "multi-pick": 1}
-    assert one["failure_reasons"]["multi-pick at 2 in place in output"] == 1
+    assert one["failure_reasons"]["multi-pick, placed: 2 in place in output"] == 1
     # the two protective stops (165 N and 201 N) are one pattern
     assert (
         one["failure_reasons"][
-            "protective stop at fine pick: SafeState: arm: protective stop: # N at the tool (limit # N)"
+            "protective stop, at fine pick: SafeState: arm: protective stop: # N at the tool (limit # N)"
         ]
         == 2
     )

@@ -161,15 +161,15 @@ class TrialRecord:
 
     @property
     def failed_at(self) -> str:
-        """The stage that lost the cycle: where parts entered the placing tray (multi-pick) or fell
-        (dropped), else the last stage before SafeState."""
+        """Where the cycle was lost: the stages in which parts entered the placing tray (multi-pick)
+        or fell (dropped), else the last stage before SafeState."""
         if self.outcome == "multi-pick" and self.placed_at:
-            return " + ".join(f"{n} in {s}" for s, n in self.placed_at.items())
+            return "placed: " + " + ".join(f"{n} in {s}" for s, n in self.placed_at.items())
         if self.outcome == "dropped" and self.dropped_at:
-            return " + ".join(f"{n} in {s}" for s, n in self.dropped_at.items())
+            return "fell: " + " + ".join(f"{n} in {s}" for s, n in self.dropped_at.items())
         if self.outcome in ("multi-pick", "dropped"):
-            return f"a cycle that ended in {self.last_stage or '?'}"
-        return self.last_stage or "?"
+            return f"cycle ended in {self.last_stage or '?'}"
+        return f"at {self.last_stage or '?'}"
 
     @property
     def success(self) -> bool:
@@ -467,7 +467,7 @@ def aggregate(records: Sequence[TrialRecord]) -> dict[str, Any]:
     for r in records:
         if not r.success:
             failures[r.failure] = failures.get(r.failure, 0) + 1
-            text = f"{r.failure} at {r.failed_at}" + (f": {reason_pattern(r.reason)}" if r.reason else "")
+            text = f"{r.failure}, {r.failed_at}" + (f": {reason_pattern(r.reason)}" if r.reason else "")
             reasons[text] = reasons.get(text, 0) + 1
     stages = sorted({s for r in records for s in r.stage_s})
     return {
