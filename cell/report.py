@@ -312,10 +312,15 @@ def success_figure(results: Sequence[CompareResult]) -> bytes:
         for i, s in enumerate(res.strategies):
             per = res.summary[s]["per_part"]
             vals = [100 * per[p]["success_rate"] for p in parts]
-            ax.bar(x + (i - (len(res.strategies) - 1) / 2) * width, vals, width, label=s)
+            xs = x + (i - (len(res.strategies) - 1) / 2) * width
+            ax.bar(xs, vals, width, label=s)
+            for xi, v, p in zip(xs, vals, parts, strict=True):
+                e = per[p]
+                label = f"{e['successes']}/{e['trials']}" if e["trials"] else "no trials"
+                ax.text(xi, v + 1, label, ha="center", va="bottom", fontsize=6, rotation=90)
         ax.set_xticks(x, parts, rotation=35, ha="right", fontsize=8)
-        ax.set_ylim(0, 105)
-        ax.set_title(f"success per part ({_speed_label(res.speed)})", fontsize=10)
+        ax.set_ylim(0, 120)
+        ax.set_title(f"success per part ({_speed_label(res.speed)}; successes/trials)", fontsize=10)
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel("success (%)")
     axes[0][0].legend(fontsize=8)
