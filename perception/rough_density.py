@@ -11,7 +11,9 @@ open gripper's footprint seen from above:
 Only points whose whole footprint stays `wall_clearance_m` inside the bin walls are kept. The
 fingertips descend one part size below the local top of the pile (from depth), never closer to
 the floor than `min_tip_above_floor_m` (the local top: the 90th percentile of the height within
-one part size of the grasp centre).
+one part size of the grasp centre), and with `land_on_top` never below what lies under the
+landing zones (+ 0.5 mm): a fingertip pressed into a part protective-stops the arm (48 of 100
+sim grabs into 150 M5 nuts did without this).
 """
 
 from __future__ import annotations
@@ -41,6 +43,8 @@ class FootprintSettings:
     descend_part_sizes: float = 1.0
     min_tip_above_floor_m: float = 0.001
     min_expected_count: float = 0.3
+    land_on_top: bool = True
+    landing_tip_clearance_m: float = 0.0005
 
 
 def _rect_kernel(
@@ -70,6 +74,33 @@ def footprint_kernels(
     land = _rect_kernel(metres_per_px, land_len / 2, fp.finger_width_m / 2, off, angle_rad, half_px)
     land += _rect_kernel(metres_per_px, land_len / 2, fp.finger_width_m / 2, -off, angle_rad, half_px)
     return gap, land
+
+
+def _height_percentile(
+    heights: np.ndarray,
+    view: ContainerView,
+    u: float,
+    v: float,
+    offset_m: float,
+    half_len_m: float,
+    half_wid_m: float,
+    angle_rad: float,
+    metres_per_px: float,
+    q: float = 90.0,
+) -> float:
+    """Percentile of the height above the floor over a rectangle in the image (0 where nothing)."""
+    n = 7
+    a, b = np.meshgrid(
+        np.linspace(-half_len_m, half_len_m, n) + offset_m, np.linspace(-half_wid_m, half_wid_m, n)
+    )
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    uu = np.round(u + (a * c - b * s) / metres_per_px).astype(int)
+    vv = np.round(v + (a * s + b * c) / metres_per_px).astype(int)
+    h, w = heights.shape
+    ok = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+    vals = heights[vv[ok], uu[ok]]
+    vals = vals[(vals > 0) & (vals < view.wall_height_m + 0.05)]
+    return float(np.percentile(vals, q)) if vals.size else 0.0
 
 
 def _floor_xy(view: ContainerView, u: np.ndarray, v: np.ndarray, z_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -142,14 +173,24 @@ def plan_from_density(
             break
         work[max(0, vi - nms_px) : vi + nms_px + 1, max(0, ui - nms_px) : ui + nms_px + 1] = -np.inf
         u, v = float(u_fr[vi, ui]), float(v_fr[vi, ui])
-        top_m = 0.0
+        top_m = land_m = 0.0
         if heights is not None:
-            r = max(2, int(round(part_size_m / 2 / (mpp * res.scale))))
-            ui0, vi0 = int(round(u)), int(round(v))
-            win = heights[max(0, vi0 - r) : vi0 + r + 1, max(0, ui0 - r) : ui0 + r + 1]
-            win = win[(win > 0) & (win < view.wall_height_m + 0.05)]
-            top_m = float(np.percentile(win, 90)) if win.size else 0.0
-        tip_above = max(fp.min_tip_above_floor_m, top_m - fp.descend_part_sizes * part_size_m)
+            mpp_frame = mpp * res.scale
+            top_m = _height_percentile(
+                heights, view, u, v, 0.0, part_size_m / 2, part_size_m / 2, 0.0, mpp_frame
+            )
+            off = open_aperture_m / 2 + fp.finger_thickness_m / 2
+            half = (fp.finger_thickness_m / 2 + fp.landing_clearance_m, fp.finger_width_m / 2)
+            a = float(best_angle[vi, ui])
+            land_m = max(
+                _height_percentile(heights, view, u, v, sign * off, half[0], half[1], a, mpp_frame)
+                for sign in (1.0, -1.0)
+            )
+        tip_above = max(
+            fp.min_tip_above_floor_m,
+            top_m - fp.descend_part_sizes * part_size_m,
+            land_m + fp.landing_tip_clearance_m if fp.land_on_top else 0.0,
+        )
         tip_z = view.floor_z_m + tip_above
         gx, gy = _floor_xy(view, np.array(u), np.array(v), tip_z)
         out.append(
