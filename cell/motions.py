@@ -176,10 +176,13 @@ def grasp_steps(
     close_pressure_kpa: float,
     speeds: Speeds,
     label: str = "grasp",
+    approach_height_m: float | None = None,
 ) -> list[Step]:
-    """Travel over (x, y), open, descend to `grasp_z_m` (fingertip height), close, lift."""
+    """Travel over (x, y), open, descend to `grasp_z_m` (fingertip height), close, lift.
+
+    The slow descent starts `approach_height_m` (default: the config's) above the grasp height."""
     m = cell.config.motion
-    z_a = grasp_z_m + m.approach_height_m
+    z_a = grasp_z_m + (m.approach_height_m if approach_height_m is None else approach_height_m)
     return [
         *transfer_to(cell, x, y, yaw, speeds),
         SetPressure(open_pressure_kpa, wait=False, label=f"{label}: open"),
@@ -189,6 +192,14 @@ def grasp_steps(
         Dwell(m.settle_s, f"{label}: settle"),
         SetPressure(close_pressure_kpa, wait=True, label=f"{label}: close"),
         Dwell(m.settle_s, f"{label}: hold"),
+        # Break free slowly: a part hooked under its neighbours then slips out of the soft fingers
+        # instead of loading the arm to a protective stop.
+        MoveL(
+            _at(x, y, grasp_z_m + 0.02, yaw),
+            speeds.approach_mps / 2,
+            speeds.accel_mps2,
+            f"{label}: break free",
+        ),
         MoveL(
             _at(x, y, m.transfer_height_m, yaw), speeds.approach_mps * 2, speeds.accel_mps2, f"{label}: lift"
         ),

@@ -106,7 +106,8 @@ class DepthPeakEstimator:
             if not np.isfinite(work[v, u]):
                 break
             surface_m = float(np.percentile(height[max(0, v - 3) : v + 4, max(0, u - 3) : u + 4], 90))
-            tip_z = view.floor_z_m + max(0.001, surface_m - part_size_m)
+            # Half a part deep into the pile: deeper, the open fingers jam on parts below (force stop).
+            tip_z = view.floor_z_m + max(0.001, surface_m - 0.5 * part_size_m)
             xyz = pixel_to_plane(u, v, view.floor_z_m, view.intrinsics, view.t_base_cam)
             angle = float(best_angle[v, u])
             expected = float(coverage[v, u]) * gap_area_px / part_area_px

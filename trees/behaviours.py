@@ -310,6 +310,9 @@ class RoughGrab(MotionBehaviour):
             close_pressure_kpa=g.pressure_for_aperture(g.min_aperture_m),
             speeds=self.ctx.speeds,
             label="rough",
+            # Start the slow descent higher than for a fine pick: the open fingers' landing zones
+            # may sit over taller parts of the heap than the grasp point itself.
+            approach_height_m=self.ctx.cell.config.motion.approach_height_m + self.ctx.part.size_m * 3,
         )
 
     def on_start(self) -> None:
@@ -324,7 +327,9 @@ class PlaceOnTray(MotionBehaviour):
 
     def plan(self) -> list[Step] | str:
         tray = self.ctx.cell.config.geometry.manipulation_tray
-        return release_steps(self.ctx.cell, tray, speeds=self.ctx.speeds, drop_height_m=0.012, label="tray")
+        # Released from 4 cm the parts scatter as they land: in sim, half the tray loads then offer
+        # a collision-free grasp at once (1 in 10 from 1.2 cm, and parts bounce out from 6 cm).
+        return release_steps(self.ctx.cell, tray, speeds=self.ctx.speeds, drop_height_m=0.04, label="tray")
 
     def on_start(self) -> None:
         self.set(keys.TRAY_SINGULATIONS, 0)  # a new tray load gets the whole singulation budget
