@@ -12,8 +12,9 @@ Only points whose whole footprint stays `wall_clearance_m` inside the bin walls 
 fingertips descend one part size below the local top of the pile (from depth), never closer to
 the floor than `min_tip_above_floor_m` (the local top: the 90th percentile of the height within
 one part size of the grasp centre), and with `land_on_top` never below what lies under the
-landing zones (+ 0.5 mm): a fingertip pressed into a part protective-stops the arm (48 of 100
-sim grabs into 150 M5 nuts did without this).
+landing zones (+ 0.5 mm). Measured in the sim cell (100 grabs, 150 M5 nuts): landing penalty 1
+→ 48 protective stops (fingertips pressed into nuts), 46 % empty; `land_on_top` → 55 % empty
+(tips stay above the layer); landing penalty 3 (the default) → 18 stops, 18 % empty, mean 2.5.
 """
 
 from __future__ import annotations
@@ -37,13 +38,13 @@ class FootprintSettings:
     finger_thickness_m: float = 0.002
     finger_width_m: float = 0.010
     landing_clearance_m: float = 0.001
-    landing_penalty: float = 1.0
+    landing_penalty: float = 3.0
     wall_clearance_m: float = 0.004
     angles: int = 6
     descend_part_sizes: float = 1.0
     min_tip_above_floor_m: float = 0.001
     min_expected_count: float = 0.3
-    land_on_top: bool = True
+    land_on_top: bool = False
     landing_tip_clearance_m: float = 0.0005
 
 
