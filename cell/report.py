@@ -636,7 +636,8 @@ def _density_blocks(path: Path) -> list[Block]:
         Heading("Density estimation (Table I in simulation)"),
         Para(
             f"From `{jpath}` (`cell eval density --json`; model `{data.get('model', '?')}`, "
-            f"scenes `{data.get('data', '?')}`). The paper's Table I reports MSE 0.08–0.19 on real images."
+            f"scenes `{data.get('data', '?')}`). The paper's Table I reports MSE 0.08–0.19 on real images; "
+            f"the MSE here is on the density × {data.get('density_scale', '?')}, so the scales differ."
         ),
         Table(["part", "in training", "scenes", "density MSE", "count MAE", "relative count error"], rows),
     ]
