@@ -297,6 +297,28 @@ def _png(fig: Any) -> bytes:
     return buf.getvalue()
 
 
+MAX_EMBED_PX = 1000
+MAX_EMBED_BYTES = 250_000
+
+
+def shrink_png(data: bytes) -> bytes:
+    """Another tool's PNG made small enough to embed: the longer side at most `MAX_EMBED_PX`,
+    and palette-quantised when still over `MAX_EMBED_BYTES`."""
+    from PIL import Image
+
+    img = Image.open(io.BytesIO(data))
+    if max(img.size) <= MAX_EMBED_PX and len(data) <= MAX_EMBED_BYTES:
+        return data
+    img = img.convert("RGB")
+    img.thumbnail((MAX_EMBED_PX, MAX_EMBED_PX))
+    buf = io.BytesIO()
+    img.save(buf, format="PNG", optimize=True)
+    if buf.tell() > MAX_EMBED_BYTES:
+        buf = io.BytesIO()
+        img.quantize(colors=256).save(buf, format="PNG", optimize=True)
+    return buf.getvalue()
+
+
 def _speed_label(speed: float) -> str:
     return f"{speed:.0%} speed"
 
@@ -648,7 +670,7 @@ def _density_blocks(path: Path) -> list[Block]:
         blocks.append(
             Figure(
                 "density_eval.png",
-                pngs[0].read_bytes(),
+                shrink_png(pngs[0].read_bytes()),
                 f"Density predictions, from `{pngs[0]}` (`cell eval density`).",
             )
         )
@@ -674,7 +696,7 @@ def _singulation_blocks(path: Path) -> list[Block]:
         blocks.append(
             Figure(
                 "singulation_fig7.png",
-                png.read_bytes(),
+                shrink_png(png.read_bytes()),
                 f"Singulation actions per cluster size, from `{png}` (`cell experiment singulation`).",
             )
         )
