@@ -63,7 +63,7 @@ class DensityUNet(nn.Module):
     per-image statistics do not depend on the batch's content.
     """
 
-    def __init__(self, base: int = 16, groups: int = 4, head_gain: float = HEAD_GAIN) -> None:
+    def __init__(self, base: int = 8, groups: int = 4, head_gain: float = HEAD_GAIN) -> None:
         super().__init__()
         b = base
         self.base, self.groups, self.head_gain = base, groups, head_gain

@@ -102,12 +102,12 @@ def synth_density(
 def train_density(
     data: Annotated[Path, typer.Option(help="folder written by `cell synth density`")],
     out: Annotated[Path, typer.Option(help="checkpoint to write")] = DEFAULT_MODEL,
-    epochs: Annotated[int, typer.Option(min=1, help="passes over the training scenes")] = 30,
+    epochs: Annotated[int, typer.Option(min=1, help="passes over the training scenes")] = 60,
     crops_per_scene: Annotated[int, typer.Option(min=1, help="augmented crops per scene and epoch")] = 2,
     device: Annotated[str, typer.Option(help="cpu or cuda")] = "cpu",
     threads: Annotated[int, typer.Option(min=1, help="torch CPU threads (1: fastest when busy)")] = 1,
-    max_minutes: Annotated[float, typer.Option(help="stop (and save) after this wall time")] = 22.0,
-    base: Annotated[int, typer.Option(min=2, help="U-Net base width (channels 1-2-4-4 × base)")] = 16,
+    max_minutes: Annotated[float, typer.Option(help="stop (and save) after this wall time")] = 18.0,
+    base: Annotated[int, typer.Option(min=2, help="U-Net base width (channels 1-2-4-4 × base)")] = 8,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Train the density U-Net; prints validation figures per epoch and saves a checkpoint with metadata."""
