@@ -2,7 +2,7 @@
 # A device file (sim.yaml, hil.yaml) includes this one and names each device's backend.
 #
 # Layout (top view, +x away from the robot, +y to its left):
-#   bin (y -0.20 … -0.10)  |  manipulation tray (y -0.099 … 0.041, open towards the bin)
+#   bin (y -0.20 … -0.10)  |  manipulation tray (y -0.099 … 0.029, open towards the bin)
 #   placing tray beside the manipulation tray in +x (x 0.54 … 0.61), both seen by tray_camera
 geometry:
   bin:
@@ -14,8 +14,8 @@ geometry:
     # Its floor sits above the bin's rim and its -y edge (open, no wall) ends over the bin's
     # wall, so reflow sweeps parts off that edge into the bin. (An edge reaching into the bin's
     # opening catches the open fingers of rough grabs near that wall.)
-    floor_center_m: [0.45, -0.029, 0.07]
-    inner_size_m: [0.13, 0.14]
+    floor_center_m: [0.45, -0.035, 0.07]
+    inner_size_m: [0.13, 0.128]
     wall_height_m: 0.015
     wall_thickness_m: 0.005
   placing_tray:

@@ -370,8 +370,8 @@ class DetectGrasps(CellBehaviour):
         except CellError as exc:
             return self.fail(str(exc))
         best = best_feasible(grasps)
-        if best is None and self.best_guess and grasps:
-            best = max(grasps, key=lambda g: g.score)
+        if best is None and self.best_guess:
+            best = self._best_guess(grasps, view)
         self.set(keys.TRAY_SEGMENTATION, seg)
         self.set(keys.TRAY_COUNT, len(seg.instances))
         self.set(keys.GRASPS, grasps)
@@ -379,6 +379,20 @@ class DetectGrasps(CellBehaviour):
         n_ok = sum(1 for g in grasps if g.feasible)
         self.feedback_message = f"{len(seg.instances)} parts, {n_ok} feasible grasps"
         return Status.SUCCESS
+
+
+    def _best_guess(self, grasps: list[Any], view: Any) -> Any:
+        """The best-scored grasp whose open fingers stay clear of the walls (clutter allowed)."""
+        g = self.ctx.cell.config.gripper
+        cx, cy, _ = view.floor_center_m
+        hx, hy = view.inner_size_m[0] / 2, view.inner_size_m[1] / 2
+
+        def clear_of_walls(grasp: Any) -> bool:
+            reach = grasp.open_aperture_m / 2 + g.finger_thickness_m + g.finger_width_m / 2 + 0.003
+            return abs(grasp.pose.x - cx) <= hx - reach and abs(grasp.pose.y - cy) <= hy - reach
+
+        candidates = [gr for gr in grasps if clear_of_walls(gr)]
+        return max(candidates, key=lambda gr: gr.score) if candidates else None
 
 
 class HasGrasp(CellBehaviour):
@@ -400,20 +414,35 @@ class FinePick(MotionBehaviour):
 
     stage_name = "fine pick"
 
+    def __init__(self, name: str, on_pile: bool = False) -> None:
+        super().__init__(name)
+        self.on_pile = on_pile
+
     def plan(self) -> list[Step] | str:
         grasp = self.get(keys.SELECTED_GRASP)
         if grasp is None:
             return "no grasp selected"
+        grasp_z = grasp.pose.z
+        approach = None
+        if self.on_pile:
+            # The detector's grasp height is for a part on a flat floor; in the bin the part lies on
+            # the pile, so pinch it at its own height (from the height map) and start the slow
+            # descent above the heap around it.
+            inst = self.get(keys.TRAY_SEGMENTATION).instances[grasp.instance]
+            floor_z = self.ctx.views["bin"].floor_z_m
+            grasp_z = max(grasp_z, floor_z + inst.height_m - 0.75 * self.ctx.part.rest_height_m)
+            approach = self.ctx.cell.config.motion.approach_height_m + self.ctx.part.size_m * 3
         return grasp_steps(
             self.ctx.cell,
             grasp.pose.x,
             grasp.pose.y,
             grasp.yaw_rad,
-            grasp_z_m=grasp.pose.z,
+            grasp_z_m=grasp_z,
             open_pressure_kpa=grasp.open_pressure_kpa,
             close_pressure_kpa=grasp.close_pressure_kpa,
             speeds=self.ctx.speeds,
             label="fine",
+            approach_height_m=approach,
         )
 
     def on_start(self) -> None:

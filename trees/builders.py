@@ -165,7 +165,7 @@ def one_stage_tree(*, target_count: int, max_attempts: int, cycle_timeout_s: flo
         children=[
             b.SenseBin(),
             b.DetectGrasps("DetectInBin", view_name="bin", frame_key=keys.BIN_FRAME, best_guess=True),
-            b.FinePick("PickFromBin"),
+            b.FinePick("PickFromBin", on_pile=True),
             b.PlaceInOutput("PlaceInOutput"),
             b.SenseTray("LookAtOutput"),
             b.VerifyPlaced("VerifyPlaced"),
