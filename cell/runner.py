@@ -64,6 +64,12 @@ class RunSummary:
     interrupted: bool = False
 
     @property
+    def stopped(self) -> str:
+        """The safe-stop message that ended the run early ("" when it ran all its cycles)."""
+        last = self.cycles[-1] if self.cycles else None
+        return last.message if last is not None and last.outcome == "safe-stopped" else ""
+
+    @property
     def success_rate(self) -> float:
         return sum(c.outcome == "success" for c in self.cycles) / len(self.cycles) if self.cycles else 0.0
 
@@ -85,6 +91,7 @@ class RunSummary:
             "picks_per_hour": self.picks_per_hour,
             "wall_s": self.wall_s,
             "interrupted": self.interrupted,
+            "stopped": self.stopped,
         }
 
 
@@ -363,6 +370,10 @@ class CellRun:
                 records.append(record)
                 if on_cycle is not None:
                     on_cycle(record)
+                if record.outcome == "safe-stopped":
+                    # The cell waits for the operator (the message says what to check); running on
+                    # would only repeat the stop.
+                    break
         except KeyboardInterrupt:
             self.safe_state()
             raise RunInterrupted(RunSummary(records, time.perf_counter() - t0, interrupted=True)) from None

@@ -181,6 +181,9 @@ def _run_and_report(runner: CellRun, json_out: bool, *, unattended: bool = False
         console.print(f"logs: {log_dir / 'ticks.jsonl'}, {log_dir / 'cycles.jsonl'}")
     if json_out:
         sys.stdout.write(json.dumps(summary.to_json()) + "\n")
+    if summary.stopped:
+        console.print(f"[bold red]safe-stopped after {len(summary.cycles)} cycle(s)[/]: {summary.stopped}")
+        raise typer.Exit(3)
 
 
 def render_tree(strategy: str, fmt: str, cfg_path: Path) -> str | bytes:
