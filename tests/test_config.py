@@ -61,7 +61,9 @@ def test_out_of_range_names_limit(cfg_dir: Path) -> None:
 
 def test_unknown_backend_lists_known(cfg_dir: Path) -> None:
     _edit(cfg_dir / "sim.yaml", lambda d: d["devices"]["arm"].update(backend="kuka"))
-    with pytest.raises(ConfigError, match=r"devices.arm.backend: unknown backend 'kuka'; known backends: sim, ur_rtde"):
+    with pytest.raises(
+        ConfigError, match=r"devices.arm.backend: unknown backend 'kuka'; known backends: sim, ur_rtde"
+    ):
         load_config(cfg_dir / "sim.yaml")
 
 

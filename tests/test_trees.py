@@ -6,8 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import pydot
 import py_trees
+import pydot
 import pytest
 
 from cell.commands.run import render_tree

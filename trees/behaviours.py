@@ -380,7 +380,6 @@ class DetectGrasps(CellBehaviour):
         self.feedback_message = f"{len(seg.instances)} parts, {n_ok} feasible grasps"
         return Status.SUCCESS
 
-
     def _best_guess(self, grasps: list[Any], view: Any) -> Any:
         """The best-scored grasp whose open fingers stay clear of the walls (clutter allowed)."""
         g = self.ctx.cell.config.gripper

@@ -47,19 +47,27 @@ def _with_safe_state(name: str, cycle: Behaviour) -> Behaviour:
     )
 
 
-def reflow_overflow(tray_empty: Callable[[], bool]) -> Behaviour:
-    """Sweep an overflowing tray into the bin (until it looks empty, 3 passes), then FAILURE so
-    the rough stage grabs again."""
-    sweep = RepeatUntil(
-        name="ReflowOverflowUntilEmpty",
+def sweep_until_empty(prefix: str, names: tuple[str, str, str], tray_empty: Callable[[], bool]) -> Behaviour:
+    """Look at the tray, find the parts, sweep them into the bin; up to 3 passes until it is empty.
+
+    `names` name the look, find and sweep leaves (node names are unique within a tree)."""
+    look, find, sweep = names
+    return RepeatUntil(
+        name=f"{prefix}UntilEmpty",
         child=Sequence(
-            name="ReflowOverflowPass",
+            name=f"{prefix}Pass",
             memory=True,
-            children=[b.SenseTray("LookAtOverflow"), b.DetectGrasps("FindOverflow"), b.Reflow("Sweep")],
+            children=[b.SenseTray(look), b.DetectGrasps(find), b.Reflow(sweep)],
         ),
         done=tray_empty,
         max_iterations=3,
     )
+
+
+def reflow_overflow(tray_empty: Callable[[], bool]) -> Behaviour:
+    """Sweep an overflowing tray into the bin (until it looks empty, 3 passes), then FAILURE so
+    the rough stage grabs again."""
+    sweep = sweep_until_empty("ReflowOverflow", ("LookAtOverflow", "FindOverflow", "Sweep"), tray_empty)
     return Sequence(name="ReflowOverflow", memory=True, children=[sweep, recovery.Overflowed("Overflowed")])
 
 
@@ -134,16 +142,7 @@ def two_stage_tree(
             name="FineStage", child=fine_iteration, done=placed, max_iterations=max_fine_iterations
         ),
     )
-    reflow = RepeatUntil(
-        name="ReflowUntilEmpty",
-        child=Sequence(
-            name="ReflowPass",
-            memory=True,
-            children=[b.SenseTray("SenseLeftovers"), b.DetectGrasps("FindLeftovers"), b.Reflow("Reflow")],
-        ),
-        done=tray_empty,
-        max_iterations=3,
-    )
+    reflow = sweep_until_empty("Reflow", ("SenseLeftovers", "FindLeftovers", "Reflow"), tray_empty)
     attempt = Sequence(name="Attempt", memory=True, children=[rough_stage, fine_stage, reflow])
     cycle = SimTimeout(
         name="CycleTimeout",
