@@ -592,7 +592,7 @@ def failure_table(res: CompareResult) -> Table:
         for text, n in res.summary[s]["failure_reasons"].items():
             rows.append([s, text, str(n)])
     return Table(
-        ["strategy", "failure (category at stage: reason)", "trials"], rows or [["—", "no failures", "0"]]
+        ["strategy", "failure (category, where: reason)", "trials"], rows or [["—", "no failures", "0"]]
     )
 
 
