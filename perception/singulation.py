@@ -265,27 +265,16 @@ def _tray_t_range(
     return lo, hi
 
 
-def _free_before(t_limit: float, intervals: list[tuple[float, float, int]]) -> float:
-    """The largest t ≤ t_limit outside every interval."""
+def _free_point(t_limit: float, intervals: list[tuple[float, float, int]], *, forward: bool) -> float:
+    """The nearest t outside every interval: the largest t ≤ t_limit, or with `forward` the
+    smallest t ≥ t_limit."""
     t = t_limit
     moved = True
     while moved:
         moved = False
         for a, b, _ in intervals:
             if a < t < b:
-                t, moved = a, True
-    return t
-
-
-def _free_after(t_limit: float, intervals: list[tuple[float, float, int]]) -> float:
-    """The smallest t ≥ t_limit outside every interval."""
-    t = t_limit
-    moved = True
-    while moved:
-        moved = False
-        for a, b, _ in intervals:
-            if a < t < b:
-                t, moved = b, True
+                t, moved = (b if forward else a), True
     return t
 
 
@@ -360,7 +349,7 @@ def plan_outsweep(
         t, lat = _line_coords(pts, c0, d)
         intervals = _blocked_intervals(t, lat, radii, half_lat, half_lon, clearance_m)
         in_way = [j for a, b, j in intervals if a + b < 0.0 and j not in (i1, i2)]
-        t_start = _free_before(-(half_lon + clearance_m), intervals)
+        t_start = _free_point(-(half_lon + clearance_m), intervals, forward=False)
         t_lo, t_hi = _tray_t_range(c0, d, tray, margin, half_lat, half_lon)
         if not (t_lo <= t_start <= 0.0 <= t_hi):
             continue
@@ -414,8 +403,8 @@ def _stroke_through(
     mine = [(a, b) for a, b, j in intervals if j in members]
     first = min([a for a, _ in mine], default=-(half_lon + clearance))
     last = max([b for _, b in mine], default=half_lon + clearance)
-    t_start = _free_before(min(first, -(half_lon + clearance)), intervals)
-    t_end = _free_after(max(last, half_lon + clearance), intervals)
+    t_start = _free_point(min(first, -(half_lon + clearance)), intervals, forward=False)
+    t_end = _free_point(max(last, half_lon + clearance), intervals, forward=True)
     t_lo, t_hi = _tray_t_range(point, d, tray, margin, half_lat, half_lon)
     if not (t_lo <= t_start and t_end <= t_hi):
         return None

@@ -16,9 +16,19 @@ import py_trees
 from py_trees.common import Access, Status
 
 from cell.errors import CellError, DeviceFaultError, DeviceTimeoutError
-from cell.geometry import project_points
+from cell.geometry import project_points, yaw_of_pose
 from cell.hal import Pose
-from cell.motions import MotionRunner, RunState, Step, grasp_steps, release_steps, retreat_steps, transfer_to
+from cell.motions import (
+    MotionRunner,
+    RunState,
+    Step,
+    grasp_steps,
+    push_steps,
+    release_steps,
+    retreat_steps,
+    singulation_steps,
+    transfer_to,
+)
 from trees import keys, recovery
 from trees.context import CycleContext, camera_of_view
 
@@ -195,8 +205,6 @@ class Sense(CellBehaviour):
         )
         if any(arm_occludes(self.ctx, v) for v in watched):
             clear = Pose.from_list(cam_cfg.clear_pose_in_base or self.ctx.cell.config.geometry.home_pose)
-            from cell.geometry import yaw_of_pose
-
             steps = transfer_to(self.ctx.cell, clear.x, clear.y, yaw_of_pose(clear), self.ctx.speeds)
             self.runner = MotionRunner(self.ctx.cell, steps, name=f"{self.name}: clear view")
             try:
@@ -525,8 +533,6 @@ class Push(MotionBehaviour):
     stage_name = "singulate"
 
     def plan(self) -> list[Step] | str:
-        from cell.motions import singulation_steps
-
         return singulation_steps(self.ctx.cell, self.get(keys.PUSH_PLAN), speeds=self.ctx.speeds)
 
     def on_start(self) -> None:
@@ -569,8 +575,6 @@ class Reflow(MotionBehaviour):
         y_back = cy + tray.inner_size_m[1] / 2 - g.finger_thickness_m * 2 - 0.002
         y_out = cy - tray.inner_size_m[1] / 2 - 0.01
         closed = cell.gripper.pressure_for_aperture(cell.gripper.min_aperture_m)
-        from cell.motions import push_steps
-
         steps: list[Step] = []
         for x in lanes:
             ys = centres[np.abs(centres[:, 0] - x) < g.finger_width_m][:, 1]
