@@ -62,14 +62,21 @@ def test_depth_is_aligned_to_the_colour_image(tmp_path: Path) -> None:
     assert np.median(floor[floor > 0]) == pytest.approx(0.6, abs=1e-6)
 
 
-def test_warmup_and_frame_timeout(recording: Path) -> None:
-    with camera(recording, warmup_frames=2, frame_timeout_s=0.5) as cam:
+def test_warmup_and_frame_timeout(tmp_path: Path) -> None:
+    # Recorded through a syncer, the last frameset or two may not reach the file, so record
+    # more than the warm-up and two captures need, then read until the recording runs out.
+    path = record(step_scene(), tmp_path / "long.db3", frames=8)
+    with camera(path, warmup_frames=2, frame_timeout_s=0.5) as cam:
         numbers = [cam.capture().frame_number, cam.capture().frame_number]
-        assert numbers == [2, 3], "the warm-up frames are dropped, the rest come in order"
+        # Frames are numbered from 0; playback may lose the very first one while it starts (a
+        # race in the driver's rewind, see docs/hardware.md), so the warm-up shows as "≥ 2".
+        assert numbers[0] >= 2 and numbers[1] == numbers[0] + 1, "warm-up dropped, the rest in order"
         with pytest.raises(DeviceTimeoutError, match="no frame within"):
-            cam.capture()
+            for _ in range(8):
+                numbers.append(cam.capture().frame_number)
+        assert numbers == sorted(set(numbers)), "frames come in order, none twice"
         assert cam.status().fault == "frame timeout"
-        assert cam.status().frames == 2
+        assert cam.status().frames == len(numbers)
 
 
 def test_serial_selection(recording: Path) -> None:
