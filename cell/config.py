@@ -235,6 +235,13 @@ class TaskConfig(_Model):
     max_rough_grabs: int = Field(default=3, ge=1, le=20)
     singulation_budget: int = Field(default=8, ge=0, le=100)
     max_fine_attempts: int = Field(default=4, ge=1, le=50)
+    rough_open_part_sizes: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=50.0,
+        description="rough grab: open the fingers this many part lengths apart (capped at the gripper's"
+        " widest); unset: open fully",
+    )
 
 
 class CellConfig(_Model):

@@ -282,7 +282,7 @@ class EstimateRoughGrasp(CellBehaviour):
                 frame,
                 ctx.views["bin"],
                 part_size_m=ctx.part.size_m,
-                open_aperture_m=ctx.cell.gripper.max_aperture_m,
+                open_aperture_m=ctx.rough_aperture_m,
             )
         except CellError as exc:
             return self.fail(str(exc))
@@ -314,7 +314,7 @@ class RoughGrab(MotionBehaviour):
             cand.y_m,
             cand.yaw_rad,
             grasp_z_m=cand.tip_z_m,
-            open_pressure_kpa=g.pressure_for_aperture(g.max_aperture_m),
+            open_pressure_kpa=g.pressure_for_aperture(self.ctx.rough_aperture_m),
             close_pressure_kpa=g.pressure_for_aperture(g.min_aperture_m),
             speeds=self.ctx.speeds,
             label="rough",

@@ -97,6 +97,9 @@ def compare(
         bool, typer.Option("--quick", help="smoke test: 2 parts × 1 trial, piles of 20–40 parts")
     ] = False,
     rough: Annotated[Rough, typer.Option(help="rough-grasp estimator of the two-stage cell")] = Rough.auto,
+    strategies: Annotated[
+        str, typer.Option(help="comma-separated strategies to run (e.g. two-stage alone to tune it)")
+    ] = "two-stage,one-stage",
     config: Annotated[Path, typer.Option("--config", "-c", help="cell config, every device on sim")] = Path(
         "config/sim.yaml"
     ),
@@ -137,6 +140,7 @@ def compare(
         rough=rough_name,
         config=str(config),
         quick=quick,
+        strategies=tuple(x.strip() for x in strategies.split(",") if x.strip()),
     )
     n_trials = len(trial_specs(protocol))
     code = _code_state()

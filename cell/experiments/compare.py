@@ -104,8 +104,8 @@ class Protocol:
         unknown = [s for s in self.strategies if s not in STRATEGIES]
         if unknown:
             raise ConfigError(f"unknown strategies {unknown}; known: {', '.join(STRATEGIES)}")
-        if self.trials < 1 or not self.parts:
-            raise ConfigError("the protocol needs at least one part and one trial")
+        if self.trials < 1 or not self.parts or not self.strategies:
+            raise ConfigError("the protocol needs at least one part, one trial and one strategy")
 
     def to_json(self) -> dict[str, Any]:
         return {**asdict(self), "kind": KIND}
