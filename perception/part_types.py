@@ -28,6 +28,10 @@ _SIGMA_HEIGHT_MM = 0.45
 _SIGMA_SQRT_AREA_MM = 0.6
 _RELATIVE_SIGMA = 0.05
 
+# A partly covered part shows less than its silhouette: for an occluded instance a measured
+# length or area short of the expected one counts this many times less (σ scaled).
+_OCCLUDED_SIGMA_SCALE = 3.0
+
 # Squared distance above which an instance matches no library part in any pose (it is likely
 # several parts merged, a part resting on another, or something foreign).
 UNRECOGNISED_D2 = 9.0
@@ -144,6 +148,14 @@ class PartClassifier:
         sigma0 = np.array([_SIGMA_LENGTH_MM, _SIGMA_LENGTH_MM, _SIGMA_HEIGHT_MM, _SIGMA_SQRT_AREA_MM])
         self._expected = e
         self._sigma = sigma0 + _RELATIVE_SIGMA * e
+        # Only length and area are relaxed: a covered part still shows its top and, most often,
+        # its full width (a pin under a bolt).
+        relax = np.array([_OCCLUDED_SIGMA_SCALE, 1.0, 1.0, _OCCLUDED_SIGMA_SCALE])
+        self._sigma_occluded = self._sigma * relax
+        # Entries sorted by type, for a per-type minimum with `np.minimum.reduceat`.
+        order = np.argsort(self._entry_type, kind="stable")
+        self._order = order
+        self._type_starts = np.searchsorted(self._entry_type[order], np.arange(len(self._names)))
 
     @property
     def names(self) -> list[str]:
@@ -155,16 +167,27 @@ class PartClassifier:
     def min_area_mm2(self) -> float:
         return min(desc.area_mm2 for desc in self._entry_desc)
 
-    def classify(self, measured: Descriptor, *, common_only: bool = False) -> TypeMatch:
-        """The nearest part and pose; with `common_only`, rare poses are left out."""
+    def classify(
+        self,
+        measured: Descriptor,
+        *,
+        common_only: bool = False,
+        occluded: bool = False,
+    ) -> TypeMatch:
+        """The nearest part and pose; with `common_only`, rare poses are left out.
+
+        With `occluded` (another part lies over this one's edge), the silhouette is a lower
+        bound: a length or area short of a pose's costs `_OCCLUDED_SIGMA_SCALE` times less.
+        """
         m = np.array(
             [measured.length_mm, measured.width_mm, measured.height_mm, math.sqrt(measured.area_mm2)]
         )
-        d2 = (((m - self._expected) / self._sigma) ** 2).sum(axis=1)
+        diff = m - self._expected
+        sigma = np.where(diff < 0, self._sigma_occluded, self._sigma) if occluded else self._sigma
+        d2 = ((diff / sigma) ** 2).sum(axis=1)
         if common_only:
             d2 = np.where(self._rare, np.inf, d2)
-        per_type = np.full(len(self._names), np.inf)
-        np.minimum.at(per_type, self._entry_type, d2)
+        per_type = np.minimum.reduceat(d2[self._order], self._type_starts)
         best_entry = int(np.argmin(d2))
         best = float(d2[best_entry])
         if best > UNRECOGNISED_D2:

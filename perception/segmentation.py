@@ -45,6 +45,14 @@ _DEFAULT_MIN_WIDTH_M = 0.004
 _DEFAULT_MIN_AREA_M2 = 20e-6
 # A split of an unrecognised blob is accepted only when every piece fits a part this well.
 _SPLIT_MAX_D2 = 4.0
+# An instance is covered by another when at least this many of its neighbours' pixels along its
+# outline stand this much above its top.
+_OCCLUDER_ABOVE_M = 0.001
+_MIN_OCCLUDER_PX = 4
+# Pieces whose tops differ more than this are never merged into one part: the library's largest
+# step within one part is a bolt's head over its shank (1.5 mm); a nut lying on a washer is two.
+_MAX_MERGE_STEP_M = 0.002
+_SAME_TOP_M = 0.0008
 # Pixels this close to a wall see the wall's foot (half a pixel of it reads ~1 mm high).
 _RIM_M = 0.001
 
@@ -70,6 +78,8 @@ class Instance:
             curved tops: a rolled pin, a bolt propped on its head).
         flat_top: the matched pose has a flat top (nut, washer, spacer on end), so `tilt_rad`
             tells whether it lies flat.
+        occluded: another instance lies over its edge, so its silhouette is a lower bound of
+            the part's (the type is classified accordingly).
         descriptor: the measured silhouette length, width, height and area (mm).
         match_distance2: scaled squared distance to the matched library pose (inf without
             a library); large values mean the instance may be several parts.
@@ -89,6 +99,7 @@ class Instance:
     match_distance2: float
     tilt_rad: float = 0.0
     flat_top: bool = False
+    occluded: bool = False
 
     def full_mask(self, shape: tuple[int, int]) -> np.ndarray:
         """The mask as a full-frame bool image of `shape` (H, W)."""
@@ -379,10 +390,11 @@ def segment(
     lab = _assign(markers, dist, fg, blobs)
 
     if classifier is not None:
-        _merge_by_library(lab, blobs, h, x0, y0, view, classifier)
+        _merge_by_library(lab, blobs, h, view, classifier)
 
-    instances: list[Instance] = []
-    crop_labels = np.full(lab.shape, -1, np.int32)
+    # Pieces first (an unrecognised blob may split into several), then the label image, then
+    # the instances: whether another part covers a piece's edge needs its neighbours' labels.
+    pieces: list[tuple[tuple[slice, slice], np.ndarray, _Measure]] = []
     for seed, sl in enumerate(ndimage.find_objects(lab), start=1):
         if sl is None:
             continue
@@ -390,31 +402,31 @@ def segment(
         area = int(sub.sum())
         if area < min_area_px:
             continue
-        inst = _describe(len(instances), sub, sl, h, x0, y0, view, classifier)
-        pieces = [(sl, sub, inst)]
-        if classifier is not None and inst.part_type is None and area >= 2 * min_area_px:
-            pieces = (
-                _split_by_library(sub, sl, h, x0, y0, view, classifier, len(instances), min_area_px) or pieces
-            )
-        for piece_sl, piece, piece_inst in pieces:
-            crop_labels[piece_sl][piece] = piece_inst.index
-            instances.append(piece_inst)
+        measure = _measure(sub, sl, h, view)
+        unknown = classifier is not None and classifier.classify(measure.desc).part_type is None
+        if classifier is not None and unknown and area >= 2 * min_area_px:
+            split = _split_by_library(sub, sl, h, view, classifier, min_area_px)
+            if split is not None:
+                pieces.extend(split)
+                continue
+        pieces.append((sl, sub, measure))
+    crop_labels = np.full(lab.shape, -1, np.int32)
+    for idx, (sl, sub, _) in enumerate(pieces):
+        crop_labels[sl][sub] = idx
+    instances = [
+        _describe(idx, sub, sl, measure, h, crop_labels, x0, y0, view, classifier)
+        for idx, (sl, sub, measure) in enumerate(pieces)
+    ]
     labels_full[y0:y1, x0:x1] = crop_labels
     return Segmentation(labels_full, instances, full_h, cache.region)
 
 
 def _merge_by_library(
-    lab: np.ndarray,
-    blobs: np.ndarray,
-    h_crop: np.ndarray,
-    x0: int,
-    y0: int,
-    view: ContainerView,
-    classifier: PartClassifier,
+    lab: np.ndarray, blobs: np.ndarray, h_crop: np.ndarray, view: ContainerView, classifier: PartClassifier
 ) -> None:
-    """Merge (in place) two touching seeds of one blob when one matches no part and their
-    union matches a part well: a bolt's head stands higher than its shank, a step the
-    segmentation cuts at."""
+    """Merge (in place) touching seeds of one blob when their union matches a part well and
+    better than the two pieces do together: a bolt's head stands higher than its shank, a step
+    the segmentation cuts at (the shank alone looks like a screw, the head like a nut on its side)."""
     seeded = lab > 0
     stride = int(lab.max()) + 1
     keys = np.unique(blobs[seeded].astype(np.int64) * stride + lab[seeded])
@@ -424,49 +436,63 @@ def _merge_by_library(
         return
     boxes = ndimage.find_objects(blobs)
     kernel = np.ones((3, 3), np.uint8)
+
+    def fit(mask: np.ndarray, sl: tuple[slice, slice]) -> tuple[float, float]:
+        """Squared distance to the best common pose (inf when no part matches), and the top."""
+        measure = _measure(mask, sl, h_crop, view)
+        match = classifier.classify(measure.desc, common_only=True)
+        return (match.distance2 if match.part_type is not None else math.inf), measure.height_m
+
     for b in multi:
         sl = boxes[int(b) - 1]
         sub = lab[sl]
-        seeds = [int(v) for v in np.unique(sub[blobs[sl] == b]) if v > 0]
+        in_blob = blobs[sl] == b
+        seeds = [int(v) for v in np.unique(sub[in_blob]) if v > 0]
         masks = {v: sub == v for v in seeds}
-        known = {v: _describe(0, masks[v], sl, h_crop, x0, y0, view, classifier, True) for v in seeds}
-        if any(known[v].part_type is None for v in seeds):
+        fits = {v: fit(masks[v], sl) for v in seeds}
+        d2 = {v: f[0] for v, f in fits.items()}
+        top = {v: f[1] for v, f in fits.items()}
+        if len(seeds) > 2 and any(math.isinf(d2[v]) for v in seeds):
             # A part cut into several pieces (a bolt's head split in two, plus its shank).
-            whole = _describe(0, blobs[sl] == b, sl, h_crop, x0, y0, view, classifier, common_only=True)
-            if whole.part_type is not None and whole.match_distance2 <= _SPLIT_MAX_D2:
-                sub[blobs[sl] == b] = seeds[0]
+            steps_m = max(top.values()) - min(top.values())
+            if steps_m <= _MAX_MERGE_STEP_M and fit(in_blob, sl)[0] <= _SPLIT_MAX_D2:
+                sub[in_blob] = seeds[0]
                 continue
-        changed = True
-        while changed:
-            changed = False
+        # Best merge first (the largest gain over the pieces apart), until none gains.
+        while len(seeds) > 1:
+            best: tuple[float, int, int, float, float] | None = None
             for a, c in [(a, c) for i, a in enumerate(seeds) for c in seeds[i + 1 :]]:
-                if known[a].part_type is not None and known[c].part_type is not None:
+                if abs(top[a] - top[c]) > _MAX_MERGE_STEP_M:
                     continue
                 if not (cv2.dilate(masks[a].astype(np.uint8), kernel).astype(bool) & masks[c]).any():
                     continue
-                union = _describe(
-                    0, masks[a] | masks[c], sl, h_crop, x0, y0, view, classifier, common_only=True
-                )
-                if union.part_type is not None and union.match_distance2 <= _SPLIT_MAX_D2:
-                    sub[masks[c]] = a
-                    masks[a] = masks[a] | masks.pop(c)
-                    known[a] = union
-                    seeds.remove(c)
-                    changed = True
-                    break
+                union, union_top = fit(masks[a] | masks[c], sl)
+                if math.isinf(d2[a] + d2[c]) and abs(top[a] - top[c]) <= _SAME_TOP_M and math.isinf(union):
+                    # Two unrecognised fragments at one height: pieces of one part (a bolt's
+                    # head cut in two) before they join what completes them.
+                    gain, union = 0.5e6, math.inf
+                else:
+                    gain = min(d2[a] + d2[c], 1e6) - union
+                    if union > _SPLIT_MAX_D2:
+                        continue
+                if gain > 0 and (best is None or gain > best[0]):
+                    best = (gain, a, c, union, union_top)
+            if best is None:
+                break
+            _, a, c, d2[a], top[a] = best
+            sub[masks[c]] = a
+            masks[a] = masks[a] | masks.pop(c)
+            seeds.remove(c)
 
 
 def _split_by_library(
     sub: np.ndarray,
     sl: tuple[slice, slice],
     h_crop: np.ndarray,
-    x0: int,
-    y0: int,
     view: ContainerView,
     classifier: PartClassifier,
-    first_index: int,
     min_area_px: int,
-) -> list[tuple[tuple[slice, slice], np.ndarray, Instance]] | None:
+) -> list[tuple[tuple[slice, slice], np.ndarray, _Measure]] | None:
     """Split a blob that matches no library part into k = 2, 3, … pieces (k-means on pixel
     coordinates) and accept the smallest k whose every piece matches a part. Same-height parts
     touching along a straight flank (two nuts flat to flat) leave no neck in the distance
@@ -488,88 +514,120 @@ def _split_by_library(
             )
             piece = np.zeros((int(py.max() - py.min()) + 1, int(px.max() - px.min()) + 1), bool)
             piece[py - py.min(), px - px.min()] = True
-            inst = _describe(
-                first_index + j, piece, piece_sl, h_crop, x0, y0, view, classifier, common_only=True
-            )
-            if inst.part_type is None or inst.match_distance2 > _SPLIT_MAX_D2:
+            measure = _measure(piece, piece_sl, h_crop, view)
+            match = classifier.classify(measure.desc, common_only=True)
+            if match.part_type is None or match.distance2 > _SPLIT_MAX_D2:
                 break
-            out.append((piece_sl, piece, inst))
+            out.append((piece_sl, piece, measure))
         else:
             return out
     return None
 
 
-def _tilt_rad(sub: np.ndarray, h: np.ndarray, m_per_px: float) -> float:
-    """Tilt of the least-squares plane through the heights of the mask's interior."""
-    inner = cv2.erode(sub.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-    if inner.sum() < 6:
+def _tilt_rad(sub: np.ndarray, h_sub: np.ndarray, m_per_px: float) -> float:
+    """Tilt of the least-squares plane through the heights of the mask's interior (sums from
+    image moments: the plane's slopes solve the 2×2 normal equations of the centred pixels)."""
+    inner = cv2.erode(sub.astype(np.uint8), np.ones((5, 5), np.uint8))
+    shape_m = cv2.moments(inner, binaryImage=True)
+    n = shape_m["m00"]
+    if n < 6:
         return 0.0
-    ys, xs = np.nonzero(inner)
-    z = h[ys, xs].astype(float)
-    du, dv, dz = xs - xs.mean(), ys - ys.mean(), z - z.mean()
-    suu, svv, suv = du @ du, dv @ dv, du @ dv
+    height_m = cv2.moments(np.where(inner > 0, h_sub, 0.0).astype(np.float32))
+    suu, svv, suv = shape_m["mu20"], shape_m["mu02"], shape_m["mu11"]
     det = suu * svv - suv * suv
     if det <= 1e-9:
         return 0.0
-    suz, svz = du @ dz, dv @ dz
+    suz = height_m["m10"] - shape_m["m10"] / n * height_m["m00"]
+    svz = height_m["m01"] - shape_m["m01"] / n * height_m["m00"]
     a = (svv * suz - suv * svz) / det
     b = (suu * svz - suv * suz) / det
     return math.atan(math.hypot(a, b) / m_per_px)
+
+
+@dataclass(frozen=True)
+class _Measure:
+    """What one mask piece measures: the classifier's descriptor and its parts."""
+
+    desc: Descriptor
+    height_m: float
+    m_per_px: float
+    contour_px: np.ndarray  # in crop pixels (relative to the piece's slice)
+
+
+def _measure(sub: np.ndarray, sl: tuple[slice, slice], h_crop: np.ndarray, view: ContainerView) -> _Measure:
+    heights = h_crop[sl][sub]
+    k = int(0.95 * (heights.size - 1))
+    height = float(np.partition(heights, k)[k])
+    contours, _ = cv2.findContours(sub.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    contour = max(contours, key=len).reshape(-1, 2)
+    (_, _), (rw, rh), _ = cv2.minAreaRect(contour)
+    # Pixel scale at the part's mid-height plane (the silhouette's widest section for most parts).
+    cam_above_floor_m = view.t_base_cam[2, 3] - view.floor_z_m
+    m_per_px = (cam_above_floor_m - height / 2.0) / view.intrinsics.fx
+    mm_per_px = m_per_px * 1e3
+    # minAreaRect spans pixel centres: a silhouette is one pixel longer and wider.
+    desc = Descriptor(
+        length_mm=(max(rw, rh) + 1.0) * mm_per_px,
+        width_mm=(min(rw, rh) + 1.0) * mm_per_px,
+        height_mm=height * 1e3,
+        area_mm2=heights.size * mm_per_px**2,
+    )
+    return _Measure(desc, height, m_per_px, contour)
+
+
+def _occluded(
+    sub: np.ndarray, sl: tuple[slice, slice], idx: int, top_m: float, h_crop: np.ndarray, labels: np.ndarray
+) -> bool:
+    """Whether another instance lies over this one's edge: enough of its pixels along the
+    outline stand higher than this part's top."""
+    y0, x0 = max(sl[0].start - 1, 0), max(sl[1].start - 1, 0)
+    y1, x1 = min(sl[0].stop + 1, labels.shape[0]), min(sl[1].stop + 1, labels.shape[1])
+    lab = labels[y0:y1, x0:x1]
+    own = (lab == idx).astype(np.uint8)
+    ring = cv2.dilate(own, np.ones((3, 3), np.uint8)).astype(bool) & (lab >= 0) & (own == 0)
+    return int((h_crop[y0:y1, x0:x1][ring] > top_m + _OCCLUDER_ABOVE_M).sum()) >= _MIN_OCCLUDER_PX
 
 
 def _describe(
     idx: int,
     sub: np.ndarray,
     sl: tuple[slice, slice],
+    measure: _Measure,
     h_crop: np.ndarray,
+    labels: np.ndarray,
     x0: int,
     y0: int,
     view: ContainerView,
     classifier: PartClassifier | None,
-    common_only: bool = False,
 ) -> Instance:
-    ys, xs = np.nonzero(sub)
     oy, ox = sl[0].start, sl[1].start
-    heights = h_crop[sl][sub]
-    k = int(0.95 * (heights.size - 1))
-    height = float(np.partition(heights, k)[k])
-    cu = float(xs.mean()) + ox + x0
-    cv_ = float(ys.mean()) + oy + y0
-    contours, _ = cv2.findContours(sub.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    contour = max(contours, key=len).reshape(-1, 2).astype(float)
-    contour += (ox + x0, oy + y0)
-    (_, _), (rw, rh), _ = cv2.minAreaRect(contour.astype(np.float32))
-    # Pixel scale at the part's mid-height plane (the silhouette's widest section for most parts).
-    cam_above_floor_m = view.t_base_cam[2, 3] - view.floor_z_m
-    mm_per_px = (cam_above_floor_m - height / 2.0) / view.intrinsics.fx * 1e3
-    # minAreaRect spans pixel centres: a silhouette is one pixel longer and wider.
-    desc = Descriptor(
-        length_mm=(max(rw, rh) + 1.0) * mm_per_px,
-        width_mm=(min(rw, rh) + 1.0) * mm_per_px,
-        height_mm=height * 1e3,
-        area_mm2=ys.size * mm_per_px**2,
-    )
-    flat_top = False
+    moments = cv2.moments(sub.astype(np.uint8), binaryImage=True)
+    cu = moments["m10"] / moments["m00"] + ox + x0
+    cv_ = moments["m01"] / moments["m00"] + oy + y0
+    height = measure.height_m
+    flat_top = occluded = False
     if classifier is not None:
-        match = classifier.classify(desc, common_only=common_only)
+        occluded = _occluded(sub, sl, idx, height, h_crop, labels)
+        match = classifier.classify(measure.desc, occluded=occluded)
         part_type, conf, d2 = match.part_type, match.confidence, match.distance2
         flat_top = match.expected is not None and match.expected.flat_top
     else:
         part_type, conf, d2 = None, 0.0, math.inf
     centre = pixel_to_plane(cu, cv_, view.floor_z_m + height / 2.0, view.intrinsics, view.t_base_cam)
     return Instance(
-        tilt_rad=_tilt_rad(sub, h_crop[sl], mm_per_px * 1e-3),
+        tilt_rad=_tilt_rad(sub, h_crop[sl], measure.m_per_px),
         flat_top=flat_top,
+        occluded=occluded,
         index=idx,
         bbox_px=(ox + x0, oy + y0, sub.shape[1], sub.shape[0]),
         mask=sub,
-        contour_px=contour,
+        contour_px=measure.contour_px.astype(float) + (ox + x0, oy + y0),
         centroid_px=(cu, cv_),
-        area_px=int(ys.size),
+        area_px=int(moments["m00"]),
         height_m=height,
         part_type=part_type,
         type_confidence=conf,
         centre_base_m=(float(centre[0]), float(centre[1]), float(centre[2])),
-        descriptor=desc,
+        descriptor=measure.desc,
         match_distance2=d2,
     )

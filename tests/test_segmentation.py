@@ -103,3 +103,17 @@ def test_classifier_rejects_a_shape_no_part_has(setup) -> None:
     assert clf.classify(Descriptor(30.0, 4.0, 4.0, 120.0)).part_type is None
     match = clf.classify(Descriptor(9.2, 8.0, 4.0, 55.4))
     assert match.part_type == "m5_nut" and match.confidence > 0.5
+
+
+def test_an_occluded_pin_is_typed_from_its_width_and_height(setup) -> None:
+    _, library, _, _ = setup
+    from perception.part_types import Descriptor
+
+    clf = PartClassifier(library)
+    # The visible 11 mm of a 16 mm pin whose end lies under another part: as a whole silhouette
+    # it is nearest the screw (12 mm long), but the screw's head would stand 5.5 mm high.
+    fragment = Descriptor(11.4, 4.7, 3.6, 41.0)
+    assert clf.classify(fragment).part_type != "pin_4x16"
+    assert clf.classify(fragment, occluded=True).part_type == "pin_4x16"
+    # Width and height are not relaxed: a covered nut is still not a pin.
+    assert clf.classify(Descriptor(6.0, 6.0, 4.0, 30.0), occluded=True).part_type != "pin_4x16"
