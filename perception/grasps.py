@@ -50,6 +50,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
+import cv2
 import numpy as np
 
 from cell.config import GripperConfig
@@ -59,6 +60,10 @@ from cell.hal import Pose, RGBDFrame
 from cell.parts import PartSpec
 from perception.segmentation import Instance, Segmentation
 from perception.views import ContainerView
+
+# Finger footprints are rasterised with `cv2.fillConvexPoly` at 1/4 px vertex precision.
+_SUBPIXEL_BITS = 2
+_SUBPIXEL = 1 << _SUBPIXEL_BITS
 
 
 class GripperModel(Protocol):
@@ -139,19 +144,11 @@ def best_feasible(grasps: Sequence[Grasp]) -> Grasp | None:
     return max(feasible, key=lambda g: g.score) if feasible else None
 
 
-@functools.lru_cache(maxsize=64)
-def _grid(reach_px: float, half_w_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """Sample offsets (along, across) at 1 px covering [0, reach] × [−half_w, half_w]."""
-    ta = np.arange(0.0, reach_px + 1.0, 1.0)
-    tn = np.linspace(-half_w_px, half_w_px, int(2 * half_w_px) + 2)
-    ga, gn = np.meshgrid(ta, tn)
-    return ga.ravel(), gn.ravel()
-
-
-def _principal_axes(xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, float]:
-    """Unit principal axis p (u, v) and the ratio of the standard deviations (≥ 1)."""
-    dx, dy = xs - xs.mean(), ys - ys.mean()
-    sxx, syy, sxy = float(dx @ dx), float(dy @ dy), float(dx @ dy)
+def _principal_axes(mask: np.ndarray) -> tuple[np.ndarray, float]:
+    """Unit principal axis p (u, v) of a mask's pixels and the ratio of the standard deviations
+    (≥ 1), from its central second moments."""
+    m = cv2.moments(mask.astype(np.uint8), binaryImage=True)
+    sxx, syy, sxy = m["mu20"], m["mu02"], m["mu11"]
     # Closed form for the 2×2 covariance: the major axis is at ½·atan2(2sxy, sxx − syy).
     angle = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
     half_trace, root = (sxx + syy) / 2.0, math.hypot((sxx - syy) / 2.0, sxy)
@@ -161,12 +158,28 @@ def _principal_axes(xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, float]:
 
 def _narrow_axis(contour: np.ndarray) -> np.ndarray:
     """Direction (u, v) of the minimum-area rectangle's shorter side."""
-    import cv2
-
     (_, _), (w, h), angle_deg = cv2.minAreaRect(contour.astype(np.float32))
     a = math.radians(angle_deg)
     side_w = np.array([math.cos(a), math.sin(a)])
     return side_w if w <= h else np.array([-side_w[1], side_w[0]])
+
+
+@functools.lru_cache(maxsize=8)
+def _turn_pattern(round_part: bool, step_deg: float, max_turn_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """Turns (rad) from the first closing axis and shift signs (−1, 0, +1) along p, in the
+    order the candidates are tried: 0, +1, −1, +2, … steps."""
+    step = math.radians(step_deg)
+    if round_part:
+        n_turns = int(round(math.pi / step))
+        k = np.arange(n_turns)
+        turns = np.where(k % 2 == 1, (k + 1) // 2, -(k // 2)) * step
+        # Turns past ±90° would repeat an axis.
+        turns = turns[np.abs(turns) <= math.pi / 2 + 1e-9][:n_turns]
+        return turns, np.zeros(turns.size)
+    n_side = int(math.floor(math.radians(max_turn_deg) / step + 1e-9))
+    k = np.arange(2 * n_side + 1)
+    one = np.where(k % 2 == 1, (k + 1) // 2, -(k // 2)) * step
+    return np.tile(one, 3), np.repeat([0.0, 1.0, -1.0], one.size)
 
 
 def _candidates(
@@ -176,24 +189,10 @@ def _candidates(
     first axis (K, rad), in the order they are tried."""
     round_part = aspect < params.round_aspect
     base = _narrow_axis(instance.contour_px) if round_part else np.array([-p[1], p[0]])
-    step = math.radians(params.angle_step_deg)
-    if round_part:
-        n_turns = int(round(math.pi / step))
-        k = np.arange(n_turns)
-        # 0, +1, −1, +2, … steps; turns past ±90° would repeat an axis.
-        turns = np.where(k % 2 == 1, (k + 1) // 2, -(k // 2)) * step
-        turns = turns[np.abs(turns) <= math.pi / 2 + 1e-9][:n_turns]
-        offsets = np.zeros(turns.size)
-    else:
-        n_side = int(math.floor(math.radians(params.max_turn_elongated_deg) / step + 1e-9))
-        k = np.arange(2 * n_side + 1)
-        one = np.where(k % 2 == 1, (k + 1) // 2, -(k // 2)) * step
-        shift = params.shift_fraction * length_px
-        turns = np.tile(one, 3)
-        offsets = np.repeat([0.0, shift, -shift], one.size)
-    base_angle = math.atan2(base[1], base[0])
-    dirs = np.stack([np.cos(base_angle + turns), np.sin(base_angle + turns)], axis=1)
-    return dirs, offsets, turns
+    turns, shift_sign = _turn_pattern(round_part, params.angle_step_deg, params.max_turn_elongated_deg)
+    angles = math.atan2(base[1], base[0]) + turns
+    dirs = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    return dirs, shift_sign * (params.shift_fraction * length_px), turns
 
 
 def detect_grasps(
@@ -247,12 +246,11 @@ def _grasp_instance(
     library: dict[str, PartSpec] | None,
     params: GraspParams,
 ) -> Grasp:
-    x0, y0, bw, bh = inst.bbox_px
+    x0, y0, _, _ = inst.bbox_px
     ys, xs = np.nonzero(inst.mask)
-    pts = np.stack([xs + x0, ys + y0], axis=1).astype(float)
     centroid = np.array(inst.centroid_px)
-    p, aspect = _principal_axes(pts[:, 0], pts[:, 1])
-    rel = pts - centroid
+    rel = np.stack([xs + (x0 - centroid[0]), ys + (y0 - centroid[1])], axis=1)
+    p, aspect = _principal_axes(inst.mask)
     along_p = rel @ p
     length_px = float(along_p.max() - along_p.min() + 1.0)
     m_per_px = (cam_above_floor_m - inst.height_m / 2.0) / view.intrinsics.fx
@@ -260,24 +258,6 @@ def _grasp_instance(
     half_w_px = half_finger_px + params.lateral_margin_m / m_per_px
     thickness_px = gcfg.finger_thickness_m / m_per_px
     iso_px = params.isolation_margin_m / m_per_px
-
-    dirs, offsets, turns = _candidates(p, aspect, inst, length_px, params)
-    normals = np.stack([-dirs[:, 1], dirs[:, 0]], axis=1)
-    origins = centroid[None, :] + offsets[:, None] * p[None, :]
-    t = rel @ dirs.T - offsets[None, :] * (dirs @ p)[None, :]  # N×K
-    off = rel @ normals.T - offsets[None, :] * (normals @ p)[None, :]
-    on_line = np.abs(off) <= 0.5
-    # A shifted line may pass between pixel centres of a thin part: take the nearest row.
-    nearest = np.abs(off) <= np.abs(off).min(axis=0, keepdims=True) + 0.5
-    on_line = np.where(on_line.any(axis=0, keepdims=True), on_line, nearest)
-    t1 = np.where(on_line, t, np.inf).min(axis=0) - 0.5
-    t2 = np.where(on_line, t, -np.inf).max(axis=0) + 0.5
-    in_band = np.abs(off) <= half_finger_px
-    band_lo = np.where(in_band, t, np.inf).min(axis=0) - 0.5
-    band_hi = np.where(in_band, t, -np.inf).max(axis=0) + 0.5
-    band_m = (band_hi - band_lo) * m_per_px
-    clearance_m = np.minimum(params.open_clearance_m, (gripper.max_aperture_m - band_m) / 2.0)
-    clearance_px = np.maximum(clearance_m, 0.0) / m_per_px
 
     base_reason = "ok"
     if library is not None and inst.part_type is None:
@@ -293,72 +273,99 @@ def _grasp_instance(
     elif inst.height_m > gcfg.finger_length_m:
         base_reason = f"part {inst.height_m * 1e3:.1f} mm tall: taller than the fingers"
 
-    # Each finger's footprint, sampled at 1 px in its own frame: ta from the part's edge
-    # outwards, tn across. The crop is padded so that every sample lands inside it.
-    reach_px = float(clearance_px.max()) + thickness_px
+    dirs, offsets, turns = _candidates(p, aspect, inst, length_px, params)
+    normals = np.stack([-dirs[:, 1], dirs[:, 0]], axis=1)
+    origins = centroid[None, :] + offsets[:, None] * p[None, :]
+    n_cand = len(turns)
+    t1, t2 = np.zeros(n_cand), np.zeros(n_cand)
+    band_lo, band_hi = np.zeros(n_cand), np.zeros(n_cand)
+
+    def contacts(sel: np.ndarray) -> None:
+        """s1, s2 (t1, t2 along the closing axis) and the fingers' band edges for `sel`."""
+        t = rel @ dirs[sel].T - offsets[None, sel] * (dirs[sel] @ p)[None, :]  # N×k
+        off = np.abs(rel @ normals[sel].T - offsets[None, sel] * (normals[sel] @ p)[None, :])
+        # A shifted line may pass between pixel centres of a thin part: take the nearest row.
+        on_line = off <= np.maximum(0.5, off.min(axis=0, keepdims=True) + 0.5)
+        t1[sel] = np.where(on_line, t, np.inf).min(axis=0) - 0.5
+        t2[sel] = np.where(on_line, t, -np.inf).max(axis=0) + 0.5
+        in_band = off <= half_finger_px
+        band_lo[sel] = np.where(in_band, t, np.inf).min(axis=0) - 0.5
+        band_hi[sel] = np.where(in_band, t, -np.inf).max(axis=0) + 0.5
+
+    # The obstacle map around the part, padded for the widest opening and the isolation ring.
+    max_reach_px = params.open_clearance_m / m_per_px + thickness_px
     codes, ox, oy = _obstacle_crop(
         inst,
         labels,
         height,
         region,
-        pad_px=int(math.ceil(reach_px + iso_px + half_w_px + 3.0)),
+        pad_px=int(math.ceil(max_reach_px + iso_px + half_w_px + 3.0)),
         params=params,
     )
+    canvas = np.zeros(codes.shape, np.uint8)
 
-    def grid(extra_px: float) -> tuple[np.ndarray, np.ndarray]:
-        return _grid(round(reach_px + extra_px, 1), round(half_w_px + extra_px, 1))
-
-    def sample(sel: np.ndarray, ga: np.ndarray, gn: np.ndarray) -> list[np.ndarray]:
-        """The map's codes under both fingers of the candidates `sel` (K×M each)."""
+    def fingers_at(k: int, reach_px: float, extra_px: float) -> tuple[np.ndarray, np.ndarray]:
+        """Corners (u, v) of both fingers' swept footprints for candidate k, grown by `extra_px`
+        sideways and outwards."""
+        (du, dv), (nu, nv), (cu, cv_) = dirs[k], normals[k], origins[k]
+        w = half_w_px + extra_px
         out = []
-        for sign, edge in ((-1.0, band_lo[sel]), (1.0, band_hi[sel])):
-            along = edge[:, None] + sign * ga[None, :]
-            u = origins[sel, 0:1] + along * dirs[sel, 0:1] + gn[None, :] * normals[sel, 0:1]
-            v = origins[sel, 1:2] + along * dirs[sel, 1:2] + gn[None, :] * normals[sel, 1:2]
-            out.append(codes[np.rint(v).astype(np.intp) - oy, np.rint(u).astype(np.intp) - ox])
-        return out
+        for sign, edge in ((-1.0, band_lo[k]), (1.0, band_hi[k])):
+            near, far = edge, edge + sign * (reach_px + extra_px)
+            out.append(
+                np.array(
+                    [
+                        (cu + t * du + s * w * nu, cv_ + t * dv + s * w * nv)
+                        for t, s in ((near, -1.0), (far, -1.0), (far, 1.0), (near, 1.0))
+                    ]
+                )
+            )
+        return out[0], out[1]
 
-    core_a, core_n = grid(0.0)
-    ring_a, ring_n = grid(iso_px)
-    ring_core = np.abs(ring_n) <= half_w_px
-    n_cand = len(turns)
-    hits, outside = np.ones(n_cand, bool), np.ones(n_cand, bool)
-    first_crowded = True
-    # Most parts take their first candidate: test it alone (its isolation ring with it), then a
-    # few more, then the rest.
+    def under(fingers: tuple[np.ndarray, np.ndarray]) -> int:
+        """The map's bits (1 blocked, 2 off the floor) under the footprints, or-ed together."""
+        canvas.fill(0)
+        polys = [np.rint((corners - (ox, oy)) * _SUBPIXEL).astype(np.int32) for corners in fingers]
+        cv2.fillPoly(canvas, polys, 1, cv2.LINE_8, _SUBPIXEL_BITS)
+        return int(np.bitwise_or.reduce(codes[canvas.view(bool)], initial=0))
+
+    clearance_m = np.zeros(n_cand)
+    bits = np.full(n_cand, 3)
+    # Most parts take their first candidate: test it alone, then a few more, then the rest.
     chunks = [np.arange(1)] if base_reason != "ok" else [np.arange(1), np.arange(1, 5), np.arange(5, n_cand)]
+    k = 0
     for sel in chunks:
         sel = sel[sel < n_cand]
         if sel.size == 0:
             break
-        if sel[0] == 0:
-            ga, gn = ring_a, ring_n
-            within = (ring_a <= clearance_px[0] + thickness_px)[None, :] & ring_core[None, :]
-        else:
-            ga, gn = core_a, core_n
-            within = core_a[None, :] <= (clearance_px[sel] + thickness_px)[:, None]
-        c1, c2 = sample(sel, ga, gn)
-        if sel[0] == 0:
-            first_crowded = bool(((c1 & 1) != 0).any() or ((c2 & 1) != 0).any())
-        hits[sel] = (((c1 & 1) != 0) & within).any(axis=1) | (((c2 & 1) != 0) & within).any(axis=1)
-        outside[sel] = (((c1 & 2) != 0) & within).any(axis=1) | (((c2 & 2) != 0) & within).any(axis=1)
-        if (~(hits[sel] | outside[sel])).any():
+        contacts(sel)
+        band_m = (band_hi[sel] - band_lo[sel]) * m_per_px
+        clearance_m[sel] = np.minimum(params.open_clearance_m, (gripper.max_aperture_m - band_m) / 2.0)
+        found = False
+        for j in sel:
+            if clearance_m[j] < params.min_open_clearance_m:
+                continue
+            bits[j] = under(fingers_at(int(j), max(clearance_m[j], 0.0) / m_per_px + thickness_px, 0.0))
+            if bits[j] == 0:
+                k, found = int(j), True
+                break
+        if found:
             break
 
-    too_wide = clearance_m < params.min_open_clearance_m
-    ok = ~(hits | outside | too_wide)
-    k = int(np.argmax(ok)) if base_reason == "ok" and ok.any() else 0
+    band_m_k = (band_hi[k] - band_lo[k]) * m_per_px
+    clearance_k = max(float(clearance_m[k]), 0.0)
+    reach = clearance_k / m_per_px + thickness_px
+    fingers = fingers_at(k, reach, 0.0)
     if base_reason != "ok":
         reason = base_reason
-    elif too_wide[k]:
+    elif clearance_m[k] < params.min_open_clearance_m:
         opens_mm = gripper.max_aperture_m * 1e3
-        reason = f"part {band_m[k] * 1e3:.1f} mm wide: the gripper opens only {opens_mm:.0f} mm"
-    elif outside[k]:
+        reason = f"part {band_m_k * 1e3:.1f} mm wide: the gripper opens only {opens_mm:.0f} mm"
+    elif bits[k] & 2:
         reason = "a finger would land outside the tray floor"
-    elif hits[k]:
-        reach = float(clearance_px[k] + thickness_px)
-        names = _blocker_names(inst, labels, dirs[k], origins[k], band_lo[k], band_hi[k], reach, half_w_px)
-        reason = f"a finger collides with {names}"
+    elif bits[k] & 1:
+        under(fingers)  # leaves candidate k's footprint on the canvas
+        reason = f"a finger collides with {_blocker_names(inst, labels, canvas, ox, oy)}"
     else:
         reason = "ok"
 
@@ -367,15 +374,13 @@ def _grasp_instance(
     if s2[1] < s1[1] or (s2[1] == s1[1] and s2[0] < s1[0]):
         s1, s2 = s2, s1
     chord = s2 - s1
-    chord_px = float(np.linalg.norm(chord))
-    theta = math.acos(float(np.clip(chord[0] / max(chord_px, 1e-9), -1.0, 1.0)))
+    chord_px = math.hypot(chord[0], chord[1])
+    theta = math.acos(min(max(chord[0] / max(chord_px, 1e-9), -1.0), 1.0))
     if theta >= math.pi - 1e-12:
         theta = 0.0
     zeta = (s1 + s2) / 2.0
     width_m = chord_px * m_per_px
-    open_aperture_m = float(
-        np.clip(band_m[k] + 2 * max(clearance_m[k], 0.0), gripper.min_aperture_m, gripper.max_aperture_m)
-    )
+    open_aperture_m = min(max(band_m_k + 2 * clearance_k, gripper.min_aperture_m), gripper.max_aperture_m)
     close_aperture_m = max(width_m - gcfg.squeeze_m, gripper.min_aperture_m)
     try:
         open_kpa = gripper.pressure_for_aperture(open_aperture_m)
@@ -396,20 +401,10 @@ def _grasp_instance(
     half_len = max(1.0, float(np.abs(along_p).max()))
     score = math.cos(turns[k]) if aspect >= params.round_aspect else 1.0
     score += -0.1 * abs(offsets[k]) / half_len + 0.2 * inst.type_confidence
-    crowded = (
-        first_crowded if k == 0 else any(((c & 1) != 0).any() for c in sample(np.array([k]), ring_a, ring_n))
-    )
-    score += 0.0 if crowded else 0.3
-    reach = clearance_px[k] + thickness_px
-    fingers = tuple(
-        np.array(
-            [
-                origins[k] + (edge + sign * a) * d + w * normals[k]
-                for a, w in ((0, -half_w_px), (reach, -half_w_px), (reach, half_w_px), (0, half_w_px))
-            ]
-        )
-        for sign, edge in ((-1.0, band_lo[k]), (1.0, band_hi[k]))
-    )
+    # Nothing within the isolation margin of the fingers' footprints (only a feasible grasp's
+    # score ranks it against others).
+    if reason == "ok" and not under(fingers_at(k, reach, iso_px)) & 1:
+        score += 0.3
     return Grasp(
         instance=inst.index,
         center_px=(float(zeta[0]), float(zeta[1])),
@@ -425,14 +420,12 @@ def _grasp_instance(
         reason=reason,
         score=score,
         part_type=inst.part_type,
-        fingers_px=(fingers[0], fingers[1]),
+        fingers_px=fingers,
     )
 
 
 def _near_neighbour(inst: Instance, labels: np.ndarray, gap_px: float) -> int | None:
     """Another instance within `gap_px` of this one's mask, if any (the nearest label found)."""
-    import cv2
-
     r = int(math.ceil(gap_px))
     x0, y0, bw, bh = inst.bbox_px
     hgt, wid = labels.shape
@@ -475,29 +468,13 @@ def _obstacle_crop(
     return codes, ox, oy
 
 
-def _blocker_names(
-    inst: Instance,
-    labels: np.ndarray,
-    d: np.ndarray,
-    origin: np.ndarray,
-    band_lo: float,
-    band_hi: float,
-    reach_px: float,
-    half_w_px: float,
-) -> str:
-    """Which parts a candidate's fingers (closing axis `d`) hit, for the reason text."""
-    n = np.array([-d[1], d[0]])
-    ta, tn = np.meshgrid(np.arange(0.0, reach_px + 0.5, 0.5), np.arange(-half_w_px, half_w_px + 0.5, 0.5))
-    found: set[int] = set()
-    for sign, edge in ((-1.0, band_lo), (1.0, band_hi)):
-        pts = (
-            origin[None, :] + (edge + sign * ta.reshape(-1, 1)) * d[None, :] + tn.reshape(-1, 1) * n[None, :]
-        )
-        u = np.clip(np.round(pts[:, 0]).astype(int), 0, labels.shape[1] - 1)
-        v = np.clip(np.round(pts[:, 1]).astype(int), 0, labels.shape[0] - 1)
-        lab = labels[v, u]
-        found.update(int(x) for x in np.unique(lab[(lab != inst.index)]))
-    parts = [f"part {x}" for x in sorted(found) if x >= 0]
+def _blocker_names(inst: Instance, labels: np.ndarray, footprint: np.ndarray, ox: int, oy: int) -> str:
+    """Which parts lie under a footprint (a mask whose origin is (ox, oy)), for the reason text."""
+    ys, xs = np.nonzero(footprint)
+    ys, xs = ys + oy, xs + ox
+    inside = (ys >= 0) & (ys < labels.shape[0]) & (xs >= 0) & (xs < labels.shape[1])
+    found = np.unique(labels[ys[inside], xs[inside]])
+    parts = [f"part {x}" for x in found.tolist() if x >= 0 and x != inst.index]
     return ", ".join(parts) if parts else "an unlabelled obstacle"
 
 

@@ -74,8 +74,8 @@ class Instance:
         centre_base_m: (x, y, z) of the part's centre in the base frame: the centroid's ray
             intersected with the plane at half the part's height.
         tilt_rad: slope of the plane fitted to the heights inside the mask: about 0 for a
-            flat-topped part lying flat, large for one leaning on another (meaningless for
-            curved tops: a rolled pin, a bolt propped on its head).
+            flat-topped part lying flat, large for one leaning on another (only measured when
+            `flat_top`; 0 for curved tops, where it would mean nothing: a rolled pin, a bolt).
         flat_top: the matched pose has a flat top (nut, washer, spacer on end), so `tilt_rad`
             tells whether it lies flat.
         occluded: another instance lies over its edge, so its silhouette is a lower bound of
@@ -615,7 +615,7 @@ def _describe(
         part_type, conf, d2 = None, 0.0, math.inf
     centre = pixel_to_plane(cu, cv_, view.floor_z_m + height / 2.0, view.intrinsics, view.t_base_cam)
     return Instance(
-        tilt_rad=_tilt_rad(sub, h_crop[sl], measure.m_per_px),
+        tilt_rad=_tilt_rad(sub, h_crop[sl], measure.m_per_px) if flat_top else 0.0,
         flat_top=flat_top,
         occluded=occluded,
         index=idx,
