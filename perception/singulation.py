@@ -142,6 +142,14 @@ class SingulationError(PerceptionError):
     """No singulation push fits the tray for this layout."""
 
 
+AVOID_ANGLE_RAD = math.radians(35.0)
+"""A push direction this close to one that achieved nothing counts as the same push."""
+
+
+def _avoided(d: np.ndarray, avoid: Sequence[np.ndarray]) -> bool:
+    return any(float(d @ np.asarray(a, dtype=float)) > math.cos(AVOID_ANGLE_RAD) for a in avoid)
+
+
 def _unit(angle_rad: float) -> np.ndarray:
     return np.array([math.cos(angle_rad), math.sin(angle_rad)])
 
@@ -311,13 +319,15 @@ def plan_outsweep(
     cluster: Sequence[int] | None = None,
     margin_m: float | None = None,
     clearance_m: float = 0.001,
+    avoid_directions: Sequence[np.ndarray] = (),
 ) -> PushPlan | None:
     """Outsweep on the two closest parts of `cluster` (all parts when None); None if infeasible.
 
     The approach comes from whichever side of C1C2 has fewer other parts in the fingers' corridor
     (ties: the shorter approach, then at random) and starts at the first point behind them where
     the fingers are clear of every part. The end aperture is the widest that keeps the opened
-    fingers inside the tray less the margin.
+    fingers inside the tray less the margin. Approach directions within `AVOID_ANGLE_RAD` of one
+    in `avoid_directions` (pushes that achieved nothing, see `PushHistory`) are not used.
     """
     pts = np.asarray(centres_xy_m, dtype=float)
     radii = np.asarray(radii_m, dtype=float)
@@ -346,6 +356,8 @@ def plan_outsweep(
     candidates = []
     for sign in (1.0, -1.0):
         d = sign * _perp(u)  # approach direction: P_i → C0
+        if _avoided(d, avoid_directions):
+            continue
         t, lat = _line_coords(pts, c0, d)
         intervals = _blocked_intervals(t, lat, radii, half_lat, half_lon, clearance_m)
         in_way = [j for a, b, j in intervals if a + b < 0.0 and j not in (i1, i2)]
@@ -422,13 +434,15 @@ def plan_breakoff(
     margin_m: float | None = None,
     clearance_m: float = 0.001,
     n_directions: int = 12,
+    avoid_directions: Sequence[np.ndarray] = (),
 ) -> PushPlan | None:
     """Break-off through the centre C_i of `cluster` (all parts when None); None if infeasible.
 
     Of `n_directions` lines through C_i (both senses each), those whose free end points P_i, P_j
     keep the fingers in the tray are candidates; the one that splits the cluster's other parts
     most evenly between its two sides wins (ties: shorter stroke, then at random), so each
-    stroke halves the cluster.
+    stroke halves the cluster. Directions within
+    `AVOID_ANGLE_RAD` of one in `avoid_directions` are not used.
     """
     pts = np.asarray(centres_xy_m, dtype=float)
     radii = np.asarray(radii_m, dtype=float)
@@ -441,6 +455,8 @@ def plan_breakoff(
     candidates = []
     for k in range(2 * n_directions):
         d = _unit(base + k * math.pi / n_directions)
+        if _avoided(d, avoid_directions):
+            continue
         stroke = _stroke_through(ci, d, pts, radii, idx, tray, g, margin, clearance_m)
         if stroke is None:
             continue
@@ -550,6 +566,10 @@ def touching_components(centres_xy_m: np.ndarray, radii_m: np.ndarray, touch_gap
     return labels
 
 
+def _touch_gap(gripper_geom: GripperGeom, touch_gap_m: float | None) -> float:
+    return gripper_geom.finger_thickness_m + 0.001 if touch_gap_m is None else touch_gap_m
+
+
 def cluster_parts(
     centres_xy_m: np.ndarray, radii_m: np.ndarray, gripper_geom: GripperGeom, touch_gap_m: float | None = None
 ) -> np.ndarray:
@@ -557,7 +577,7 @@ def cluster_parts(
     from sklearn.cluster import KMeans
 
     pts = np.asarray(centres_xy_m, dtype=float)
-    gap = gripper_geom.finger_thickness_m + 0.001 if touch_gap_m is None else touch_gap_m
+    gap = _touch_gap(gripper_geom, touch_gap_m)
     components = touching_components(pts, radii_m, gap)
     k = int(components.max()) + 1
     if k == len(pts) or k == 1:
@@ -565,6 +585,129 @@ def cluster_parts(
     init = np.array([pts[components == c].mean(axis=0) for c in range(k)])
     km = KMeans(n_clusters=k, init=init, n_init=1, random_state=0).fit(pts)
     return km.labels_.astype(int)
+
+
+Attempts = tuple[tuple[str, tuple[float, float]], ...]
+"""(method, unit direction) of pushes, oldest first."""
+
+
+@dataclass(frozen=True)
+class FailedPush:
+    """Pushes on one group of parts after which the layout was no less clustered.
+
+    Attributes:
+        members_xy_m: k×2, where the target's parts lay when the failure was seen (they are
+            recognised again by position, within `PushHistory.match_tol_m`).
+        attempts: (method, unit direction) of every push on them that achieved nothing, in order.
+    """
+
+    members_xy_m: np.ndarray
+    attempts: Attempts
+
+
+def layout_progress(
+    before_xy_m: np.ndarray,
+    before_radii_m: np.ndarray,
+    after_xy_m: np.ndarray,
+    after_radii_m: np.ndarray,
+    touch_gap_m: float,
+) -> bool:
+    """Did the layout get less clustered between two looks at the tray?
+
+    Progress is: a different number of parts (one was picked, or left the tray), more touching
+    components (something was split off), or a smaller largest component. A push that only slid
+    parts around — a lone part along a wall, a cluster shoved whole — is no progress.
+    """
+    if len(after_xy_m) != len(before_xy_m):
+        return True
+    if len(after_xy_m) == 0:
+        return False
+    cb = touching_components(before_xy_m, before_radii_m, touch_gap_m)
+    ca = touching_components(after_xy_m, after_radii_m, touch_gap_m)
+    if ca.max() > cb.max():
+        return True
+    return int(np.bincount(ca).max()) < int(np.bincount(cb).max())
+
+
+class PushHistory:
+    """Algorithm 1's memory of its own pushes on one tray load: the progress check.
+
+    Each call to `algorithm1` first looks at what the previous push did (`layout_progress`
+    between the layout it was planned on and the layout now). A push that achieved nothing is
+    remembered with the parts it worked on, located where they lie now; the next plan on those
+    parts avoids the same push: it takes the other policy first and no direction within
+    `AVOID_ANGLE_RAD` of a failed one, and untried clusters are sampled before tried ones.
+    After `lone_tries` useless pushes on a lone part (ungraspable beside a wall) or
+    `cluster_tries` on a cluster, those parts are left alone — for the cell's reflow — and when
+    nothing else is left, Algorithm 1 reports that no push helps instead of repeating one.
+
+    Parts are recognised across looks by position: a remembered part that moved more than
+    `match_tol_m` since (pushed by a later action) is a new situation and gets fresh tries.
+    """
+
+    def __init__(
+        self,
+        *,
+        lone_tries: int = 0,
+        cluster_tries: int = 2,
+        match_tol_m: float = 0.003,
+        touch_gap_m: float | None = None,
+    ) -> None:
+        self.lone_tries = lone_tries
+        self.cluster_tries = cluster_tries
+        self.match_tol_m = match_tol_m
+        self.touch_gap_m = touch_gap_m
+        self.failed: list[FailedPush] = []
+        self.useless_pushes = 0
+        self._pending: tuple[np.ndarray, np.ndarray, PushPlan, Attempts] | None = None
+
+    def _gap(self, gripper_geom: GripperGeom) -> float:
+        return _touch_gap(gripper_geom, self.touch_gap_m)
+
+    def observe(
+        self, centres_xy_m: np.ndarray, radii_m: np.ndarray, gripper_geom: GripperGeom
+    ) -> bool | None:
+        """Judge the last recorded push against the layout now; None when there was none."""
+        if self._pending is None:
+            return None
+        before, before_r, push, prior = self._pending
+        self._pending = None
+        after = np.asarray(centres_xy_m, dtype=float)
+        after_r = np.asarray(radii_m, dtype=float)
+        if layout_progress(before, before_r, after, after_r, self._gap(gripper_geom)):
+            return True
+        self.useless_pushes += 1
+        # Where the target's parts went: the assignment of old to new positions of least motion.
+        from scipy.optimize import linear_sum_assignment
+
+        cost = np.linalg.norm(before[:, None, :] - after[None, :, :], axis=-1)
+        rows, cols = linear_sum_assignment(cost)
+        moved_to = dict(zip(rows.tolist(), cols.tolist(), strict=True))
+        members = after[[moved_to[i] for i in push.cluster]]
+        d = push.direction
+        attempt = (push.method, (float(d[0]), float(d[1])))
+        self.failed.append(FailedPush(members, (*prior, attempt)))
+        return False
+
+    def attempts_on(self, members_xy_m: np.ndarray) -> Attempts:
+        """Useless pushes remembered on any of these parts (by position), oldest first."""
+        pts = np.asarray(members_xy_m, dtype=float)
+        out: list[tuple[str, tuple[float, float]]] = []
+        for f in self.failed:
+            dist = np.linalg.norm(f.members_xy_m[:, None, :] - pts[None, :, :], axis=-1)
+            if dist.size and float(dist.min()) <= self.match_tol_m:
+                out.extend(a for a in f.attempts if a not in out)
+        return tuple(out)
+
+    def tries_left(self, members_xy_m: np.ndarray) -> int:
+        limit = self.lone_tries if len(members_xy_m) == 1 else self.cluster_tries
+        return limit - len(self.attempts_on(members_xy_m))
+
+    def record(self, centres_xy_m: np.ndarray, radii_m: np.ndarray, push: PushPlan) -> None:
+        """Remember a push about to be executed, with the layout it was planned on."""
+        pts = np.asarray(centres_xy_m, dtype=float)
+        prior = self.attempts_on(pts[list(push.cluster)])
+        self._pending = (pts.copy(), np.asarray(radii_m, dtype=float).copy(), push, prior)
 
 
 def algorithm1(
@@ -576,6 +719,7 @@ def algorithm1(
     threshold: int = 3,
     *,
     margin_m: float | None = None,
+    history: PushHistory | None = None,
 ) -> PushPlan:
     """Algorithm 1: k-means clusters, sample one, size ≤ threshold → outsweep, else break-off.
 
@@ -584,33 +728,63 @@ def algorithm1(
     halved and cut to `MIN_WALL_MARGIN_M` (parts pressed against a wall leave no room for the
     default margin, and the walls themselves keep them in), and last the baseline's random push.
 
+    With a `history` (one per tray load), the progress check runs first and steers the choice
+    away from pushes that achieved nothing (`PushHistory`); the returned push is recorded in it.
+
     Raises:
-        SingulationError: no push fits the tray for any cluster.
+        SingulationError: no push fits the tray for any cluster, or (with a history) every
+            cluster left has had its useless pushes.
     """
     pts = np.asarray(centres_xy_m, dtype=float)
     radii = np.asarray(radii_m, dtype=float)
     if len(pts) == 0:
         raise SingulationError("no parts on the tray: nothing to singulate")
+    if history is not None:
+        history.observe(pts, radii, gripper_geom)
     labels = cluster_parts(pts, radii, gripper_geom)
     clusters = [tuple(int(i) for i in np.flatnonzero(labels == c)) for c in np.unique(labels)]
     multi = [c for c in clusters if len(c) >= 2]
     pool = multi or clusters
     order = [pool[i] for i in rng.permutation(len(pool))]
+    tried: dict[tuple[int, ...], Attempts] = {}
+    if history is not None:
+        tried = {c: history.attempts_on(pts[list(c)]) for c in order}
+        order = [c for c in order if history.tries_left(pts[list(c)]) > 0]
+        order.sort(key=lambda c: len(tried[c]) > 0)  # untried clusters first (stable: still sampled)
+        if not order:
+            raise SingulationError(
+                f"every one of {len(pool)} cluster(s) had pushes that changed nothing: left for reflow"
+            )
     for rung, m in enumerate(_margin_ladder(radii, margin_m)):
         for n, members in enumerate(order):
             small = len(members) <= threshold
-            first, second = (plan_outsweep, plan_breakoff) if small else (plan_breakoff, plan_outsweep)
-            for policy in (first, second):
-                result = policy(pts, radii, tray, gripper_geom, rng, cluster=members, margin_m=m)
+            first, second = ("outsweep", "breakoff") if small else ("breakoff", "outsweep")
+            done = tried.get(members, ())
+            if any(meth == first for meth, _ in done):
+                first, second = second, first  # the sampled policy already failed here
+            for name in (first, second):
+                policy = plan_outsweep if name == "outsweep" else plan_breakoff
+                avoid = [np.array(d) for meth, d in done if meth == name]
+                result = policy(
+                    pts, radii, tray, gripper_geom, rng, cluster=members, margin_m=m, avoid_directions=avoid
+                )
                 if result is not None:
-                    why = "sampled" if n == 0 and policy is first else "fallback"
+                    why = "sampled" if n == 0 and name == first and not done else "fallback"
                     head = f"algorithm1: {len(clusters)} clusters, {why} size {len(members)}"
+                    if done:
+                        head += f", {len(done)} useless push(es) here before"
                     if rung:
                         head += f", wall margin cut to {m * 1e3:.1f} mm"
-                    return replace(result, reason=f"{head}; {result.reason}")
+                    result = replace(result, reason=f"{head}; {result.reason}")
+                    if history is not None:
+                        history.record(pts, radii, result)
+                    return result
     result = plan_baseline(pts, radii, tray, gripper_geom, rng, cluster=order[0], margin_m=MIN_WALL_MARGIN_M)
     if result is not None:
-        return replace(result, reason=f"algorithm1: no outsweep/break-off fits; {result.reason}")
+        result = replace(result, reason=f"algorithm1: no outsweep/break-off fits; {result.reason}")
+        if history is not None:
+            history.record(pts, radii, result)
+        return result
     raise SingulationError(f"no singulation push fits the tray for any of {len(clusters)} cluster(s)")
 
 
@@ -623,18 +797,22 @@ def plan(
     rng: np.random.Generator,
     *,
     margin_m: float | None = None,
+    history: PushHistory | None = None,
 ) -> PushPlan | None:
     """Dispatch by method name ("baseline", "outsweep", "breakoff", "algorithm1").
 
     The single-policy methods work on a cluster sampled as Algorithm 1 samples it and fall back
-    over the other clusters and the same wall-margin ladder, so the methods differ only in the
-    push they plan.
+    over the other clusters and the same wall-margin ladder. `history` (Algorithm 1's progress
+    check) is used by Algorithm 1 only: the single policies are the paper's primitives, run
+    as they are.
     """
     if method not in METHODS:
         raise ValueError(f"unknown singulation method '{method}'; known: {', '.join(METHODS)}")
     if method == "algorithm1":
         try:
-            return algorithm1(centres_xy_m, radii_m, tray, gripper_geom, rng, margin_m=margin_m)
+            return algorithm1(
+                centres_xy_m, radii_m, tray, gripper_geom, rng, margin_m=margin_m, history=history
+            )
         except SingulationError:
             return None
     pts = np.asarray(centres_xy_m, dtype=float)

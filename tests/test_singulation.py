@@ -12,15 +12,19 @@ from hypothesis import strategies as st
 
 from cell.config import Container, GripperConfig, read_yaml
 from perception.singulation import (
+    AVOID_ANGLE_RAD,
     METHODS,
     MIN_WALL_MARGIN_M,
     GripperGeom,
+    PushHistory,
     PushPlan,
+    SingulationError,
     algorithm1,
     check_push,
     cluster_parts,
     default_margin_m,
     footprint_corners,
+    layout_progress,
     plan,
     plan_baseline,
     plan_breakoff,
@@ -214,6 +218,74 @@ def test_algorithm1_falls_back_when_the_policy_does_not_fit() -> None:
     assert p.method == "outsweep" and "margin cut" in p.reason
     assert p.start_xy_m[1] < p.end_xy_m[1]
     assert check_push(p, TRAY, MIN_WALL_MARGIN_M, gripper=GRIPPER) is None
+
+
+def test_layout_progress_known_answers() -> None:
+    gap = GRIPPER.finger_thickness_m + 0.001
+    pair = np.array([[CX - R_NUT, CY], [CX + R_NUT, CY], [CX + 0.04, CY + 0.04]])
+    radii = np.full(3, R_NUT)
+    # The touching pair slid 20 mm together (shoved whole): still two components, no progress.
+    slid = pair + np.array([[0.0, 0.02], [0.0, 0.02], [0.0, 0.0]])
+    assert not layout_progress(pair, radii, slid, radii, gap)
+    # The pair spread 10 mm apart: three components, progress.
+    spread = pair + np.array([[-0.005, 0.0], [0.005, 0.0], [0.0, 0.0]])
+    assert layout_progress(pair, radii, spread, radii, gap)
+    # A part was picked in between: progress whatever the rest did.
+    assert layout_progress(pair, radii, pair[:2], radii[:2], gap)
+    # Four in a row, one splits off the end: same count of components (2 → 2 with the far part
+    # in both), but the largest shrank from 4 to 3.
+    row = np.array([[CX + (i - 1.5) * 2 * R_NUT, CY] for i in range(4)] + [[CX + 0.04, CY + 0.04]])
+    r5 = np.full(5, R_NUT)
+    split = row.copy()
+    split[3, 0] += 0.01
+    assert layout_progress(row, r5, split, r5, gap)
+
+
+def test_progress_check_changes_the_push_after_a_useless_one_then_gives_up() -> None:
+    # A touching pair; each "push" below leaves the layout as it was (nothing moved).
+    pair = np.array([[CX - R_NUT, CY], [CX + R_NUT, CY]])
+    radii = np.full(2, R_NUT)
+    history = PushHistory()
+    first = algorithm1(pair, radii, TRAY, GRIPPER, _rng(), history=history)
+    assert first.method == "outsweep" and "useless" not in first.reason
+    second = algorithm1(pair, radii, TRAY, GRIPPER, _rng(), history=history)
+    assert history.useless_pushes == 1
+    assert "1 useless push" in second.reason
+    # Not the same push again: the other policy first (break-off), or a direction > 35° away.
+    same_dir = float(first.direction @ second.direction) > math.cos(AVOID_ANGLE_RAD)
+    assert second.method != first.method or not same_dir
+    assert second.method == "breakoff"
+    with pytest.raises(SingulationError, match="changed nothing"):
+        algorithm1(pair, radii, TRAY, GRIPPER, _rng(), history=history)
+    assert history.useless_pushes == 2
+    # The dispatcher turns that into "no push" (the cell reflows, the experiment stops).
+    assert plan("algorithm1", pair, radii, TRAY, GRIPPER, _rng(), history=history) is None
+
+
+def test_progress_check_keeps_going_when_the_push_helped() -> None:
+    pair = np.array(
+        [[CX - R_NUT, CY], [CX + R_NUT, CY], [CX + 0.03, CY + 0.03], [CX + 0.03 + 2 * R_NUT, CY + 0.03]]
+    )
+    radii = np.full(4, R_NUT)
+    history = PushHistory()
+    algorithm1(pair, radii, TRAY, GRIPPER, _rng(), history=history)
+    # One pair spread apart, the other still touching: progress, no failure remembered.
+    spread = pair.copy()
+    spread[0, 0] -= 0.006
+    spread[1, 0] += 0.006
+    p = algorithm1(spread, radii, TRAY, GRIPPER, _rng(), history=history)
+    assert history.useless_pushes == 0 and not history.failed
+    assert p.cluster == (2, 3)
+
+
+def test_progress_check_leaves_a_lone_part_at_the_wall_for_reflow() -> None:
+    # One nut against the +x wall: singulated already, ungraspable only because of the wall.
+    x_wall = CX + TRAY.inner_size_m[0] / 2
+    lone = np.array([[x_wall - R_NUT - 0.0005, CY]])
+    radii = np.array([R_NUT])
+    assert plan("algorithm1", lone, radii, TRAY, GRIPPER, _rng()) is not None  # without history
+    with pytest.raises(SingulationError):
+        algorithm1(lone, radii, TRAY, GRIPPER, _rng(), history=PushHistory())
 
 
 def test_check_push_refuses_pushes_off_the_tray_below_the_floor_and_out_of_reach() -> None:

@@ -504,10 +504,20 @@ def instance_centres(seg: Any) -> tuple[np.ndarray, np.ndarray]:
 
 
 class ChooseSingulation(CellBehaviour):
-    """Algorithm 1: k-means over instance centres, sample a cluster, outsweep if ≤ 3, else break-off."""
+    """Algorithm 1: k-means over instance centres, sample a cluster, outsweep if ≤ 3, else break-off.
+
+    Keeps Algorithm 1's push history (`perception.singulation.PushHistory`) for the current tray
+    load — a new one when the tray's singulation count is back at 0 — so a push that changed
+    nothing is not repeated; when every cluster left has had its useless pushes, the tree gives
+    up on the load (reflow) instead of pushing again.
+    """
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name)
+        self._history: Any = None
 
     def update(self) -> Status:
-        from perception.singulation import GripperGeom, plan
+        from perception.singulation import GripperGeom, PushHistory, plan
 
         self.stage("choose singulation")
         seg = self.get(keys.TRAY_SEGMENTATION)
@@ -517,8 +527,10 @@ class ChooseSingulation(CellBehaviour):
         ctx = self.ctx
         geom = GripperGeom.from_config(ctx.cell.config.gripper)
         tray = ctx.cell.config.geometry.manipulation_tray
+        if self._history is None or int(self.get(keys.TRAY_SINGULATIONS)) == 0:
+            self._history = PushHistory()
         try:
-            push = plan(ctx.singulation_method, centres, radii, tray, geom, ctx.rng)
+            push = plan(ctx.singulation_method, centres, radii, tray, geom, ctx.rng, history=self._history)
         except CellError as exc:
             return self.fail(str(exc))
         if push is None:

@@ -43,7 +43,7 @@ from cell.errors import CellError, DeviceError, SafetyLimitError
 from cell.factory import Cell, build_cell
 from cell.motions import MotionRunner, RunState, Speeds, Step, grasp_steps, release_steps, singulation_steps
 from cell.parts import PartSpec
-from perception.singulation import METHODS, MIN_WALL_MARGIN_M, GripperGeom, check_push, plan
+from perception.singulation import METHODS, MIN_WALL_MARGIN_M, GripperGeom, PushHistory, check_push, plan
 
 log = logging.getLogger(__name__)
 
@@ -338,6 +338,7 @@ class SingulationBench:
         planner_rng = np.random.default_rng([spec.seed, 1])
         result = TrialResult(spec.method, spec.size, spec.trial, spec.seed)
         max_pick_failures = 2 * spec.size
+        history = PushHistory()  # Algorithm 1's progress check; the other methods ignore it
         ws = self.cell.config.safety
         while True:
             parts = self.sense()
@@ -349,6 +350,9 @@ class SingulationBench:
                 grasp = grasps[int(planner_rng.integers(len(grasps)))]
                 if self.pick(grasp):
                     result.picks += 1
+                    log.debug(
+                        "trial %s %d/%d: picked part %d", spec.method, spec.size, spec.trial, grasp.index
+                    )
                 else:
                     result.pick_failures += 1
                     if result.pick_failures > max_pick_failures:
@@ -360,7 +364,7 @@ class SingulationBench:
                 break
             centres = np.array([p.xy_m for p in parts])
             radii = np.array([p.radius_m for p in parts])
-            push = plan(spec.method, centres, radii, self.tray, self.gripper, planner_rng)
+            push = plan(spec.method, centres, radii, self.tray, self.gripper, planner_rng, history=history)
             if push is None:
                 result.stuck = "no feasible push"
                 break
@@ -383,6 +387,19 @@ class SingulationBench:
             if err:
                 log.info("trial %s: push failed: %s", spec, err)
             self.cell.clock.advance(SETTLE_AFTER_PUSH_S)
+            if log.isEnabledFor(logging.DEBUG):
+                after = {p.index: p.xy_m for p in self.sense()}
+                moved_m = [float(np.linalg.norm(after[p.index] - p.xy_m)) for p in parts if p.index in after]
+                log.debug(
+                    "trial %s %d/%d action %d: %s; %d part(s) moved > 2 mm, max %.1f mm",
+                    spec.method,
+                    spec.size,
+                    spec.trial,
+                    result.actions,
+                    push.reason,
+                    sum(m > 0.002 for m in moved_m),
+                    1e3 * max(moved_m, default=0.0),
+                )
         states = self.world.part_states()
         result.remaining = sum(1 for s in states if s.container == "tray")
         result.lost = result.size - result.picks - result.remaining
