@@ -49,9 +49,16 @@ _TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # Rx(pi)
 
 
 def pose_from_xyz_yaw(x: float, y: float, z: float, yaw_rad: float) -> Pose:
-    """A tool-down pose at (x, y, z) with the gripper's closing axis rotated `yaw_rad` about z."""
-    rv = matrix_to_rotvec(rot_z(yaw_rad) @ _TOOL_DOWN)
-    return Pose(x, y, z, *rv)
+    """A tool-down pose at (x, y, z) with the gripper's closing axis rotated `yaw_rad` about z.
+
+    Closed form of `matrix_to_rotvec(rot_z(yaw) @ Rx(pi))`: that product is a half turn about
+    the horizontal axis at yaw / 2, signed as `matrix_to_rotvec` signs it (the dominant column of
+    (R + I) / 2, i.e. (1 + cos, sin) or (sin, 1 - cos)); equal to it within a few ulp.
+    """
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    a, b = (1.0 + c, s) if c >= 0.0 else (s, 1.0 - c)
+    n = math.hypot(a, b)
+    return Pose(x, y, z, math.pi * a / n, math.pi * b / n, 0.0)
 
 
 def yaw_of_pose(pose: Pose) -> float:
@@ -102,17 +109,21 @@ def pixel_to_plane(
     u: float, v: float, plane_z_m: float, intr: Intrinsics, t_base_cam: np.ndarray
 ) -> np.ndarray:
     """Intersect the ray through pixel (u, v) with the horizontal plane z = `plane_z_m`."""
-    ray_cam = np.array([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, 1.0])
-    ray = t_base_cam[:3, :3] @ ray_cam
-    origin = t_base_cam[:3, 3]
-    if abs(ray[2]) < 1e-9:
+    # Scalar arithmetic (called per part and per grasp): the same products and sums as
+    # `R @ ray`, in the same order.
+    rx, ry = (u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy
+    (r00, r01, r02, ox), (r10, r11, r12, oy), (r20, r21, r22, oz) = t_base_cam[:3].tolist()
+    ray_z = r20 * rx + r21 * ry + r22
+    if abs(ray_z) < 1e-9:
         raise ValueError("the pixel's ray is parallel to the plane")
-    s = (plane_z_m - origin[2]) / ray[2]
-    return origin + s * ray
+    s = (plane_z_m - oz) / ray_z
+    x = ox + s * (r00 * rx + r01 * ry + r02)
+    y = oy + s * (r10 * rx + r11 * ry + r12)
+    return np.array([x, y, oz + s * ray_z])
 
 
 def image_angle_to_base_yaw(theta_img_rad: float, t_base_cam: np.ndarray) -> float:
     """A direction at angle θ in the image plane (from +u towards +v) as a yaw in the base frame."""
-    d_cam = np.array([math.cos(theta_img_rad), math.sin(theta_img_rad), 0.0])
-    d_base = t_base_cam[:3, :3] @ d_cam
-    return math.atan2(d_base[1], d_base[0])
+    c, s = math.cos(theta_img_rad), math.sin(theta_img_rad)
+    (r00, r01, _), (r10, r11, _) = t_base_cam[:2, :3].tolist()
+    return math.atan2(r10 * c + r11 * s, r00 * c + r01 * s)

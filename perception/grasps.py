@@ -224,9 +224,20 @@ def detect_grasps(
     height = segmentation.height_m
     region = segmentation.region
     cam_above_floor_m = float(view.t_base_cam[2, 3] - view.floor_z_m)
+    obstacles = _ObstacleMap.build(segmentation, params) if segmentation.instances else None
     grasps = [
         _grasp_instance(
-            inst, labels, height, region, view, cam_above_floor_m, gripper, gripper_config, library, params
+            inst,
+            labels,
+            height,
+            region,
+            obstacles,
+            view,
+            cam_above_floor_m,
+            gripper,
+            gripper_config,
+            library,
+            params,
         )
         for inst in segmentation.instances
     ]
@@ -239,6 +250,7 @@ def _grasp_instance(
     labels: np.ndarray,
     height: np.ndarray,
     region: np.ndarray,
+    obstacles: _ObstacleMap | None,
     view: ContainerView,
     cam_above_floor_m: float,
     gripper: GripperModel,
@@ -282,8 +294,11 @@ def _grasp_instance(
 
     def contacts(sel: np.ndarray) -> None:
         """s1, s2 (t1, t2 along the closing axis) and the fingers' band edges for `sel`."""
-        t = rel @ dirs[sel].T - offsets[None, sel] * (dirs[sel] @ p)[None, :]  # N×k
-        off = np.abs(rel @ normals[sel].T - offsets[None, sel] * (normals[sel] @ p)[None, :])
+        t, off = rel @ dirs[sel].T, rel @ normals[sel].T  # N×k: along, across
+        if offsets[sel].any():
+            t -= offsets[None, sel] * (dirs[sel] @ p)[None, :]
+            off -= offsets[None, sel] * (normals[sel] @ p)[None, :]
+        off = np.abs(off, out=off)
         # A shifted line may pass between pixel centres of a thin part: take the nearest row.
         on_line = off <= np.maximum(0.5, off.min(axis=0, keepdims=True) + 0.5)
         t1[sel] = np.where(on_line, t, np.inf).min(axis=0) - 0.5
@@ -294,39 +309,36 @@ def _grasp_instance(
 
     # The obstacle map around the part, padded for the widest opening and the isolation ring.
     max_reach_px = params.open_clearance_m / m_per_px + thickness_px
-    codes, ox, oy = _obstacle_crop(
-        inst,
-        labels,
-        height,
-        region,
-        pad_px=int(math.ceil(max_reach_px + iso_px + half_w_px + 3.0)),
-        params=params,
-    )
+    pad_px = int(math.ceil(max_reach_px + iso_px + half_w_px + 3.0))
+    crop = obstacles.crop(inst, pad_px) if obstacles is not None else None
+    if crop is None:
+        crop = _obstacle_crop(inst, labels, height, region, pad_px=pad_px, params=params)
+    codes, ox, oy = crop
     canvas = np.zeros(codes.shape, np.uint8)
 
-    def fingers_at(k: int, reach_px: float, extra_px: float) -> tuple[np.ndarray, np.ndarray]:
-        """Corners (u, v) of both fingers' swept footprints for candidate k, grown by `extra_px`
-        sideways and outwards."""
-        (du, dv), (nu, nv), (cu, cv_) = dirs[k], normals[k], origins[k]
+    def fingers_at(k: int, reach_px: float, extra_px: float) -> np.ndarray:
+        """Corners (u, v) of both fingers' swept footprints for candidate k (2×4×2), grown by
+        `extra_px` sideways and outwards. Python floats: numpy scalars cost 10× more."""
+        du, dv = float(dirs[k, 0]), float(dirs[k, 1])
+        nu, nv = float(normals[k, 0]), float(normals[k, 1])
+        cu, cv_ = float(origins[k, 0]), float(origins[k, 1])
         w = half_w_px + extra_px
-        out = []
-        for sign, edge in ((-1.0, band_lo[k]), (1.0, band_hi[k])):
+        corners = []
+        for sign, edge in ((-1.0, float(band_lo[k])), (1.0, float(band_hi[k]))):
             near, far = edge, edge + sign * (reach_px + extra_px)
-            out.append(
-                np.array(
-                    [
-                        (cu + t * du + s * w * nu, cv_ + t * dv + s * w * nv)
-                        for t, s in ((near, -1.0), (far, -1.0), (far, 1.0), (near, 1.0))
-                    ]
-                )
+            corners.append(
+                [
+                    (cu + t * du + s * w * nu, cv_ + t * dv + s * w * nv)
+                    for t, s in ((near, -1.0), (far, -1.0), (far, 1.0), (near, 1.0))
+                ]
             )
-        return out[0], out[1]
+        return np.array(corners)
 
-    def under(fingers: tuple[np.ndarray, np.ndarray]) -> int:
+    def under(fingers: np.ndarray) -> int:
         """The map's bits (1 blocked, 2 off the floor) under the footprints, or-ed together."""
         canvas.fill(0)
-        polys = [np.rint((corners - (ox, oy)) * _SUBPIXEL).astype(np.int32) for corners in fingers]
-        cv2.fillPoly(canvas, polys, 1, cv2.LINE_8, _SUBPIXEL_BITS)
+        polys = np.rint((fingers - (ox, oy)) * _SUBPIXEL).astype(np.int32)
+        cv2.fillPoly(canvas, list(polys), 1, cv2.LINE_8, _SUBPIXEL_BITS)
         return int(np.bitwise_or.reduce(codes[canvas.view(bool)], initial=0))
 
     clearance_m = np.zeros(n_cand)
@@ -420,7 +432,7 @@ def _grasp_instance(
         reason=reason,
         score=score,
         part_type=inst.part_type,
-        fingers_px=fingers,
+        fingers_px=(fingers[0], fingers[1]),
     )
 
 
@@ -436,6 +448,48 @@ def _near_neighbour(inst: Instance, labels: np.ndarray, gap_px: float) -> int | 
     around = lab[cv2.dilate(own, disk).astype(bool)]
     others = around[(around >= 0) & (around != inst.index)]
     return int(np.bincount(others).argmax()) if others.size else None
+
+
+@dataclass(frozen=True)
+class _ObstacleMap:
+    """`_obstacle_crop`'s codes for the whole frame at once: over the segmentation's region of
+    interest, grown by `pad` pixels that hold 2 (outside the ROI nothing is labelled and nothing
+    stands up, and it is off the floor). A crop is sliced from it and the instance's own mask
+    cleared of bit 1: exactly `_obstacle_crop`'s map, since inside the ROI the labels equal the
+    masks (`Segmentation.roi_px`). Crops wider than `pad` fall back to `_obstacle_crop`."""
+
+    codes: np.ndarray
+    x0: int
+    y0: int
+
+    pad = 48
+
+    @classmethod
+    def build(cls, segmentation: Segmentation, params: GraspParams) -> _ObstacleMap | None:
+        if segmentation.roi_px is None:
+            return None
+        x0, y0, x1, y1 = segmentation.roi_px
+        if x1 <= x0 or y1 <= y0:
+            return None
+        pad = cls.pad
+        codes = np.full((y1 - y0 + 2 * pad, x1 - x0 + 2 * pad), 2, np.uint8)
+        lab = segmentation.labels[y0:y1, x0:x1]
+        occupied = (lab >= 0) | (segmentation.height_m[y0:y1, x0:x1] > params.obstacle_height_m)
+        off_floor = ~segmentation.region[y0:y1, x0:x1]
+        np.bitwise_or(occupied.view(np.uint8), off_floor.view(np.uint8) << 1, out=codes[pad:-pad, pad:-pad])
+        return cls(codes, x0 - pad, y0 - pad)
+
+    def crop(self, inst: Instance, pad_px: int) -> tuple[np.ndarray, int, int] | None:
+        bx, by, bw, bh = inst.bbox_px
+        ox, oy = bx - pad_px, by - pad_px
+        cx0, cy0 = ox - self.x0, oy - self.y0
+        cx1, cy1 = cx0 + bw + 2 * pad_px, cy0 + bh + 2 * pad_px
+        if cx0 < 0 or cy0 < 0 or cx1 > self.codes.shape[1] or cy1 > self.codes.shape[0]:
+            return None
+        codes = self.codes[cy0:cy1, cx0:cx1].copy()
+        # The part itself blocks nothing (its pixels keep the off-floor bit).
+        codes[pad_px : pad_px + bh, pad_px : pad_px + bw][inst.mask] &= 2
+        return codes, ox, oy
 
 
 def _obstacle_crop(

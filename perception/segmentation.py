@@ -119,12 +119,16 @@ class Segmentation:
         height_m: float32 H×W height above the floor (0 where depth is invalid or outside the
             tray's bounding box); the grasp detector's collision map.
         region: bool H×W, pixels on the tray floor inside the walls.
+        roi_px: (x0, y0, x1, y1), set by `segment`: the bounding box of `region`, outside
+            which `labels` is −1 and `height_m` 0, and inside which `labels == i` exactly on
+            `instances[i].mask` (the grasp detector slices its maps from it); None when unknown.
     """
 
     labels: np.ndarray
     instances: list[Instance]
     height_m: np.ndarray
     region: np.ndarray
+    roi_px: tuple[int, int, int, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -418,7 +422,7 @@ def segment(
         for idx, (sl, sub, measure) in enumerate(pieces)
     ]
     labels_full[y0:y1, x0:x1] = crop_labels
-    return Segmentation(labels_full, instances, full_h, cache.region)
+    return Segmentation(labels_full, instances, full_h, cache.region, cache.bbox)
 
 
 def _merge_by_library(
