@@ -105,6 +105,24 @@ def test_outsweep_takes_the_two_closest_parts_and_the_free_side() -> None:
     assert "0,1" in p.reason
 
 
+def test_outsweep_approaches_from_the_side_of_the_rest_of_the_cluster() -> None:
+    # A touching pair along x and a third nut touching the right one from -y (a bent chain): the
+    # approach comes from -y, the side of the third part, and still ends at C0 between the pair.
+    pts = np.array([[CX - R_NUT, CY], [CX + R_NUT, CY], [CX + R_NUT + 0.002, CY - 2.05 * R_NUT]])
+    radii = np.full(3, R_NUT)
+    p = plan_outsweep(pts, radii, TRAY, GRIPPER, _rng())
+    assert p is not None and "0,1" in p.reason
+    np.testing.assert_allclose(p.end_xy_m, (pts[0] + pts[1]) / 2, atol=1e-9)
+    assert p.start_xy_m[1] < p.end_xy_m[1]
+    assert not _rect_hits_circles(
+        footprint_corners(p.start_xy_m, p.direction, p.aperture_start_m, GRIPPER), pts, radii
+    )
+    # Mirrored, it comes from +y.
+    mirrored = pts * np.array([1.0, -1.0]) + np.array([0.0, 2 * CY])
+    q = plan_outsweep(mirrored, radii, TRAY, GRIPPER, _rng())
+    assert q is not None and q.start_xy_m[1] > q.end_xy_m[1]
+
+
 def test_outsweep_needs_two_parts() -> None:
     assert plan_outsweep(np.array([[CX, CY]]), np.array([R_NUT]), TRAY, GRIPPER, _rng()) is None
 
