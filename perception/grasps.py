@@ -261,9 +261,10 @@ def _grasp_instance(
     x0, y0, _, _ = inst.bbox_px
     ys, xs = np.nonzero(inst.mask)
     centroid = np.array(inst.centroid_px)
-    rel = np.stack([xs + (x0 - centroid[0]), ys + (y0 - centroid[1])], axis=1)
+    # 2×N (u, v) rows: projections come out k×N, reduced along contiguous rows.
+    rel = np.stack([xs + (x0 - centroid[0]), ys + (y0 - centroid[1])])
     p, aspect = _principal_axes(inst.mask)
-    along_p = rel @ p
+    along_p = p @ rel
     length_px = float(along_p.max() - along_p.min() + 1.0)
     m_per_px = (cam_above_floor_m - inst.height_m / 2.0) / view.intrinsics.fx
     half_finger_px = gcfg.finger_width_m / 2.0 / m_per_px
@@ -294,18 +295,36 @@ def _grasp_instance(
 
     def contacts(sel: np.ndarray) -> None:
         """s1, s2 (t1, t2 along the closing axis) and the fingers' band edges for `sel`."""
-        t, off = rel @ dirs[sel].T, rel @ normals[sel].T  # N×k: along, across
+        if sel.size == 1:
+            contact_one(int(sel[0]))
+            return
+        t, off = dirs[sel] @ rel, normals[sel] @ rel  # k×N: along, across
         if offsets[sel].any():
-            t -= offsets[None, sel] * (dirs[sel] @ p)[None, :]
-            off -= offsets[None, sel] * (normals[sel] @ p)[None, :]
+            t -= (offsets[sel] * (dirs[sel] @ p))[:, None]
+            off -= (offsets[sel] * (normals[sel] @ p))[:, None]
         off = np.abs(off, out=off)
         # A shifted line may pass between pixel centres of a thin part: take the nearest row.
-        on_line = off <= np.maximum(0.5, off.min(axis=0, keepdims=True) + 0.5)
-        t1[sel] = np.where(on_line, t, np.inf).min(axis=0) - 0.5
-        t2[sel] = np.where(on_line, t, -np.inf).max(axis=0) + 0.5
+        on_line = off <= np.maximum(0.5, off.min(axis=1, keepdims=True) + 0.5)
+        t1[sel] = np.where(on_line, t, np.inf).min(axis=1) - 0.5
+        t2[sel] = np.where(on_line, t, -np.inf).max(axis=1) + 0.5
         in_band = off <= half_finger_px
-        band_lo[sel] = np.where(in_band, t, np.inf).min(axis=0) - 0.5
-        band_hi[sel] = np.where(in_band, t, -np.inf).max(axis=0) + 0.5
+        band_lo[sel] = np.where(in_band, t, np.inf).min(axis=1) - 0.5
+        band_hi[sel] = np.where(in_band, t, -np.inf).max(axis=1) + 0.5
+
+    def contact_one(j: int) -> None:
+        """`contacts` of the one candidate j, on 1-D rows (fewer, cheaper calls)."""
+        t, off = dirs[j] @ rel, normals[j] @ rel
+        if offsets[j] != 0.0:
+            t -= offsets[j] * (dirs[j] @ p)
+            off -= offsets[j] * (normals[j] @ p)
+        off = np.abs(off, out=off)
+        on_line = t[off <= max(0.5, float(off.min()) + 0.5)]
+        t1[j], t2[j] = float(on_line.min()) - 0.5, float(on_line.max()) + 0.5
+        in_band = t[off <= half_finger_px]
+        if in_band.size:
+            band_lo[j], band_hi[j] = float(in_band.min()) - 0.5, float(in_band.max()) + 0.5
+        else:  # as the where-min of no pixels
+            band_lo[j], band_hi[j] = math.inf, -math.inf
 
     # The obstacle map around the part, padded for the widest opening and the isolation ring.
     max_reach_px = params.open_clearance_m / m_per_px + thickness_px
@@ -316,9 +335,9 @@ def _grasp_instance(
     codes, ox, oy = crop
     canvas = np.zeros(codes.shape, np.uint8)
 
-    def fingers_at(k: int, reach_px: float, extra_px: float) -> np.ndarray:
-        """Corners (u, v) of both fingers' swept footprints for candidate k (2×4×2), grown by
-        `extra_px` sideways and outwards. Python floats: numpy scalars cost 10× more."""
+    def fingers_at(k: int, reach_px: float, extra_px: float) -> list[list[tuple[float, float]]]:
+        """Corners (u, v) of both fingers' swept footprints for candidate k (2 × 4 points), grown
+        by `extra_px` sideways and outwards. Python floats: per-call numpy costs more here."""
         du, dv = float(dirs[k, 0]), float(dirs[k, 1])
         nu, nv = float(normals[k, 0]), float(normals[k, 1])
         cu, cv_ = float(origins[k, 0]), float(origins[k, 1])
@@ -332,14 +351,31 @@ def _grasp_instance(
                     for t, s in ((near, -1.0), (far, -1.0), (far, 1.0), (near, 1.0))
                 ]
             )
-        return np.array(corners)
+        return corners
 
-    def under(fingers: np.ndarray) -> int:
-        """The map's bits (1 blocked, 2 off the floor) under the footprints, or-ed together."""
-        canvas.fill(0)
-        polys = np.rint((fingers - (ox, oy)) * _SUBPIXEL).astype(np.int32)
-        cv2.fillPoly(canvas, list(polys), 1, cv2.LINE_8, _SUBPIXEL_BITS)
-        return int(np.bitwise_or.reduce(codes[canvas.view(bool)], initial=0))
+    def under(fingers: list[list[tuple[float, float]]], whole: bool = False) -> int:
+        """The map's bits (1 blocked, 2 off the floor) under the footprints, or-ed together.
+        Drawn in the footprints' bounding box only (a shift by whole pixels rasterises the
+        same), unless `whole`: then the canvas holds exactly the footprints afterwards."""
+        # round() rounds half to even, as np.rint.
+        fixed = [[(round((u - ox) * _SUBPIXEL), round((v - oy) * _SUBPIXEL)) for u, v in f] for f in fingers]
+        if whole:
+            bx0 = by0 = 0
+            by1, bx1 = canvas.shape
+        else:
+            us = [u for f in fixed for u, _ in f]
+            vs = [v for f in fixed for _, v in f]
+            bx0, by0 = max((min(us) >> _SUBPIXEL_BITS) - 1, 0), max((min(vs) >> _SUBPIXEL_BITS) - 1, 0)
+            bx1, by1 = (max(us) >> _SUBPIXEL_BITS) + 2, (max(vs) >> _SUBPIXEL_BITS) + 2
+            sx, sy = bx0 << _SUBPIXEL_BITS, by0 << _SUBPIXEL_BITS
+            fixed = [[(u - sx, v - sy) for u, v in f] for f in fixed]
+        sub = canvas[by0:by1, bx0:bx1]
+        if sub.size == 0:
+            return 0
+        sub.fill(0)
+        polys = list(np.array(fixed, np.int32))
+        cv2.fillPoly(sub, polys, 1, cv2.LINE_8, _SUBPIXEL_BITS)
+        return int(np.bitwise_or.reduce(codes[by0:by1, bx0:bx1][sub.view(bool)], initial=0))
 
     clearance_m = np.zeros(n_cand)
     bits = np.full(n_cand, 3)
@@ -368,6 +404,7 @@ def _grasp_instance(
     clearance_k = max(float(clearance_m[k]), 0.0)
     reach = clearance_k / m_per_px + thickness_px
     fingers = fingers_at(k, reach, 0.0)
+    fingers_px = np.array(fingers)
     if base_reason != "ok":
         reason = base_reason
     elif clearance_m[k] < params.min_open_clearance_m:
@@ -376,21 +413,23 @@ def _grasp_instance(
     elif bits[k] & 2:
         reason = "a finger would land outside the tray floor"
     elif bits[k] & 1:
-        under(fingers)  # leaves candidate k's footprint on the canvas
+        under(fingers, whole=True)  # leaves candidate k's footprint on the canvas
         reason = f"a finger collides with {_blocker_names(inst, labels, canvas, ox, oy)}"
     else:
         reason = "ok"
 
-    d = dirs[k]
-    s1, s2 = origins[k] + t1[k] * d, origins[k] + t2[k] * d
+    du, dv = float(dirs[k, 0]), float(dirs[k, 1])
+    ou, ov = float(origins[k, 0]), float(origins[k, 1])
+    a1, a2 = float(t1[k]), float(t2[k])
+    s1, s2 = (ou + a1 * du, ov + a1 * dv), (ou + a2 * du, ov + a2 * dv)
     if s2[1] < s1[1] or (s2[1] == s1[1] and s2[0] < s1[0]):
         s1, s2 = s2, s1
-    chord = s2 - s1
+    chord = (s2[0] - s1[0], s2[1] - s1[1])
     chord_px = math.hypot(chord[0], chord[1])
     theta = math.acos(min(max(chord[0] / max(chord_px, 1e-9), -1.0), 1.0))
     if theta >= math.pi - 1e-12:
         theta = 0.0
-    zeta = (s1 + s2) / 2.0
+    zeta = ((s1[0] + s2[0]) / 2.0, (s1[1] + s2[1]) / 2.0)
     width_m = chord_px * m_per_px
     open_aperture_m = min(max(band_m_k + 2 * clearance_k, gripper.min_aperture_m), gripper.max_aperture_m)
     close_aperture_m = max(width_m - gcfg.squeeze_m, gripper.min_aperture_m)
@@ -432,7 +471,7 @@ def _grasp_instance(
         reason=reason,
         score=score,
         part_type=inst.part_type,
-        fingers_px=(fingers[0], fingers[1]),
+        fingers_px=(fingers_px[0], fingers_px[1]),
     )
 
 
