@@ -178,11 +178,16 @@ def height_map_m(depth_m: np.ndarray, view: ContainerView) -> np.ndarray:
 
 
 def _fill_small_holes(fg: np.ndarray, max_hole_px: int) -> np.ndarray:
-    n, lab, stats, _ = cv2.connectedComponentsWithStats((~fg).astype(np.uint8), connectivity=4)
-    h, w = fg.shape
-    x, y, bw, bh, area = stats[:, 0], stats[:, 1], stats[:, 2], stats[:, 3], stats[:, 4]
-    inner = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (area <= max_hole_px)
+    """Fill background components (4-connected) of at most `max_hole_px` pixels that do not
+    touch the image border. (Areas by bincount and border labels by their rows and columns:
+    `connectedComponentsWithStats` costs 5× `connectedComponents` here.)"""
+    n, lab = cv2.connectedComponents((~fg).view(np.uint8), connectivity=4)
+    area = np.bincount(lab.ravel(), minlength=n)
+    inner = area <= max_hole_px
     inner[0] = False  # label 0 is the foreground itself
+    if not inner.any():
+        return fg
+    inner[lab[0]] = inner[lab[-1]] = inner[lab[:, 0]] = inner[lab[:, -1]] = False
     if not inner.any():
         return fg
     return fg | inner[lab]
@@ -250,17 +255,26 @@ def _seed_markers(
     for r, blob in enumerate(rep_blob.tolist()):
         by_blob.setdefault(blob, []).append(r)
     pairs = [(a, b) for reps in by_blob.values() for i, a in enumerate(reps) for b in reps[i + 1 :]]
-    for a, b in pairs:
-        gap = float(np.hypot(*(rep_xy[a] - rep_xy[b])))
-        if gap > max_pair_px:
-            continue
-        steps = max(2, int(math.ceil(gap)) + 1)
-        t = np.linspace(0.0, 1.0, steps)
-        pts = rep_xy[a][None, :] * (1 - t[:, None]) + rep_xy[b][None, :] * t[:, None]
-        along = dist[np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)]
-        lower = min(rep_v[a], rep_v[b])
-        if along.min() >= saddle_fraction * lower:
-            uf.union(int(rep_id[a]), int(rep_id[b]))
+    if pairs:
+        # All pairs at once: the distance sampled at ceil(gap) + 1 points along each joining
+        # line (`np.linspace(0, 1, steps)`'s values: i · 1/(steps − 1), the last exactly 1).
+        pa, pb = np.array(pairs).T
+        a_xy, b_xy = rep_xy[pa], rep_xy[pb]
+        gap = np.hypot(a_xy[:, 0] - b_xy[:, 0], a_xy[:, 1] - b_xy[:, 1])
+        near = np.nonzero(gap <= max_pair_px)[0]
+        if near.size:
+            steps = np.maximum(2, np.ceil(gap[near]).astype(int) + 1)
+            starts = np.r_[0, np.cumsum(steps)[:-1]]
+            group = np.repeat(np.arange(near.size), steps)
+            i = np.arange(group.size) - starts[group]
+            t = i * (1.0 / (steps - 1))[group]
+            t[starts + steps - 1] = 1.0
+            pts = a_xy[near][group] * (1 - t[:, None]) + b_xy[near][group] * t[:, None]
+            along = dist[np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)]
+            lowest = np.minimum.reduceat(along, starts)
+            lower = np.minimum(rep_v[pa[near]], rep_v[pb[near]])
+            for q in np.nonzero(lowest >= saddle_fraction * lower)[0].tolist():
+                uf.union(int(rep_id[pa[near[q]]]), int(rep_id[pb[near[q]]]))
     remap = np.zeros(n, np.int32)
     roots: dict[int, int] = {}
     for i in rep_id:
@@ -288,12 +302,18 @@ def _flood(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray) -> np.ndarray:
             new = allowed & (grown > 0)
             if not new.any():
                 break
-            lab[new] = grown[new]
-            allowed &= ~new
+            np.copyto(lab, grown, where=new)
+            allowed ^= new  # new ⊆ allowed
     return lab.astype(np.int32)
 
 
-def _assign(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray, blobs: np.ndarray) -> np.ndarray:
+def _assign(
+    markers: np.ndarray,
+    dist: np.ndarray,
+    fg: np.ndarray,
+    blobs: np.ndarray,
+    boxes: list[tuple[slice, slice] | None] | None = None,
+) -> np.ndarray:
     """Label every foreground pixel with a seed: a blob with one seed is that part, a blob with
     several is flooded (in its own bounding box)."""
     n_blobs = int(blobs.max()) + 1
@@ -307,7 +327,8 @@ def _assign(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray, blobs: np.nda
     blob_to_seed[pairs[single, 0]] = pairs[single, 1]
     lab = np.where(fg, blob_to_seed[blobs], 0).astype(np.int32)
     multi = np.nonzero(seeds_per_blob > 1)[0]
-    boxes = ndimage.find_objects(blobs) if multi.size else []
+    if multi.size and boxes is None:
+        boxes = ndimage.find_objects(blobs)
     for b in multi:
         sl = boxes[b - 1]
         inside = blobs[sl] == b
@@ -378,23 +399,25 @@ def segment(
     cuts = cv2.dilate(cuts.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))).astype(bool)
     core = fg & ~cuts
     dist = cv2.distanceTransform(core.astype(np.uint8), cv2.DIST_L2, 3)
-    _, blobs = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)
+    n_blobs, blobs = cv2.connectedComponents(fg.view(np.uint8), connectivity=8)
     min_peak_px = max(1.5, 0.35 * min_width_m / mpp)
     markers = _seed_markers(
         dist, blobs, min_peak_px=min_peak_px, max_pair_px=0.045 / mpp, saddle_fraction=saddle_fraction
     )
     # Foreground blobs without a seed (thin slivers) seed themselves.
-    unseeded = np.setdiff1d(np.unique(blobs[fg]), np.unique(blobs[markers > 0]))
+    # Every blob label > 0 is foreground; those no seed lies in:
+    unseeded = np.nonzero(np.bincount(blobs[markers > 0], minlength=n_blobs)[1:] == 0)[0] + 1
     if unseeded.size:
         extra = np.isin(blobs, unseeded) & fg
         markers = np.where(extra, blobs + markers.max() + 1, markers).astype(np.int32)
         _, markers = np.unique(markers, return_inverse=True)
         markers = markers.reshape(fg.shape).astype(np.int32)
 
-    lab = _assign(markers, dist, fg, blobs)
+    blob_boxes = ndimage.find_objects(blobs)
+    lab = _assign(markers, dist, fg, blobs, blob_boxes)
 
     if classifier is not None:
-        _merge_by_library(lab, blobs, h, view, classifier)
+        _merge_by_library(lab, blobs, h, view, classifier, blob_boxes)
 
     # Pieces first (an unrecognised blob may split into several), then the label image, then
     # the instances: whether another part covers a piece's edge needs its neighbours' labels.
@@ -426,7 +449,12 @@ def segment(
 
 
 def _merge_by_library(
-    lab: np.ndarray, blobs: np.ndarray, h_crop: np.ndarray, view: ContainerView, classifier: PartClassifier
+    lab: np.ndarray,
+    blobs: np.ndarray,
+    h_crop: np.ndarray,
+    view: ContainerView,
+    classifier: PartClassifier,
+    boxes: list[tuple[slice, slice] | None] | None = None,
 ) -> None:
     """Merge (in place) touching seeds of one blob when their union matches a part well and
     better than the two pieces do together: a bolt's head stands higher than its shank, a step
@@ -438,7 +466,8 @@ def _merge_by_library(
     multi = [b for b in np.unique(blob_of) if (blob_of == b).sum() > 1]
     if not multi:
         return
-    boxes = ndimage.find_objects(blobs)
+    if boxes is None:
+        boxes = ndimage.find_objects(blobs)
     kernel = np.ones((3, 3), np.uint8)
 
     def fit(mask: np.ndarray, sl: tuple[slice, slice]) -> tuple[float, float]:
