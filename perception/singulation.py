@@ -395,6 +395,13 @@ def plan_outsweep(
     )
 
 
+def _wall_room_m(xy: np.ndarray, tray: Container) -> float:
+    """Distance from a point to the nearest tray wall (the open reflow edge counts)."""
+    cx, cy, _ = tray.floor_center_m
+    hx, hy = tray.inner_size_m[0] / 2, tray.inner_size_m[1] / 2
+    return float(min(hx - abs(xy[0] - cx), hy - abs(xy[1] - cy)))
+
+
 def _principal_angle(pts: np.ndarray) -> float:
     if len(pts) < 2:
         return 0.0
@@ -472,10 +479,14 @@ def plan_breakoff(
         _, lat = _line_coords(pts[list(idx)], ci, d)
         left = int(np.sum(lat > half_lat))
         right = int(np.sum(lat < -half_lat))
-        candidates.append((abs(left - right), stroke[1] - stroke[0], rng.random(), d, stroke))
+        length = stroke[1] - stroke[0]
+        end_room_m = _wall_room_m(ci + stroke[1] * d, tray)
+        # Strokes within 5 mm of the shortest tie; then the end with more room to the walls.
+        candidates.append((abs(left - right), round(length / 0.005), -end_room_m, rng.random(), d, stroke))
     if not candidates:
         return None
-    imbalance, length, _, d, (t0, t1) = min(candidates, key=lambda c: c[:3])
+    imbalance, _, _, _, d, (t0, t1) = min(candidates, key=lambda c: c[:4])
+    length = t1 - t0
     start, end = ci + t0 * d, ci + t1 * d
     return PushPlan(
         method="breakoff",
