@@ -144,11 +144,15 @@ def best_feasible(grasps: Sequence[Grasp]) -> Grasp | None:
     return max(feasible, key=lambda g: g.score) if feasible else None
 
 
-def _principal_axes(mask: np.ndarray) -> tuple[np.ndarray, float]:
+def _principal_axes(
+    mask: np.ndarray, central_moments: tuple[float, float, float] | None = None
+) -> tuple[np.ndarray, float]:
     """Unit principal axis p (u, v) of a mask's pixels and the ratio of the standard deviations
-    (≥ 1), from its central second moments."""
-    m = cv2.moments(mask.astype(np.uint8), binaryImage=True)
-    sxx, syy, sxy = m["mu20"], m["mu02"], m["mu11"]
+    (≥ 1), from its central second moments (mu20, mu02, mu11; measured when not given)."""
+    if central_moments is None:
+        m = cv2.moments(mask.astype(np.uint8), binaryImage=True)
+        central_moments = (m["mu20"], m["mu02"], m["mu11"])
+    sxx, syy, sxy = central_moments
     # Closed form for the 2×2 covariance: the major axis is at ½·atan2(2sxy, sxx − syy).
     angle = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
     half_trace, root = (sxx + syy) / 2.0, math.hypot((sxx - syy) / 2.0, sxy)
@@ -156,12 +160,18 @@ def _principal_axes(mask: np.ndarray) -> tuple[np.ndarray, float]:
     return np.array([math.cos(angle), math.sin(angle)]), ratio
 
 
-def _narrow_axis(contour: np.ndarray) -> np.ndarray:
-    """Direction (u, v) of the minimum-area rectangle's shorter side."""
-    (_, _), (w, h), angle_deg = cv2.minAreaRect(contour.astype(np.float32))
+def _narrow_axis(
+    contour: np.ndarray, min_rect: tuple[float, float, float] | None = None
+) -> tuple[float, float]:
+    """Direction (u, v) of the minimum-area rectangle's shorter side (`min_rect`: its width,
+    height and angle in degrees when already measured)."""
+    if min_rect is None:
+        (_, _), (w, h), angle_deg = cv2.minAreaRect(contour.astype(np.float32))
+    else:
+        w, h, angle_deg = min_rect
     a = math.radians(angle_deg)
-    side_w = np.array([math.cos(a), math.sin(a)])
-    return side_w if w <= h else np.array([-side_w[1], side_w[0]])
+    c, s = math.cos(a), math.sin(a)
+    return (c, s) if w <= h else (-s, c)
 
 
 @functools.lru_cache(maxsize=8)
@@ -188,7 +198,9 @@ def _candidates(
     """Closing axes (K×2 unit vectors), shifts of the contact line along p (K) and turns from the
     first axis (K, rad), in the order they are tried."""
     round_part = aspect < params.round_aspect
-    base = _narrow_axis(instance.contour_px) if round_part else np.array([-p[1], p[0]])
+    base = (
+        _narrow_axis(instance.contour_px, instance.min_rect_px) if round_part else (-float(p[1]), float(p[0]))
+    )
     turns, shift_sign = _turn_pattern(round_part, params.angle_step_deg, params.max_turn_elongated_deg)
     angles = math.atan2(base[1], base[0]) + turns
     dirs = np.stack([np.cos(angles), np.sin(angles)], axis=1)
@@ -263,7 +275,7 @@ def _grasp_instance(
     centroid = np.array(inst.centroid_px)
     # 2×N (u, v) rows: projections come out k×N, reduced along contiguous rows.
     rel = np.stack([xs + (x0 - centroid[0]), ys + (y0 - centroid[1])])
-    p, aspect = _principal_axes(inst.mask)
+    p, aspect = _principal_axes(inst.mask, inst.central_moments_px)
     along_p = p @ rel
     length_px = float(along_p.max() - along_p.min() + 1.0)
     m_per_px = (cam_above_floor_m - inst.height_m / 2.0) / view.intrinsics.fx

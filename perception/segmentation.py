@@ -83,6 +83,11 @@ class Instance:
         descriptor: the measured silhouette length, width, height and area (mm).
         match_distance2: scaled squared distance to the matched library pose (inf without
             a library); large values mean the instance may be several parts.
+        central_moments_px: (mu20, mu02, mu11) of the mask (`cv2.moments`), which the grasp
+            detector's PCA reuses; None when not measured.
+        min_rect_px: (width, height, angle in degrees) of `cv2.minAreaRect` of the contour
+            (they do not change with a shift by whole pixels), for the grasp detector; None
+            when not measured.
     """
 
     index: int
@@ -100,6 +105,8 @@ class Instance:
     tilt_rad: float = 0.0
     flat_top: bool = False
     occluded: bool = False
+    central_moments_px: tuple[float, float, float] | None = None
+    min_rect_px: tuple[float, float, float] | None = None
 
     def full_mask(self, shape: tuple[int, int]) -> np.ndarray:
         """The mask as a full-frame bool image of `shape` (H, W)."""
@@ -179,33 +186,52 @@ def height_map_m(depth_m: np.ndarray, view: ContainerView) -> np.ndarray:
 
 def _fill_small_holes(fg: np.ndarray, max_hole_px: int) -> np.ndarray:
     """Fill background components (4-connected) of at most `max_hole_px` pixels that do not
-    touch the image border. (Areas by bincount and border labels by their rows and columns:
-    `connectedComponentsWithStats` costs 5× `connectedComponents` here.)"""
+    touch the image border. Label 1 (the first background pixel in raster order) is normally
+    the background around everything, touching the border: then only the pixels of the other
+    labels are counted and, when all of them are holes, filled with one comparison.
+    (`connectedComponentsWithStats` costs 5× `connectedComponents` here; a full-image bincount
+    and lookup more than the rest together.)"""
     n, lab = cv2.connectedComponents((~fg).view(np.uint8), connectivity=4)
-    area = np.bincount(lab.ravel(), minlength=n)
-    inner = area <= max_hole_px
-    inner[0] = False  # label 0 is the foreground itself
-    if not inner.any():
+    if n <= 2 and n > 1 and _touches_border(lab, 1):
         return fg
-    inner[lab[0]] = inner[lab[-1]] = inner[lab[:, 0]] = inner[lab[:, -1]] = False
+    border = np.zeros(n, bool)
+    border[lab[0]] = border[lab[-1]] = border[lab[:, 0]] = border[lab[:, -1]] = True
+    if n > 1 and border[1]:
+        rest = lab[lab > 1]
+        area = np.bincount(rest, minlength=n)
+        inner = (area <= max_hole_px) & ~border
+        inner[:2] = False
+        if inner[2:].all():
+            return fg | (lab > 1)
+    else:
+        area = np.bincount(lab.ravel(), minlength=n)
+        inner = (area <= max_hole_px) & ~border
+        inner[0] = False  # label 0 is the foreground itself
     if not inner.any():
         return fg
     return fg | inner[lab]
 
 
-def _height_steps(h: np.ndarray, fg: np.ndarray, step_m: float) -> np.ndarray:
-    """Foreground pixels next to a foreground pixel more than `step_m` higher or lower."""
+def _touches_border(lab: np.ndarray, label: int) -> bool:
+    return bool(
+        (lab[0] == label).any()
+        or (lab[-1] == label).any()
+        or (lab[:, 0] == label).any()
+        or (lab[:, -1] == label).any()
+    )
+
+
+def _steps_and_valleys(h: np.ndarray, fg: np.ndarray, step_m: float, valley_m: float) -> np.ndarray:
+    """Foreground pixels next to a foreground pixel more than `step_m` higher or lower (a height
+    step), or more than `valley_m` below the 5×5 closing of the heights (the bottom of a groove
+    narrower than ~2 mm)."""
+    masked = np.where(fg, h, np.float32(0.0)).astype(np.float32, copy=False)
     kernel = np.ones((3, 3), np.uint8)
-    hi = cv2.dilate(np.where(fg, h, 0.0).astype(np.float32), kernel)
-    lo = cv2.erode(np.where(fg, h, 1.0).astype(np.float32), kernel)
-    return fg & ((hi - h > step_m) | (h - lo > step_m))
-
-
-def _valleys(h: np.ndarray, fg: np.ndarray, depth_m: float) -> np.ndarray:
-    """Foreground pixels at the bottom of a groove narrower than ~2 mm."""
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
-    closed = cv2.morphologyEx(np.where(fg, h, 0.0).astype(np.float32), cv2.MORPH_CLOSE, kernel)
-    return fg & (closed - h > depth_m)
+    hi = cv2.dilate(masked, kernel)
+    lo = cv2.erode(np.where(fg, h, np.float32(1.0)).astype(np.float32, copy=False), kernel)
+    ellipse = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    closed = cv2.morphologyEx(masked, cv2.MORPH_CLOSE, ellipse)
+    return fg & ((hi - h > step_m) | (h - lo > step_m) | (closed - h > valley_m))
 
 
 class _UnionFind:
@@ -394,7 +420,7 @@ def segment(
     fg = _fill_small_holes(fg_raw, max_hole_px) & region
     # Steps and grooves only cut inside a blob: at its rim they would just notch the core.
     interior = cv2.erode(fg.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
-    cuts = (_height_steps(h_raw, fg_raw, step_m) | _valleys(h_raw, fg_raw, valley_m)) & interior
+    cuts = _steps_and_valleys(h_raw, fg_raw, step_m, valley_m) & interior
     # A diagonal cut is only 8-connected: thicken it so a 4-connected flood cannot cross it.
     cuts = cv2.dilate(cuts.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))).astype(bool)
     core = fg & ~cuts
@@ -585,6 +611,7 @@ class _Measure:
     height_m: float
     m_per_px: float
     contour_px: np.ndarray  # in crop pixels (relative to the piece's slice)
+    min_rect_px: tuple[float, float, float]  # cv2.minAreaRect's width, height, angle (deg)
 
 
 def _measure(sub: np.ndarray, sl: tuple[slice, slice], h_crop: np.ndarray, view: ContainerView) -> _Measure:
@@ -593,7 +620,7 @@ def _measure(sub: np.ndarray, sl: tuple[slice, slice], h_crop: np.ndarray, view:
     height = float(np.partition(heights, k)[k])
     contours, _ = cv2.findContours(sub.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     contour = max(contours, key=len).reshape(-1, 2)
-    (_, _), (rw, rh), _ = cv2.minAreaRect(contour)
+    (_, _), (rw, rh), rect_angle_deg = cv2.minAreaRect(contour)
     # Pixel scale at the part's mid-height plane (the silhouette's widest section for most parts).
     cam_above_floor_m = view.t_base_cam[2, 3] - view.floor_z_m
     m_per_px = (cam_above_floor_m - height / 2.0) / view.intrinsics.fx
@@ -605,7 +632,7 @@ def _measure(sub: np.ndarray, sl: tuple[slice, slice], h_crop: np.ndarray, view:
         height_mm=height * 1e3,
         area_mm2=heights.size * mm_per_px**2,
     )
-    return _Measure(desc, height, m_per_px, contour)
+    return _Measure(desc, height, m_per_px, contour, (rw, rh, rect_angle_deg))
 
 
 def _occluded(
@@ -663,4 +690,6 @@ def _describe(
         centre_base_m=(float(centre[0]), float(centre[1]), float(centre[2])),
         descriptor=measure.desc,
         match_distance2=d2,
+        central_moments_px=(moments["mu20"], moments["mu02"], moments["mu11"]),
+        min_rect_px=measure.min_rect_px,
     )
