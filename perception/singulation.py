@@ -23,9 +23,19 @@ Algorithm 1 and the choice of k: parts are *touching* when the gap between their
 is too small for a fingertip (`touch_gap_m`, default one finger thickness plus 1 mm). k is the
 number of connected components of that touching graph — a data-driven count of the clusters a
 human would see — and k-means (scikit-learn, `n_init=1`) starts from the components' centroids, so
-it refines rather than invents the partition. Clusters of size 1 are only sampled when no larger
-cluster exists (a lone part is ungraspable only because of a wall, and pushes along the wall do
-not help it).
+it refines rather than invents the partition. (A silhouette-chosen k, which splits touching
+blobs into sub-clusters, was tried and was no better in simulation.) Clusters of size 1 are only
+sampled when no larger cluster exists (a lone part is ungraspable only because of a wall, and
+pushes along the wall do not help it).
+
+The progress check (`PushHistory`, one per tray load): before planning, Algorithm 1 compares the
+layout with the one its last push was planned on (`layout_progress`: a part picked, a touching
+group split, or the largest group smaller). A push that achieved nothing is not repeated on the
+same parts: the other policy goes first and no direction within 35° of a failed one is used;
+after two useless pushes a cluster is left alone. Lone parts get no push at all with a history:
+in simulation 0 of 8 pushes on a lone part and 0 of 10 random last-resort pushes were followed
+by a pick, and such parts are what the cell's reflow is for. When nothing is left to push,
+Algorithm 1 says so (`SingulationError`) rather than pushing again.
 """
 
 from __future__ import annotations

@@ -16,9 +16,12 @@ the part on the tray; a pick counts when the lift carried the part off the tray.
 A trial ends when the tray is empty, when the action budget (`budget_for`) is spent
 (`exhausted`), or when parts are left that no method can push (`stuck`, typically one part
 pressed into a corner or against a wall: no grasp fits beside it and no push can get behind it;
-the cell's reflow would sweep it back to the bin). `lost` counts parts that left the tray other
-than by a counted pick (thrown over a wall, pushed off the open reflow edge, or carried along
-with a picked part).
+the cell's reflow would sweep it back to the bin; for Algorithm 1 also when its progress check
+finds that every cluster left has had its useless pushes, see `perception.singulation.PushHistory`).
+`useless_pushes` counts, for every method, pushes after which the layout was no less clustered
+(no part picked, no touching group split; Algorithm 1 steers by this, the others do not).
+`lost` counts parts that left the tray other than by a counted pick (thrown over a wall, pushed
+off the open reflow edge, or carried along with a picked part).
 
 This module is a composition root: it builds the sim cell through `cell.factory` and drives it
 with `cell.motions`, planning with `perception.singulation`.
@@ -82,6 +85,7 @@ class TrialResult:
     stuck: str = ""
     policies: str = ""
     rejected_plans: int = 0
+    useless_pushes: int = 0
     sim_s: float = 0.0
     wall_s: float = 0.0
     used: dict[str, int] = field(default_factory=dict, repr=False)
@@ -338,7 +342,9 @@ class SingulationBench:
         planner_rng = np.random.default_rng([spec.seed, 1])
         result = TrialResult(spec.method, spec.size, spec.trial, spec.seed)
         max_pick_failures = 2 * spec.size
-        history = PushHistory()  # Algorithm 1's progress check; the other methods ignore it
+        # Algorithm 1's progress check. The other methods do not steer by it; it only counts
+        # their pushes that left the layout no less clustered (`useless_pushes`).
+        history = PushHistory()
         ws = self.cell.config.safety
         while True:
             parts = self.sense()
@@ -364,7 +370,11 @@ class SingulationBench:
                 break
             centres = np.array([p.xy_m for p in parts])
             radii = np.array([p.radius_m for p in parts])
+            if spec.method != "algorithm1":
+                history.observe(centres, radii, self.gripper)
             push = plan(spec.method, centres, radii, self.tray, self.gripper, planner_rng, history=history)
+            if push is not None and spec.method != "algorithm1":
+                history.record(centres, radii, push)
             if push is None:
                 result.stuck = "no feasible push"
                 break
@@ -403,6 +413,7 @@ class SingulationBench:
         states = self.world.part_states()
         result.remaining = sum(1 for s in states if s.container == "tray")
         result.lost = result.size - result.picks - result.remaining
+        result.useless_pushes = history.useless_pushes
         result.policies = ";".join(f"{k}:{v}" for k, v in sorted(result.used.items()))
         result.sim_s = round(self.world.time_s - t_sim0, 3)
         result.wall_s = round(time.perf_counter() - t_wall, 3)
@@ -483,15 +494,16 @@ def write_csv(results: Iterable[TrialResult], path: Path, *, append: bool = Fals
 
 
 def summarise(results: Sequence[TrialResult], wall_s: float) -> dict[str, object]:
-    """{method: {size: mean_actions}} plus exhausted / stuck / lost counts and wall time."""
+    """{method: {size: mean_actions}} plus exhausted / stuck / lost / useless-push counts and wall time."""
     methods = list(dict.fromkeys(r.method for r in results))
     sizes = sorted({r.size for r in results})
     mean: dict[str, dict[str, float]] = {}
     exhausted: dict[str, dict[str, int]] = {}
     stuck: dict[str, dict[str, int]] = {}
     lost: dict[str, dict[str, int]] = {}
+    useless: dict[str, dict[str, int]] = {}
     for m in methods:
-        mean[m], exhausted[m], stuck[m], lost[m] = {}, {}, {}, {}
+        mean[m], exhausted[m], stuck[m], lost[m], useless[m] = {}, {}, {}, {}, {}
         for s in sizes:
             rs = [r for r in results if r.method == m and r.size == s]
             if not rs:
@@ -500,11 +512,13 @@ def summarise(results: Sequence[TrialResult], wall_s: float) -> dict[str, object
             exhausted[m][str(s)] = sum(r.exhausted for r in rs)
             stuck[m][str(s)] = sum(bool(r.stuck) for r in rs)
             lost[m][str(s)] = sum(r.lost for r in rs)
+            useless[m][str(s)] = sum(r.useless_pushes for r in rs)
     return {
         "mean_actions": mean,
         "exhausted": exhausted,
         "stuck": stuck,
         "lost_parts": lost,
+        "useless_pushes": useless,
         "targets": targets(mean),
         "trials": len(results),
         "wall_s": round(wall_s, 1),
