@@ -381,6 +381,8 @@ def _grasp_instance(
             bx1, by1 = (max(us) >> _SUBPIXEL_BITS) + 2, (max(vs) >> _SUBPIXEL_BITS) + 2
             sx, sy = bx0 << _SUBPIXEL_BITS, by0 << _SUBPIXEL_BITS
             fixed = [[(u - sx, v - sy) for u, v in f] for f in fixed]
+            if not codes[by0:by1, bx0:bx1].any():
+                return 0  # nothing under the footprints' bounding box at all
         sub = canvas[by0:by1, bx0:bx1]
         if sub.size == 0:
             return 0

@@ -466,8 +466,11 @@ def segment(
     crop_labels = np.full(lab.shape, -1, np.int32)
     for idx, (sl, sub, _) in enumerate(pieces):
         crop_labels[sl][sub] = idx
+    covered = _occluded_all(crop_labels, h, [m.height_m for _, _, m in pieces]) if classifier else None
     instances = [
-        _describe(idx, sub, sl, measure, h, crop_labels, x0, y0, view, classifier)
+        _describe(
+            idx, sub, sl, measure, h, crop_labels, x0, y0, view, classifier, covered[idx] if covered else None
+        )
         for idx, (sl, sub, measure) in enumerate(pieces)
     ]
     labels_full[y0:y1, x0:x1] = crop_labels
@@ -648,6 +651,42 @@ def _occluded(
     return int((h_crop[y0:y1, x0:x1][ring] > top_m + _OCCLUDER_ABOVE_M).sum()) >= _MIN_OCCLUDER_PX
 
 
+_NEIGHBOURS_8 = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
+
+
+def _occluded_all(labels: np.ndarray, h_crop: np.ndarray, tops_m: list[float]) -> list[bool]:
+    """`_occluded` of every instance at once: the pixels of other instances 8-adjacent to each
+    instance's outline (each counted once per instance), compared with its top + the margin in
+    float32 as `_occluded`'s array comparison does."""
+    n = len(tops_m)
+    if n == 0:
+        return []
+    hgt, wid = labels.shape
+    lab16 = (labels + 1).astype(np.uint16)
+    kernel = np.ones((3, 3), np.uint8)
+    # Pixels whose 3×3 neighbourhood holds another label (a superset of the outlines that
+    # touch another instance).
+    edge = (cv2.dilate(lab16, kernel) != cv2.erode(lab16, kernel)) & (labels >= 0)
+    ys, xs = np.nonzero(edge)
+    if ys.size == 0:
+        return [False] * n
+    qy = ys[:, None] + _NEIGHBOURS_8[None, :, 0]
+    qx = xs[:, None] + _NEIGHBOURS_8[None, :, 1]
+    own = np.broadcast_to(labels[ys, xs][:, None], qy.shape)
+    inside = (qy >= 0) & (qy < hgt) & (qx >= 0) & (qx < wid)
+    qy, qx, own = qy[inside], qx[inside], own[inside]
+    other = labels[qy, qx]
+    keep = (other >= 0) & (other != own)
+    if not keep.any():
+        return [False] * n
+    size = hgt * wid
+    pairs = np.unique(own[keep].astype(np.int64) * size + (qy[keep] * wid + qx[keep]))
+    inst, pix = pairs // size, pairs % size
+    limit = (np.asarray(tops_m) + _OCCLUDER_ABOVE_M).astype(np.float32)
+    high = h_crop.ravel()[pix] > limit[inst]
+    return (np.bincount(inst[high], minlength=n) >= _MIN_OCCLUDER_PX).tolist()
+
+
 def _describe(
     idx: int,
     sub: np.ndarray,
@@ -659,19 +698,22 @@ def _describe(
     y0: int,
     view: ContainerView,
     classifier: PartClassifier | None,
+    occluded: bool | None = None,
 ) -> Instance:
     oy, ox = sl[0].start, sl[1].start
     moments = cv2.moments(sub.astype(np.uint8), binaryImage=True)
     cu = moments["m10"] / moments["m00"] + ox + x0
     cv_ = moments["m01"] / moments["m00"] + oy + y0
     height = measure.height_m
-    flat_top = occluded = False
+    flat_top = False
     if classifier is not None:
-        occluded = _occluded(sub, sl, idx, height, h_crop, labels)
+        if occluded is None:
+            occluded = _occluded(sub, sl, idx, height, h_crop, labels)
         match = classifier.classify(measure.desc, occluded=occluded)
         part_type, conf, d2 = match.part_type, match.confidence, match.distance2
         flat_top = match.expected is not None and match.expected.flat_top
     else:
+        occluded = False
         part_type, conf, d2 = None, 0.0, math.inf
     centre = pixel_to_plane(cu, cv_, view.floor_z_m + height / 2.0, view.intrinsics, view.t_base_cam)
     return Instance(
