@@ -156,18 +156,6 @@ class PartClassifier:
         order = np.argsort(self._entry_type, kind="stable")
         self._order = order
         self._type_starts = np.searchsorted(self._entry_type[order], np.arange(len(self._names)))
-        # The same tables as Python floats for `classify` (a few dozen terms: numpy's per-call
-        # cost is most of it), entries in type order.
-        self._rows = [
-            (
-                int(self._entry_type[i]),
-                bool(self._rare[i]),
-                self._expected[i].tolist(),
-                self._sigma[i].tolist(),
-                self._sigma_occluded[i].tolist(),
-            )
-            for i in range(len(self._entry_desc))
-        ]
 
     @property
     def names(self) -> list[str]:
@@ -191,25 +179,20 @@ class PartClassifier:
         With `occluded` (another part lies over this one's edge), the silhouette is a lower
         bound: a length or area short of a pose's costs `_OCCLUDED_SIGMA_SCALE` times less.
         """
-        m = (measured.length_mm, measured.width_mm, measured.height_mm, math.sqrt(measured.area_mm2))
-        # ((m − e) / σ)² summed over the four terms in order, as numpy's row sum does.
-        per_type = [math.inf] * len(self._names)
-        best, best_entry = math.inf, -1
-        for i, (kind, rare, expected, sigma, sigma_occ) in enumerate(self._rows):
-            d2 = 0.0
-            for j in range(4):
-                diff = m[j] - expected[j]
-                z = diff / (sigma_occ[j] if occluded and diff < 0 else sigma[j])
-                d2 += z * z
-            if common_only and rare:
-                d2 = math.inf
-            if d2 < per_type[kind]:
-                per_type[kind] = d2
-            if d2 < best or best_entry < 0:
-                best, best_entry = d2, i
+        m = np.array(
+            [measured.length_mm, measured.width_mm, measured.height_mm, math.sqrt(measured.area_mm2)]
+        )
+        diff = m - self._expected
+        sigma = np.where(diff < 0, self._sigma_occluded, self._sigma) if occluded else self._sigma
+        d2 = ((diff / sigma) ** 2).sum(axis=1)
+        if common_only:
+            d2 = np.where(self._rare, np.inf, d2)
+        per_type = np.minimum.reduceat(d2[self._order], self._type_starts)
+        best_entry = int(np.argmin(d2))
+        best = float(d2[best_entry])
         if best > UNRECOGNISED_D2:
             return TypeMatch(None, 0.0, best, None)
-        confidence = float(1.0 / np.exp(-0.5 * (np.array(per_type) - best)).sum())
+        confidence = float(1.0 / np.exp(-0.5 * (per_type - best)).sum())
         return TypeMatch(
             self._names[self._entry_type[best_entry]], confidence, best, self._entry_desc[best_entry]
         )
