@@ -37,7 +37,7 @@ from scipy import ndimage
 from cell.geometry import pixel_to_plane
 from cell.hal import RGBDFrame
 from cell.parts import PartSpec
-from perception.part_types import Descriptor, PartClassifier
+from perception.part_types import Descriptor, PartClassifier, TypeMatch
 from perception.views import ContainerView
 
 # Default part scale when no library is given: the smallest part the gripper is meant for.
@@ -255,21 +255,24 @@ def _seed_markers(
     min_peak_px: float,
     max_pair_px: float,
     saddle_fraction: float,
-) -> np.ndarray:
-    """int32 marker image: one positive id per part seed, 0 elsewhere."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """int32 marker image: one positive id per part seed, 0 elsewhere; and the rows and columns
+    of its nonzero pixels (in `np.nonzero` order)."""
     k = max(3, 2 * int(round(min_peak_px)) + 1)
     local_max = cv2.dilate(dist, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     peaks = (dist >= local_max - 0.5) & (dist >= min_peak_px)
     n, peak_lab = cv2.connectedComponents(
         cv2.dilate(peaks.astype(np.uint8), np.ones((3, 3), np.uint8)), connectivity=8
     )
-    peak_lab = np.where(peaks, peak_lab, 0)
+    out = np.zeros(dist.shape, np.int32)
     if n <= 1:
-        return peak_lab.astype(np.int32)
-    # The highest pixel of each peak plateau represents it.
-    ids = peak_lab[peaks]
-    vals = dist[peaks]
+        empty = np.zeros(0, np.intp)
+        return out, empty, empty
+    # The highest pixel of each peak plateau represents it (the peaks' own pixels only: a
+    # few hundred of the crop's).
     ys, xs = np.nonzero(peaks)
+    ids = peak_lab[ys, xs]
+    vals = dist[ys, xs]
     order = np.lexsort((-vals, ids))
     first = np.r_[True, ids[order][1:] != ids[order][:-1]]
     sel = order[first]
@@ -306,7 +309,8 @@ def _seed_markers(
     for i in rep_id:
         r = uf.find(int(i))
         remap[i] = roots.setdefault(r, len(roots) + 1)
-    return remap[peak_lab]
+    out[ys, xs] = remap[ids]  # every id has a root: nonzero exactly at the peaks
+    return out, ys, xs
 
 
 def _flood(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray) -> np.ndarray:
@@ -339,19 +343,22 @@ def _assign(
     fg: np.ndarray,
     blobs: np.ndarray,
     boxes: list[tuple[slice, slice] | None] | None = None,
+    seeded_at: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Label every foreground pixel with a seed: a blob with one seed is that part, a blob with
-    several is flooded (in its own bounding box)."""
+    several is flooded (in its own bounding box). `blobs` are the 8-connected components of
+    `fg` (0 exactly off the foreground); `seeded_at`, when known, `np.nonzero(markers)`."""
     n_blobs = int(blobs.max()) + 1
-    seeded = markers > 0
-    stride = int(markers.max()) + 1
-    keys = np.unique(blobs[seeded].astype(np.int64) * stride + markers[seeded])
+    sy, sx = np.nonzero(markers) if seeded_at is None else seeded_at  # seeds are sparse
+    seed_ids = markers[sy, sx]
+    stride = int(seed_ids.max(initial=0)) + 1
+    keys = np.unique(blobs[sy, sx].astype(np.int64) * stride + seed_ids)
     pairs = np.stack([keys // stride, keys % stride], axis=1)
     seeds_per_blob = np.bincount(pairs[:, 0], minlength=n_blobs)
     blob_to_seed = np.zeros(n_blobs, np.int32)
     single = seeds_per_blob[pairs[:, 0]] == 1
     blob_to_seed[pairs[single, 0]] = pairs[single, 1]
-    lab = np.where(fg, blob_to_seed[blobs], 0).astype(np.int32)
+    lab = blob_to_seed[blobs]  # blob 0 (off the foreground) maps to 0
     multi = np.nonzero(seeds_per_blob > 1)[0]
     if multi.size and boxes is None:
         boxes = ndimage.find_objects(blobs)
@@ -427,20 +434,22 @@ def segment(
     dist = cv2.distanceTransform(core.astype(np.uint8), cv2.DIST_L2, 3)
     n_blobs, blobs = cv2.connectedComponents(fg.view(np.uint8), connectivity=8)
     min_peak_px = max(1.5, 0.35 * min_width_m / mpp)
-    markers = _seed_markers(
+    markers, my, mx = _seed_markers(
         dist, blobs, min_peak_px=min_peak_px, max_pair_px=0.045 / mpp, saddle_fraction=saddle_fraction
     )
     # Foreground blobs without a seed (thin slivers) seed themselves.
     # Every blob label > 0 is foreground; those no seed lies in:
-    unseeded = np.nonzero(np.bincount(blobs[markers > 0], minlength=n_blobs)[1:] == 0)[0] + 1
+    unseeded = np.nonzero(np.bincount(blobs[my, mx], minlength=n_blobs)[1:] == 0)[0] + 1
+    seeded_at: tuple[np.ndarray, np.ndarray] | None = (my, mx)
     if unseeded.size:
+        seeded_at = None
         extra = np.isin(blobs, unseeded) & fg
         markers = np.where(extra, blobs + markers.max() + 1, markers).astype(np.int32)
         _, markers = np.unique(markers, return_inverse=True)
         markers = markers.reshape(fg.shape).astype(np.int32)
 
     blob_boxes = ndimage.find_objects(blobs)
-    lab = _assign(markers, dist, fg, blobs, blob_boxes)
+    lab = _assign(markers, dist, fg, blobs, blob_boxes, seeded_at)
 
     if classifier is not None:
         _merge_by_library(lab, blobs, h, view, classifier, blob_boxes)
@@ -448,6 +457,8 @@ def segment(
     # Pieces first (an unrecognised blob may split into several), then the label image, then
     # the instances: whether another part covers a piece's edge needs its neighbours' labels.
     pieces: list[tuple[tuple[slice, slice], np.ndarray, _Measure]] = []
+    # The match without occlusion of each unsplit piece, which `_describe` reuses.
+    plain_matches: dict[int, TypeMatch | None] = {}
     for seed, sl in enumerate(ndimage.find_objects(lab), start=1):
         if sl is None:
             continue
@@ -456,20 +467,32 @@ def segment(
         if area < min_area_px:
             continue
         measure = _measure(sub, sl, h, view)
-        unknown = classifier is not None and classifier.classify(measure.desc).part_type is None
-        if classifier is not None and unknown and area >= 2 * min_area_px:
+        plain = classifier.classify(measure.desc) if classifier is not None else None
+        if plain is not None and plain.part_type is None and area >= 2 * min_area_px:
             split = _split_by_library(sub, sl, h, view, classifier, min_area_px)
             if split is not None:
                 pieces.extend(split)
                 continue
         pieces.append((sl, sub, measure))
+        plain_matches[len(pieces) - 1] = plain
     crop_labels = np.full(lab.shape, -1, np.int32)
     for idx, (sl, sub, _) in enumerate(pieces):
         crop_labels[sl][sub] = idx
     covered = _occluded_all(crop_labels, h, [m.height_m for _, _, m in pieces]) if classifier else None
     instances = [
         _describe(
-            idx, sub, sl, measure, h, crop_labels, x0, y0, view, classifier, covered[idx] if covered else None
+            idx,
+            sub,
+            sl,
+            measure,
+            h,
+            crop_labels,
+            x0,
+            y0,
+            view,
+            classifier,
+            covered[idx] if covered else None,
+            plain_matches.get(idx),
         )
         for idx, (sl, sub, measure) in enumerate(pieces)
     ]
@@ -699,6 +722,7 @@ def _describe(
     view: ContainerView,
     classifier: PartClassifier | None,
     occluded: bool | None = None,
+    plain_match: TypeMatch | None = None,
 ) -> Instance:
     oy, ox = sl[0].start, sl[1].start
     moments = cv2.moments(sub.astype(np.uint8), binaryImage=True)
@@ -709,7 +733,10 @@ def _describe(
     if classifier is not None:
         if occluded is None:
             occluded = _occluded(sub, sl, idx, height, h_crop, labels)
-        match = classifier.classify(measure.desc, occluded=occluded)
+        if occluded or plain_match is None:
+            match = classifier.classify(measure.desc, occluded=occluded)
+        else:  # the same call, made for the piece already
+            match = plain_match
         part_type, conf, d2 = match.part_type, match.confidence, match.distance2
         flat_top = match.expected is not None and match.expected.flat_top
     else:
