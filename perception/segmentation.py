@@ -344,10 +344,12 @@ def _assign(
     blobs: np.ndarray,
     boxes: list[tuple[slice, slice] | None] | None = None,
     seeded_at: tuple[np.ndarray, np.ndarray] | None = None,
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Label every foreground pixel with a seed: a blob with one seed is that part, a blob with
     several is flooded (in its own bounding box). `blobs` are the 8-connected components of
-    `fg` (0 exactly off the foreground); `seeded_at`, when known, `np.nonzero(markers)`."""
+    `fg` (0 exactly off the foreground); `seeded_at`, when known, `np.nonzero(markers)`.
+    Returns the labels and the blobs holding several seeds (ascending): the flood keeps every
+    seed, so exactly the blobs of several labels."""
     n_blobs = int(blobs.max()) + 1
     sy, sx = np.nonzero(markers) if seeded_at is None else seeded_at  # seeds are sparse
     seed_ids = markers[sy, sx]
@@ -367,7 +369,7 @@ def _assign(
         inside = blobs[sl] == b
         flooded = _flood(np.where(inside, markers[sl], 0), dist[sl], fg[sl] & inside)
         lab[sl][inside] = flooded[inside]
-    return lab
+    return lab, multi
 
 
 def segment(
@@ -449,10 +451,10 @@ def segment(
         markers = markers.reshape(fg.shape).astype(np.int32)
 
     blob_boxes = ndimage.find_objects(blobs)
-    lab = _assign(markers, dist, fg, blobs, blob_boxes, seeded_at)
+    lab, multi_seed_blobs = _assign(markers, dist, fg, blobs, blob_boxes, seeded_at)
 
     if classifier is not None:
-        _merge_by_library(lab, blobs, h, view, classifier, blob_boxes)
+        _merge_by_library(lab, blobs, h, view, classifier, blob_boxes, multi_seed_blobs.tolist())
 
     # Pieces first (an unrecognised blob may split into several), then the label image, then
     # the instances: whether another part covers a piece's edge needs its neighbours' labels.
@@ -507,15 +509,17 @@ def _merge_by_library(
     view: ContainerView,
     classifier: PartClassifier,
     boxes: list[tuple[slice, slice] | None] | None = None,
+    multi: list[int] | None = None,
 ) -> None:
     """Merge (in place) touching seeds of one blob when their union matches a part well and
     better than the two pieces do together: a bolt's head stands higher than its shank, a step
     the segmentation cuts at (the shank alone looks like a screw, the head like a nut on its side)."""
-    seeded = lab > 0
-    stride = int(lab.max()) + 1
-    keys = np.unique(blobs[seeded].astype(np.int64) * stride + lab[seeded])
-    blob_of = keys // stride
-    multi = [b for b in np.unique(blob_of) if (blob_of == b).sum() > 1]
+    if multi is None:  # the blobs of several labels
+        seeded = lab > 0
+        stride = int(lab.max()) + 1
+        keys = np.unique(blobs[seeded].astype(np.int64) * stride + lab[seeded])
+        blob_of = keys // stride
+        multi = [b for b in np.unique(blob_of) if (blob_of == b).sum() > 1]
     if not multi:
         return
     if boxes is None:
