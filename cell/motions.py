@@ -19,6 +19,7 @@ from cell.errors import CellError, DeviceTimeoutError
 from cell.factory import Cell
 from cell.geometry import pose_from_xyz_yaw
 from cell.hal import Pose
+from perception.rough import RoughGrasp
 from perception.singulation import PushPlan
 
 
@@ -204,6 +205,33 @@ def grasp_steps(
             _at(x, y, m.transfer_height_m, yaw), speeds.approach_mps * 2, speeds.accel_mps2, f"{label}: lift"
         ),
     ]
+
+
+def rough_grab_steps(
+    cell: Cell,
+    grasp: RoughGrasp,
+    *,
+    part_size_m: float,
+    open_aperture_m: float,
+    speeds: Speeds,
+) -> list[Step]:
+    """A rough grab: open to `open_aperture_m`, descend into the pile at `grasp`, close fully, lift.
+
+    The slow descent starts three part lengths higher than a fine pick's: the open fingers' landing
+    zones may sit over taller parts of the heap than the grasp point itself."""
+    g = cell.gripper
+    return grasp_steps(
+        cell,
+        grasp.x_m,
+        grasp.y_m,
+        grasp.yaw_rad,
+        grasp_z_m=grasp.tip_z_m,
+        open_pressure_kpa=g.pressure_for_aperture(open_aperture_m),
+        close_pressure_kpa=g.pressure_for_aperture(g.min_aperture_m),
+        speeds=speeds,
+        label="rough",
+        approach_height_m=cell.config.motion.approach_height_m + part_size_m * 3,
+    )
 
 
 def release_steps(

@@ -26,6 +26,7 @@ from cell.motions import (
     push_steps,
     release_steps,
     retreat_steps,
+    rough_grab_steps,
     singulation_steps,
     transfer_to,
 )
@@ -306,21 +307,13 @@ class RoughGrab(MotionBehaviour):
         cands = self.get(keys.ROUGH_CANDIDATES)
         attempt = int(self.get(keys.ROUGH_ATTEMPT))
         cand = cands[min(attempt, len(cands) - 1)]
-        g = self.ctx.cell.gripper
         self.feedback_message = f"candidate {attempt + 1} at ({cand.x_m:.3f}, {cand.y_m:.3f})"
-        return grasp_steps(
+        return rough_grab_steps(
             self.ctx.cell,
-            cand.x_m,
-            cand.y_m,
-            cand.yaw_rad,
-            grasp_z_m=cand.tip_z_m,
-            open_pressure_kpa=g.pressure_for_aperture(self.ctx.rough_aperture_m),
-            close_pressure_kpa=g.pressure_for_aperture(g.min_aperture_m),
+            cand,
+            part_size_m=self.ctx.part.size_m,
+            open_aperture_m=self.ctx.rough_aperture_m,
             speeds=self.ctx.speeds,
-            label="rough",
-            # Start the slow descent higher than for a fine pick: the open fingers' landing zones
-            # may sit over taller parts of the heap than the grasp point itself.
-            approach_height_m=self.ctx.cell.config.motion.approach_height_m + self.ctx.part.size_m * 3,
         )
 
     def on_start(self) -> None:
