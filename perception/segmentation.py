@@ -323,17 +323,21 @@ def _flood(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray) -> np.ndarray:
     lab = markers.astype(np.float32)
     cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
     top = int(math.ceil(float(dist.max())))
+    dist_fg = np.where(fg, dist, np.float32(-1.0))
     for level in range(top, -1, -1):
-        allowed = fg & (dist >= level) & (lab == 0)
+        allowed = (dist_fg >= level) & (lab == 0)
+        left = np.count_nonzero(allowed)
         for _ in range(256):
-            if not allowed.any():
+            if not left:
                 break
-            grown = cv2.dilate(lab, cross)
-            new = allowed & (grown > 0)
-            if not new.any():
+            # Allowed pixels take their largest 4-neighbour label; those with none stay 0, so
+            # copying over all allowed pixels is the same as over the newly reached ones.
+            np.copyto(lab, cv2.dilate(lab, cross), where=allowed)
+            allowed &= lab == 0
+            now = np.count_nonzero(allowed)
+            if now == left:
                 break
-            np.copyto(lab, grown, where=new)
-            allowed ^= new  # new ⊆ allowed
+            left = now
     return lab.astype(np.int32)
 
 
