@@ -394,22 +394,30 @@ def _grasp_instance(
     clearance_m = np.zeros(n_cand)
     bits = np.full(n_cand, 3)
     # Most parts take their first candidate: test it alone, then a few more, then the rest.
-    chunks = [np.arange(1)] if base_reason != "ok" else [np.arange(1), np.arange(1, 5), np.arange(5, n_cand)]
+    chunks = ((0, 1),) if base_reason != "ok" else ((0, 1), (1, 5), (5, n_cand))
+    max_aperture_m = gripper.max_aperture_m
     k = 0
-    for sel in chunks:
-        sel = sel[sel < n_cand]
-        if sel.size == 0:
+    for start, stop in chunks:
+        stop = min(stop, n_cand)
+        if stop <= start:
             break
-        contacts(sel)
-        band_m = (band_hi[sel] - band_lo[sel]) * m_per_px
-        clearance_m[sel] = np.minimum(params.open_clearance_m, (gripper.max_aperture_m - band_m) / 2.0)
+        if stop - start == 1:  # Python floats for one candidate: the same arithmetic
+            contact_one(start)
+            band_1 = (float(band_hi[start]) - float(band_lo[start])) * m_per_px
+            clearance_m[start] = min(params.open_clearance_m, (max_aperture_m - band_1) / 2.0)
+        else:
+            sel = np.arange(start, stop)
+            contacts(sel)
+            band_m = (band_hi[sel] - band_lo[sel]) * m_per_px
+            clearance_m[sel] = np.minimum(params.open_clearance_m, (max_aperture_m - band_m) / 2.0)
         found = False
-        for j in sel:
-            if clearance_m[j] < params.min_open_clearance_m:
+        for j in range(start, stop):
+            clear_j = float(clearance_m[j])
+            if clear_j < params.min_open_clearance_m:
                 continue
-            bits[j] = under(fingers_at(int(j), max(clearance_m[j], 0.0) / m_per_px + thickness_px, 0.0))
+            bits[j] = under(fingers_at(j, max(clear_j, 0.0) / m_per_px + thickness_px, 0.0))
             if bits[j] == 0:
-                k, found = int(j), True
+                k, found = j, True
                 break
         if found:
             break
@@ -496,11 +504,17 @@ def _near_neighbour(inst: Instance, labels: np.ndarray, gap_px: float) -> int | 
     hgt, wid = labels.shape
     ys0, ys1, xs0, xs1 = max(y0 - r, 0), min(y0 + bh + r, hgt), max(x0 - r, 0), min(x0 + bw + r, wid)
     lab = labels[ys0:ys1, xs0:xs1]
+    other = (lab >= 0) & (lab != inst.index)
+    if not other.any():  # nothing else anywhere near (the common case): no dilation needed
+        return None
     own = (lab == inst.index).astype(np.uint8)
-    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    around = lab[cv2.dilate(own, disk).astype(bool)]
-    others = around[(around >= 0) & (around != inst.index)]
+    others = lab[cv2.dilate(own, _disk(r)).astype(bool) & other]
     return int(np.bincount(others).argmax()) if others.size else None
+
+
+@functools.lru_cache(maxsize=16)
+def _disk(r: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
 
 @dataclass(frozen=True)
