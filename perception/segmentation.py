@@ -231,7 +231,12 @@ def _steps_and_valleys(h: np.ndarray, fg: np.ndarray, step_m: float, valley_m: f
     lo = cv2.erode(np.where(fg, h, np.float32(1.0)).astype(np.float32, copy=False), kernel)
     ellipse = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
     closed = cv2.morphologyEx(masked, cv2.MORPH_CLOSE, ellipse)
-    return fg & ((hi - h > step_m) | (h - lo > step_m) | (closed - h > valley_m))
+    # In place (float32 throughout, as the expressions `hi - h > step_m` etc. compute).
+    cut = np.subtract(hi, h, out=hi) > step_m
+    cut |= np.subtract(h, lo, out=lo) > step_m
+    cut |= np.subtract(closed, h, out=closed) > valley_m
+    cut &= fg
+    return cut
 
 
 class _UnionFind:
@@ -481,7 +486,7 @@ def segment(
                 continue
         pieces.append((sl, sub, measure))
         plain_matches[len(pieces) - 1] = plain
-    crop_labels = np.full(lab.shape, -1, np.int32)
+    crop_labels = labels_full[y0:y1, x0:x1]  # a view: filled in place
     for idx, (sl, sub, _) in enumerate(pieces):
         crop_labels[sl][sub] = idx
     covered = _occluded_all(crop_labels, h, [m.height_m for _, _, m in pieces]) if classifier else None
@@ -502,7 +507,6 @@ def segment(
         )
         for idx, (sl, sub, measure) in enumerate(pieces)
     ]
-    labels_full[y0:y1, x0:x1] = crop_labels
     return Segmentation(labels_full, instances, full_h, cache.region, cache.bbox)
 
 
