@@ -274,7 +274,9 @@ def _grasp_instance(
     ys, xs = np.nonzero(inst.mask)
     centroid = np.array(inst.centroid_px)
     # 2×N (u, v) rows: projections come out k×N, reduced along contiguous rows.
-    rel = np.stack([xs + (x0 - centroid[0]), ys + (y0 - centroid[1])])
+    rel = np.empty((2, xs.size))
+    np.add(xs, x0 - centroid[0], out=rel[0])
+    np.add(ys, y0 - centroid[1], out=rel[1])
     p, aspect = _principal_axes(inst.mask, inst.central_moments_px)
     along_p = p @ rel
     length_px = float(along_p.max() - along_p.min() + 1.0)
@@ -387,8 +389,7 @@ def _grasp_instance(
         if sub.size == 0:
             return 0
         sub.fill(0)
-        polys = list(np.array(fixed, np.int32))
-        cv2.fillPoly(sub, polys, 1, cv2.LINE_8, _SUBPIXEL_BITS)
+        cv2.fillPoly(sub, np.array(fixed, np.int32), 1, cv2.LINE_8, _SUBPIXEL_BITS)
         return int(np.bitwise_or.reduce(codes[by0:by1, bx0:bx1][sub.view(bool)], initial=0))
 
     clearance_m = np.zeros(n_cand)
