@@ -262,3 +262,31 @@ def test_leaning_part_is_not_feasible(setup) -> None:
     grasps = detect_grasps(leaning, view, seg, gripper, gcfg, library)
     assert grasps and not any(g.feasible for g in grasps)
     assert any("tilted" in g.reason for g in grasps), [g.reason for g in grasps]
+
+
+def test_pose_from_xyz_yaw_closed_form_matches_the_generic_rotation() -> None:
+    from cell.geometry import matrix_to_rotvec, pose_from_xyz_yaw, rot_z, yaw_of_pose
+
+    for yaw in np.linspace(-4.0, 4.0, 161):
+        pose = pose_from_xyz_yaw(0.1, 0.2, 0.3, float(yaw))
+        generic = matrix_to_rotvec(rot_z(float(yaw)) @ np.diag([1.0, -1.0, -1.0]))
+        np.testing.assert_allclose(pose.rotvec, generic, rtol=0, atol=1e-12)
+        assert abs(math.remainder(yaw_of_pose(pose) - yaw, 2 * math.pi)) < 1e-9
+
+
+def test_frame_obstacle_map_crops_equal_the_per_instance_crops(setup) -> None:
+    from perception.grasps import GraspParams, _obstacle_crop, _ObstacleMap, _scatter
+
+    view, library, _, _ = setup
+    frame, _ = synthetic_tray_frame(view, _scatter(view, library, 20, 3))
+    seg = segment(frame, view, library)
+    params = GraspParams()
+    obstacles = _ObstacleMap.build(seg, params)
+    assert obstacles is not None and seg.instances
+    for inst in seg.instances:
+        for pad in (0, 5, 34):
+            fast = obstacles.crop(inst, pad)
+            assert fast is not None
+            slow = _obstacle_crop(inst, seg.labels, seg.height_m, seg.region, pad_px=pad, params=params)
+            assert fast[1:] == slow[1:]
+            np.testing.assert_array_equal(fast[0], slow[0])

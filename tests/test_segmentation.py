@@ -117,3 +117,29 @@ def test_an_occluded_pin_is_typed_from_its_width_and_height(setup) -> None:
     assert clf.classify(fragment, occluded=True).part_type == "pin_4x16"
     # Width and height are not relaxed: a covered nut is still not a pin.
     assert clf.classify(Descriptor(6.0, 6.0, 4.0, 30.0), occluded=True).part_type != "pin_4x16"
+
+
+def test_occlusion_of_all_instances_at_once_equals_the_per_instance_test(setup) -> None:
+    from scipy import ndimage
+
+    from perception.grasps import _scatter
+    from perception.segmentation import _occluded, _occluded_all
+
+    view, library, _, _ = setup
+    rng = np.random.default_rng(1)
+    # Parts scattered densely enough to touch and overlap.
+    placements = [(p[0], p[1] + rng.normal(0, 0.004), p[2], p[3]) for p in _scatter(view, library, 40, 2)]
+    frame, _ = synthetic_tray_frame(view, placements)
+    seg = segment(frame, view, library)
+    x0, y0, x1, y1 = seg.roi_px
+    lab, h = seg.labels[y0:y1, x0:x1], seg.height_m[y0:y1, x0:x1]
+    boxes = ndimage.find_objects(lab + 1)
+    for tops in (
+        [inst.height_m for inst in seg.instances],
+        rng.uniform(0, 0.006, len(seg.instances)).tolist(),
+    ):
+        fast = _occluded_all(lab, h, tops)
+        slow = [
+            _occluded(lab[boxes[i]] == i, boxes[i], i, tops[i], h, lab) for i in range(len(seg.instances))
+        ]
+        assert fast == slow
