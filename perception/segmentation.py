@@ -267,7 +267,7 @@ def _seed_markers(
     local_max = cv2.dilate(dist, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     peaks = (dist >= local_max - 0.5) & (dist >= min_peak_px)
     n, peak_lab = cv2.connectedComponents(
-        cv2.dilate(peaks.astype(np.uint8), np.ones((3, 3), np.uint8)), connectivity=8
+        cv2.dilate(peaks.view(np.uint8), np.ones((3, 3), np.uint8)), connectivity=8
     )
     out = np.zeros(dist.shape, np.int32)
     if n <= 1:
@@ -437,12 +437,12 @@ def segment(
     fg_raw = (h > min_height_m) & region
     fg = _fill_small_holes(fg_raw, max_hole_px) & region
     # Steps and grooves only cut inside a blob: at its rim they would just notch the core.
-    interior = cv2.erode(fg.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    interior = cv2.erode(fg.view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
     cuts = _steps_and_valleys(h_raw, fg_raw, step_m, valley_m) & interior
     # A diagonal cut is only 8-connected: thicken it so a 4-connected flood cannot cross it.
-    cuts = cv2.dilate(cuts.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))).astype(bool)
+    cuts = cv2.dilate(cuts.view(np.uint8), cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))).view(bool)
     core = fg & ~cuts
-    dist = cv2.distanceTransform(core.astype(np.uint8), cv2.DIST_L2, 3)
+    dist = cv2.distanceTransform(core.view(np.uint8), cv2.DIST_L2, 3)
     n_blobs, blobs = cv2.connectedComponents(fg.view(np.uint8), connectivity=8)
     min_peak_px = max(1.5, 0.35 * min_width_m / mpp)
     markers, my, mx = _seed_markers(
@@ -561,7 +561,7 @@ def _merge_by_library(
             for a, c in [(a, c) for i, a in enumerate(seeds) for c in seeds[i + 1 :]]:
                 if abs(top[a] - top[c]) > _MAX_MERGE_STEP_M:
                     continue
-                if not (cv2.dilate(masks[a].astype(np.uint8), kernel).astype(bool) & masks[c]).any():
+                if not (cv2.dilate(masks[a].view(np.uint8), kernel).view(bool) & masks[c]).any():
                     continue
                 union, union_top = fit(masks[a] | masks[c], sl)
                 if math.isinf(d2[a] + d2[c]) and abs(top[a] - top[c]) <= _SAME_TOP_M and math.isinf(union):
@@ -624,7 +624,7 @@ def _split_by_library(
 def _tilt_rad(sub: np.ndarray, h_sub: np.ndarray, m_per_px: float) -> float:
     """Tilt of the least-squares plane through the heights of the mask's interior (sums from
     image moments: the plane's slopes solve the 2×2 normal equations of the centred pixels)."""
-    inner = cv2.erode(sub.astype(np.uint8), np.ones((5, 5), np.uint8))
+    inner = cv2.erode(sub.view(np.uint8), np.ones((5, 5), np.uint8))
     shape_m = cv2.moments(inner, binaryImage=True)
     n = shape_m["m00"]
     if n < 6:
@@ -737,7 +737,7 @@ def _describe(
     plain_match: TypeMatch | None = None,
 ) -> Instance:
     oy, ox = sl[0].start, sl[1].start
-    moments = cv2.moments(sub.astype(np.uint8), binaryImage=True)
+    moments = cv2.moments(sub.view(np.uint8), binaryImage=True)
     cu = moments["m10"] / moments["m00"] + ox + x0
     cv_ = moments["m01"] / moments["m00"] + oy + y0
     height = measure.height_m
