@@ -64,6 +64,7 @@ from perception.views import ContainerView
 # Finger footprints are rasterised with `cv2.fillConvexPoly` at 1/4 px vertex precision.
 _SUBPIXEL_BITS = 2
 _SUBPIXEL = 1 << _SUBPIXEL_BITS
+_TO_NORMAL = np.array([-1.0, 1.0])
 
 
 class GripperModel(Protocol):
@@ -203,6 +204,7 @@ def _candidates(
     )
     turns, shift_sign = _turn_pattern(round_part, params.angle_step_deg, params.max_turn_elongated_deg)
     angles = math.atan2(base[1], base[0]) + turns
+    # (cos, sin) of the whole contiguous vector: numpy's strided path can round differently.
     dirs = np.stack([np.cos(angles), np.sin(angles)], axis=1)
     return dirs, shift_sign * (params.shift_fraction * length_px), turns
 
@@ -301,7 +303,7 @@ def _grasp_instance(
         base_reason = f"part {inst.height_m * 1e3:.1f} mm tall: taller than the fingers"
 
     dirs, offsets, turns = _candidates(p, aspect, inst, length_px, params)
-    normals = np.stack([-dirs[:, 1], dirs[:, 0]], axis=1)
+    normals = dirs[:, ::-1] * _TO_NORMAL  # (−v, u)
     origins = centroid[None, :] + offsets[:, None] * p[None, :]
     n_cand = len(turns)
     t1, t2 = np.zeros(n_cand), np.zeros(n_cand)
