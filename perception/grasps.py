@@ -275,12 +275,14 @@ def _grasp_instance(
     x0, y0, _, _ = inst.bbox_px
     ys, xs = np.nonzero(inst.mask)
     centroid = np.array(inst.centroid_px)
-    # 2×N (u, v) rows: projections come out k×N, reduced along contiguous rows.
-    rel = np.empty((2, xs.size))
-    np.add(xs, x0 - centroid[0], out=rel[0])
-    np.add(ys, y0 - centroid[1], out=rel[1])
+    # N×2 (u, v) offsets from the centroid. Projections are N×2 @ 2×k products, as ever: BLAS
+    # rounds a product of another layout (2×N rows, a matrix–vector product) differently in
+    # the last bit, which can move a band edge by one ulp.
+    rel = np.empty((xs.size, 2))
+    np.add(xs, x0 - centroid[0], out=rel[:, 0])
+    np.add(ys, y0 - centroid[1], out=rel[:, 1])
     p, aspect = _principal_axes(inst.mask, inst.central_moments_px)
-    along_p = p @ rel
+    along_p = rel @ p
     length_px = float(along_p.max() - along_p.min() + 1.0)
     m_per_px = (cam_above_floor_m - inst.height_m / 2.0) / view.intrinsics.fx
     half_finger_px = gcfg.finger_width_m / 2.0 / m_per_px
@@ -314,7 +316,9 @@ def _grasp_instance(
         if sel.size == 1:
             contact_one(int(sel[0]))
             return
-        t, off = dirs[sel] @ rel, normals[sel] @ rel  # k×N: along, across
+        # k×N (along, across) rows, copied contiguous for fast reductions along them.
+        t = np.ascontiguousarray((rel @ dirs[sel].T).T)
+        off = np.ascontiguousarray((rel @ normals[sel].T).T)
         if offsets[sel].any():
             t -= (offsets[sel] * (dirs[sel] @ p))[:, None]
             off -= (offsets[sel] * (normals[sel] @ p))[:, None]
@@ -329,7 +333,7 @@ def _grasp_instance(
 
     def contact_one(j: int) -> None:
         """`contacts` of the one candidate j, on 1-D rows (fewer, cheaper calls)."""
-        t, off = dirs[j] @ rel, normals[j] @ rel
+        t, off = (rel @ dirs[j : j + 1].T)[:, 0], (rel @ normals[j : j + 1].T)[:, 0]
         if offsets[j] != 0.0:
             t -= offsets[j] * (dirs[j] @ p)
             off -= offsets[j] * (normals[j] @ p)
