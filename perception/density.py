@@ -32,7 +32,7 @@ from perception.views import ContainerView
 
 log = logging.getLogger(__name__)
 
-TARGET_PART_PX = 6.0
+TARGET_PART_PX = 8.0
 DENSITY_SCALE = 100.0
 SIGMA_PER_SIZE = 0.25
 NET_SIGMA_PER_SIZE = 0.4
@@ -41,6 +41,8 @@ ROI_MARGIN_PX = 16
 HEAD_GAIN = 3.0
 """Fixed gain on the head: scaled densities reach ~3 per pixel in a pile, and Adam moves a weight
 by ~lr per step, so without it the output needs thousands of steps just to reach the right scale."""
+TILE_CONTEXT = 0.1
+"""Fraction of a tile's side predicted on each border for context only and then dropped."""
 MAKE_ONE = "make one with `cell train density --data DIR --out models/density.pt` (see docs/density.md)"
 _MEAN, _STD = 0.5, 0.25
 
@@ -229,15 +231,52 @@ class DensityModel:
     def target_part_px(self) -> float:
         return float(self.meta.get("target_part_px", TARGET_PART_PX))
 
+    @property
+    def tile_px(self) -> int:
+        """Side of the tiles inference runs on: the training crop's (0: the whole image at once)."""
+        return int(self.meta.get("image", {}).get("crop_px", 0)) if self.meta.get("tiled", True) else 0
+
     def predict_net(self, rgb_net_u8: np.ndarray) -> np.ndarray:
-        """Counts per pixel for an image already at the network's (size-normalised) scale."""
+        """Counts per pixel for an image already at the network's (size-normalised) scale.
+
+        The image is cut into tiles of the training crop's size, each keeping its centre (a
+        `TILE_CONTEXT` margin of context on every side is predicted and dropped), and the tiles run
+        as one batch. GroupNorm normalises over the whole input, so a whole bin (walls, background)
+        has other statistics than the crops the network learnt on: measured on 60 evaluation
+        scenes, one full-image pass over-counted by 15 % (relative count error 21 %); tiles with
+        10 % context are unbiased (13 %).
+        """
+        tile = self.tile_px
+        if tile <= 0:
+            return self._forward(rgb_net_u8[None])[0]
         h, w = rgb_net_u8.shape[:2]
+        ctx = int(round(tile * TILE_CONTEXT))
+        keep = tile - 2 * ctx
+        ny, nx = math.ceil(h / keep), math.ceil(w / keep)
+        pad = cv2.copyMakeBorder(
+            rgb_net_u8, ctx, ny * keep - h + ctx, ctx, nx * keep - w + ctx, cv2.BORDER_REFLECT_101
+        )
+        tiles = np.stack(
+            [
+                pad[y * keep : y * keep + tile, x * keep : x * keep + tile]
+                for y in range(ny)
+                for x in range(nx)
+            ]
+        )
+        out = self._forward(tiles)[:, ctx : ctx + keep, ctx : ctx + keep]
+        full = out.reshape(ny, nx, keep, keep).transpose(0, 2, 1, 3).reshape(ny * keep, nx * keep)
+        return np.ascontiguousarray(full[:h, :w])
+
+    def _forward(self, batch_u8: np.ndarray) -> np.ndarray:
+        """N×H×W×3 uint8 → N×H×W counts per pixel (H, W padded to multiples of 8 internally)."""
+        n, h, w = batch_u8.shape[:3]
         ph, pw = (-h) % 8, (-w) % 8
-        img = cv2.copyMakeBorder(rgb_net_u8, 0, ph, 0, pw, cv2.BORDER_REPLICATE) if ph or pw else rgb_net_u8
-        x = torch.from_numpy(normalise_rgb(img))[None].to(self.device)
+        x = torch.from_numpy(np.stack([normalise_rgb(b) for b in batch_u8])).to(self.device)
+        if ph or pw:
+            x = nn.functional.pad(x, (0, pw, 0, ph), mode="replicate")
         x = x.contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
-            out = self.net(x)[0, 0, :h, :w].float().cpu().numpy()
+            out = self.net(x)[:, 0, :h, :w].float().cpu().numpy()
         return out / DENSITY_SCALE
 
     def predict(self, rgb: np.ndarray, view: ContainerView, part_size_m: float) -> DensityResult:

@@ -37,6 +37,7 @@ from perception.density import (
     DensityUNet,
     container_mask,
     container_roi,
+    load_checkpoint,
     normalise_rgb,
     part_px_at_floor,
     resize_to_scale,
@@ -55,13 +56,21 @@ SYNTH_COMMAND = "cell synth density --out DIR --scenes N --seed S"
 
 @dataclass
 class Scene:
-    """One scene, cropped to its bin and rescaled to the network's scale."""
+    """One scene: its bin region at full resolution (for augmented crops) and at the network's scale.
+
+    Crops are warped from `source` and then downscaled with `resize_to_scale`, exactly as a frame is
+    at run time: warping the already downscaled image instead blurs it (bilinear resampling), and
+    a network trained on those soft crops over-counted the sharp frames it sees at run time by 28 %.
+    """
 
     stem: str
     part: str
+    source: np.ndarray
+    source_dots: np.ndarray
+    source_bin_box: tuple[float, float, float, float]
+    scale: float
     image: np.ndarray
     dots: np.ndarray
-    bin_box: tuple[float, float, float, float]
     count: int
     mask: np.ndarray
 
@@ -86,21 +95,30 @@ def read_manifest(data_dir: Path) -> tuple[dict[str, Any], str]:
     return json.loads(raw), hashlib.sha256(raw).hexdigest()[:16]
 
 
-def load_scene(data_dir: Path, record: dict[str, Any], margin_px: int = TRAIN_MARGIN_PX) -> Scene:
-    """Crop a scene around its bin (plus `margin_px` network pixels) at the network's scale."""
+def load_scene(
+    data_dir: Path,
+    record: dict[str, Any],
+    margin_px: int = TRAIN_MARGIN_PX,
+    target_part_px: float = TARGET_PART_PX,
+) -> Scene:
+    """Crop a scene around its bin (plus `margin_px` network pixels), at full and at network scale."""
     rgb = cv2.cvtColor(cv2.imread(str(data_dir / f"{record['stem']}_rgb.png")), cv2.COLOR_BGR2RGB)
     with np.load(data_dir / f"{record['stem']}.npz") as z:
-        dots = z["dots_uv"][z["visible"]].astype(np.float64)
+        dots = z["dots_uv"][z["visible"]].astype(np.float64).reshape(-1, 2)
     view = scene_view(record)
-    scale = TARGET_PART_PX / part_px_at_floor(record["size_m"], view)
+    scale = target_part_px / part_px_at_floor(record["size_m"], view)
     u0, v0, u1, v1 = container_roi(view, int(math.ceil(margin_px / scale)))
-    image = resize_to_scale(np.ascontiguousarray(rgb[v0:v1, u0:u1]), scale)
+    source = np.ascontiguousarray(rgb[v0:v1, u0:u1])
+    source_dots = dots - np.array([u0, v0], float)
+    image = resize_to_scale(source, scale)
     sx, sy = image.shape[1] / (u1 - u0), image.shape[0] / (v1 - v0)
-    dots_net = np.stack([(dots[:, 0] - u0 + 0.5) * sx - 0.5, (dots[:, 1] - v0 + 0.5) * sy - 0.5], 1)
+    dots_net = np.stack([(source_dots[:, 0] + 0.5) * sx - 0.5, (source_dots[:, 1] + 0.5) * sy - 0.5], 1)
     bu0, bv0, bu1, bv1 = container_roi(view, 0)
-    box = ((bu0 - u0) * sx, (bv0 - v0) * sy, (bu1 - u0) * sx, (bv1 - v0) * sy)
+    box = (float(bu0 - u0), float(bv0 - v0), float(bu1 - u0), float(bv1 - v0))
     mask = container_mask(view, (u0, v0, u1, v1), image.shape[:2])
-    return Scene(record["stem"], record["part"], image, dots_net.reshape(-1, 2), box, len(dots), mask)
+    return Scene(
+        record["stem"], record["part"], source, source_dots, box, scale, image, dots_net, len(dots), mask
+    )
 
 
 def _inside(dots: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -128,30 +146,43 @@ def _jitter_colour(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(x * 255.0, 0, 255).astype(np.uint8)
 
 
-def sample_crop(scene: Scene, crop_px: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """One augmented crop: (uint8 crop×crop×3, float32 crop×crop scaled density)."""
+def sample_crop(
+    scene: Scene, crop_px: int, rng: np.random.Generator, target_part_px: float = TARGET_PART_PX
+) -> tuple[np.ndarray, np.ndarray]:
+    """One augmented crop: (uint8 crop×crop×3, float32 crop×crop scaled density).
+
+    The rotation, zoom and mirror are applied at full resolution; the result is then downscaled to
+    the network's scale as at run time (`resize_to_scale`).
+    """
     zoom = math.exp(rng.uniform(math.log(0.8), math.log(1.25)))
     angle = rng.uniform(0.0, 360.0)
-    bu0, bv0, bu1, bv1 = scene.bin_box
+    full_px = max(crop_px, int(round(crop_px / scene.scale)))
+    bu0, bv0, bu1, bv1 = scene.source_bin_box
     if rng.random() < BACKGROUND_CROP_FRACTION:  # walls, rim and background: learn to say zero there
-        bu0, bv0, bu1, bv1 = 0.0, 0.0, float(scene.image.shape[1]), float(scene.image.shape[0])
+        bu0, bv0, bu1, bv1 = 0.0, 0.0, float(scene.source.shape[1]), float(scene.source.shape[0])
     centre = (rng.uniform(bu0, bu1), rng.uniform(bv0, bv1))
     m = cv2.getRotationMatrix2D(centre, angle, zoom)
-    m[:, 2] += np.array([crop_px / 2 - centre[0], crop_px / 2 - centre[1]])
+    m[:, 2] += np.array([full_px / 2 - centre[0], full_px / 2 - centre[1]])
     if rng.random() < 0.5:  # mirror
         m[0] = -m[0]
-        m[0, 2] += crop_px - 1
+        m[0, 2] += full_px - 1
     fill = tuple(int(c) for c in rng.integers(0, 255, 3))
-    img = cv2.warpAffine(
-        scene.image,
+    full = cv2.warpAffine(
+        scene.source,
         m,
-        (crop_px, crop_px),
+        (full_px, full_px),
         flags=cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=fill,
     )
-    dots = scene.dots @ m[:, :2].T + m[:, 2] if len(scene.dots) else scene.dots
-    density = splat_gaussians(dots, (crop_px, crop_px), NET_SIGMA_PER_SIZE * TARGET_PART_PX * zoom)
+    img = cv2.resize(
+        full, (crop_px, crop_px), interpolation=cv2.INTER_AREA if full_px > crop_px else cv2.INTER_LINEAR
+    )
+    k = crop_px / full_px
+    dots = scene.source_dots @ m[:, :2].T + m[:, 2] if len(scene.source_dots) else scene.source_dots
+    dots = (dots + 0.5) * k - 0.5
+    sigma_px = NET_SIGMA_PER_SIZE * target_part_px * zoom * k / scene.scale
+    density = splat_gaussians(dots, (crop_px, crop_px), sigma_px)
     return _jitter_colour(img, rng), density * DENSITY_SCALE
 
 
@@ -168,15 +199,16 @@ def evaluate_scenes(model: DensityModel, scenes: list[Scene]) -> list[dict[str, 
     """Per scene: GT and predicted count, density MSE (× `DENSITY_SCALE`, network resolution)."""
     out = []
     for s in scenes:
-        pred = model.predict_net(s.image)
-        gt = splat_gaussians(s.dots, s.image.shape[:2], NET_SIGMA_PER_SIZE * TARGET_PART_PX)
+        pred = model.predict_net(s.image) * s.mask
+        inside = _inside(s.dots, s.mask)
+        gt = splat_gaussians(inside, s.image.shape[:2], NET_SIGMA_PER_SIZE * model.target_part_px)
         out.append(
             {
                 "stem": s.stem,
                 "part": s.part,
-                "count_gt": s.count,
+                "count_gt": len(inside),
                 "count_pred": float(pred.sum()),
-                "mse": float(np.mean(((pred - gt) * DENSITY_SCALE) ** 2)),
+                "mse": float(np.mean(((pred - gt * s.mask) * DENSITY_SCALE)[s.mask] ** 2)),
             }
         )
     return out
@@ -210,6 +242,7 @@ class TrainSettings:
     seed: int = 0
     max_minutes: float = 18.0
     threads: int = 1
+    target_part_px: float = TARGET_PART_PX
 
 
 def train(
@@ -218,6 +251,7 @@ def train(
     settings: TrainSettings,
     *,
     device: str = "cpu",
+    init: Path | None = None,
     extra_meta: dict[str, Any] | None = None,
     on_step: Callable[[int, int, float], None] | None = None,
     on_epoch: Callable[[int, dict[str, float]], None] | None = None,
@@ -225,6 +259,8 @@ def train(
     """Train on every scene of `data_dir` (the last `val_fraction` validate) and save a checkpoint.
 
     Args:
+        init: start from this checkpoint's weights (fine-tuning); its width and target part size
+            must match `settings`.
         on_step: called with (step, total steps, loss) after every step.
         on_epoch: called with (epoch, validation summary) after every epoch.
 
@@ -240,7 +276,7 @@ def train(
     if len(records) < 2:
         raise PerceptionError(f"{data_dir}: {len(records)} scene(s); training needs at least 2")
     n_val = max(1, int(round(len(records) * settings.val_fraction)))
-    scenes = [load_scene(data_dir, r) for r in records]
+    scenes = [load_scene(data_dir, r, target_part_px=settings.target_part_px) for r in records]
     train_scenes, val_scenes = scenes[:-n_val], scenes[-n_val:]
     log.info(
         "loaded %d training and %d validation scenes in %.1f s",
@@ -251,7 +287,16 @@ def train(
 
     t_train = time.perf_counter()
     load_min = (t_train - t_start) / 60
-    net = DensityUNet(base=settings.base).to(device)
+    net = DensityUNet(base=settings.base)
+    if init is not None:
+        start = load_checkpoint(init)
+        if start.net.base != settings.base or start.target_part_px != settings.target_part_px:
+            raise PerceptionError(
+                f"--init {init}: base {start.net.base}, {start.target_part_px} px per part; this training"
+                f" uses base {settings.base}, {settings.target_part_px} px (pass the same --base/--target-px)"
+            )
+        net.load_state_dict(start.net.state_dict())
+    net = net.to(device)
     ema = copy.deepcopy(net).eval()
     for p in ema.parameters():
         p.requires_grad_(False)
@@ -277,7 +322,9 @@ def train(
         order = rng.permutation(np.repeat(np.arange(len(train_scenes)), settings.crops_per_scene))
         for b in range(steps_per_epoch):
             idx = order[b * settings.batch : (b + 1) * settings.batch]
-            crops = [sample_crop(train_scenes[i], settings.crop_px, rng) for i in idx]
+            crops = [
+                sample_crop(train_scenes[i], settings.crop_px, rng, settings.target_part_px) for i in idx
+            ]
             x = torch.from_numpy(np.stack([normalise_rgb(c[0]) for c in crops])).to(device)
             y = torch.from_numpy(np.stack([c[1] for c in crops])[:, None]).to(device)
             for g in opt.param_groups:
@@ -298,7 +345,16 @@ def train(
             if (time.perf_counter() - t_start) / 60 > settings.max_minutes:
                 stopped_early = True
                 break
-        summary = summarise(evaluate_scenes(DensityModel(copy.deepcopy(ema), {}, device), val_scenes))
+        summary = summarise(
+            evaluate_scenes(
+                DensityModel(
+                    copy.deepcopy(ema),
+                    {"target_part_px": settings.target_part_px, "image": {"crop_px": settings.crop_px}},
+                    device,
+                ),
+                val_scenes,
+            )
+        )
         summary.update(
             {"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(losses[-steps_per_epoch:]))}
         )
@@ -313,13 +369,14 @@ def train(
             break
 
     meta: dict[str, Any] = {
+        "target_part_px": settings.target_part_px,
         "parts": manifest.get("parts", []),
         "random_fraction": manifest.get("random_fraction"),
         "data_manifest_sha256_16": digest,
         "data_scenes": len(records),
         "validation_scenes": n_val,
         "image": {
-            "target_part_px": TARGET_PART_PX,
+            "target_part_px": settings.target_part_px,
             "crop_px": settings.crop_px,
             "source_wh": [manifest["nominal"]["width"], manifest["nominal"]["height"]],
         },

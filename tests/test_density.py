@@ -202,7 +202,7 @@ def test_rough_grasp_descends_into_a_heap_but_not_onto_parts_under_the_fingers()
     res = _blob_result(view, [(0.0, 0.0)], [12.0])
     depth = np.full((480, 640), 0.36 - 0.025, np.float32)  # a 25 mm high heap everywhere
     g = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036)[0]
-    assert g.tip_z_m == pytest.approx(0.025 - 0.009, abs=1e-3)  # one part size into the heap
+    assert g.tip_z_m == pytest.approx(0.025 - 0.5 * 0.009, abs=1e-3)  # half a part into the heap
     # land_on_top: parts under the landing zones too, so the tips stop on them (+0.5 mm)
     on_top = FootprintSettings(land_on_top=True)
     g = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036, settings=on_top)[0]
@@ -211,7 +211,7 @@ def test_rough_grasp_descends_into_a_heap_but_not_onto_parts_under_the_fingers()
     depth = np.full((480, 640), 0.36, np.float32)
     depth[225:256, 305:336] = 0.36 - 0.025
     g = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036, settings=on_top)[0]
-    assert g.tip_z_m == pytest.approx(0.025 - 0.009, abs=1e-3)
+    assert g.tip_z_m == pytest.approx(0.025 - 0.5 * 0.009, abs=1e-3)
 
 
 def test_empty_bin_gives_no_candidates() -> None:
@@ -257,3 +257,48 @@ def test_scene_view_matches_the_manifest(tiny_set: Path) -> None:
     view = scene_view(rec)
     assert view.inner_size_m == tuple(rec["bin_inner_size_m"])
     assert np.allclose(view.t_base_cam, rec["t_base_cam"])
+
+
+class _RedChannel(torch.nn.Module):
+    """A stand-in network whose output at a pixel is that pixel's (normalised) red value × scale."""
+
+    base, groups, head_gain = 2, 1, 1.0
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x[:, :1] * DENSITY_SCALE
+
+
+def test_tiled_inference_stitches_tiles_back_in_place() -> None:
+    rng = np.random.default_rng(3)
+    image = rng.integers(0, 255, (77, 131, 3), dtype=np.uint8)  # not a multiple of the tile
+    model = DensityModel(_RedChannel(), {"image": {"crop_px": 40}})  # type: ignore[arg-type]
+    assert model.tile_px == 40
+    tiled = model.predict_net(image)
+    expected = (image[..., 0].astype(np.float32) / 255.0 - 0.5) / 0.25
+    assert tiled.shape == image.shape[:2]
+    np.testing.assert_allclose(tiled, expected, atol=1e-5)
+
+
+def test_augmented_crops_keep_density_on_the_parts() -> None:
+    """Bright squares at the dots: after rotation, zoom, mirror and downscaling the density still sits
+    on them, and the count inside the crop is kept."""
+    from perception.train_density import Scene, sample_crop
+
+    rng = np.random.default_rng(0)
+    src = np.zeros((300, 300, 3), np.uint8)
+    dots = rng.uniform(60, 240, (30, 2))
+    for u, v in dots:
+        src[int(v) - 3 : int(v) + 4, int(u) - 3 : int(u) + 4] = 255
+    scale = 0.5
+    scene = Scene(
+        "s", "p", src, dots, (100.0, 100.0, 200.0, 200.0), scale, src[::2, ::2], dots * scale, 30,
+        np.ones((150, 150), bool),
+    )  # fmt: skip
+    for _ in range(10):
+        img, den = sample_crop(scene, 64, rng, target_part_px=TARGET_PART_PX)
+        assert den.shape == (64, 64) and img.shape == (64, 64, 3)
+        if den.sum() < 0.5 * DENSITY_SCALE:
+            continue
+        gray = img.astype(np.float32).mean(axis=2)
+        weighted = float((gray * den).sum() / den.sum())
+        assert weighted > 2.0 * float(gray.mean()), "density off the bright parts: image and dots misaligned"

@@ -108,6 +108,14 @@ def train_density(
     threads: Annotated[int, typer.Option(min=1, help="torch CPU threads (1: fastest when busy)")] = 1,
     max_minutes: Annotated[float, typer.Option(help="stop (and save) after this wall time")] = 18.0,
     base: Annotated[int, typer.Option(min=2, help="U-Net base width (channels 1-2-4-4 × base)")] = 8,
+    crop_px: Annotated[int, typer.Option(min=32, help="training crop side, network pixels")] = 64,
+    target_px: Annotated[
+        float | None,
+        typer.Option(min=3.0, help="part length the image is rescaled to, network pixels [default: 8]"),
+    ] = None,
+    init: Annotated[
+        Path | None, typer.Option(help="start from this checkpoint's weights (fine-tune it)")
+    ] = None,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Train the density U-Net; prints validation figures per epoch and saves a checkpoint with metadata."""
@@ -115,6 +123,7 @@ def train_density(
 
     import torch
 
+    from perception.density import TARGET_PART_PX
     from perception.train_density import TrainSettings, train
 
     if device not in ("cpu", "cuda"):
@@ -125,6 +134,8 @@ def train_density(
         epochs=epochs,
         crops_per_scene=crops_per_scene,
         base=base,
+        crop_px=crop_px,
+        target_part_px=TARGET_PART_PX if target_px is None else target_px,
         seed=seed,
         max_minutes=max_minutes,
         threads=threads,
@@ -143,7 +154,16 @@ def train_density(
             )
 
         extra = {"held_out": list(HELD_OUT_PARTS), "command": " ".join(["cell", *sys.argv[1:]])}
-        meta = train(data, out, settings, device=device, on_step=on_step, on_epoch=on_epoch, extra_meta=extra)
+        meta = train(
+            data,
+            out,
+            settings,
+            device=device,
+            init=init,
+            on_step=on_step,
+            on_epoch=on_epoch,
+            extra_meta=extra,
+        )
     console.print(f"saved {out} after {meta['steps']} steps in {meta['train_wall_s'] / 60:.1f} min")
 
 
@@ -187,9 +207,12 @@ def run_rough_grabs(
     piles: int,
     per_pile: int,
     seed: int,
+    rough: str = "density",
     on_grab: Callable[[dict], None] | None = None,
 ) -> dict:
-    """Rough grabs in the sim cell at the density estimator's candidates; parts held counted from truth.
+    """Rough grabs in the sim cell at the rough estimator's candidates; parts held counted from truth.
+
+    `rough`: "density" (the U-Net checkpoint `model_path`) or "depth" (the heuristic, for comparison).
 
     Each pile is a fresh settled bin (`reset_bin`); its top `per_pile` candidates are each grabbed
     from the same saved state, so a pile's grabs are independent.
@@ -200,7 +223,10 @@ def run_rough_grabs(
 
     from cell.errors import CellError, DeviceError, SafetyLimitError
     from cell.factory import build_cell
-    from cell.motions import MotionRunner, RunState, Speeds, grasp_steps
+    from cell.geometry import yaw_of_pose
+    from cell.hal import Pose
+    from cell.motions import MotionRunner, RunState, Speeds, rough_grab_steps, transfer_to
+    from cell.runner import make_rough_estimator
     from perception.rough_density import DensityRoughEstimator
     from perception.views import view_of
 
@@ -211,10 +237,14 @@ def run_rough_grabs(
     world = cell.world
     if world is None:
         raise CellError(f"{config_path}: rough grabs need the sim backend for every device")
-    est = DensityRoughEstimator.from_checkpoint(
-        model_path,
-        finger_thickness_m=cfg.gripper.finger_thickness_m,
-        finger_width_m=cfg.gripper.finger_width_m,
+    est = (
+        DensityRoughEstimator.from_checkpoint(
+            model_path,
+            finger_thickness_m=cfg.gripper.finger_thickness_m,
+            finger_width_m=cfg.gripper.finger_width_m,
+        )
+        if rough == "density"
+        else make_rough_estimator(cell, rough)
     )
     spec = cell.library[part]
     cam = cfg.cameras["bin_camera"]
@@ -224,7 +254,15 @@ def run_rough_grabs(
     cell.connect()
     try:
         speeds = Speeds.from_cell(cell, 1.0)
+        clear = Pose.from_list(cam.clear_pose_in_base or cfg.geometry.home_pose)
         for pile in range(piles):
+            # Out of the camera's view first, as the tree's SenseBin does: the last grab left the
+            # gripper over the bin (frames with it in view had hidden the pile, and the run ended
+            # early with "no candidates").
+            clearing = MotionRunner(cell, transfer_to(cell, clear.x, clear.y, yaw_of_pose(clear), speeds))
+            clearing.start()
+            while clearing.poll() is RunState.RUNNING:
+                cell.clock.advance(cfg.sim.tick_s)
             world.reset_bin(part, count, seed + pile)
             base = world.save_state()
             frame = cell.cameras["bin_camera"].capture()
@@ -235,19 +273,12 @@ def run_rough_grabs(
                 open_aperture_m=g.max_aperture_m,
                 max_candidates=per_pile,
             )
-            predicted = est.last_result.count if est.last_result is not None else float("nan")
+            last = getattr(est, "last_result", None)
+            predicted = last.count if last is not None else float("nan")
             for rank, cand in enumerate(cands):
                 world.restore_state(base)
-                steps = grasp_steps(
-                    cell,
-                    cand.x_m,
-                    cand.y_m,
-                    cand.yaw_rad,
-                    grasp_z_m=cand.tip_z_m,
-                    open_pressure_kpa=g.pressure_for_aperture(g.max_aperture_m),
-                    close_pressure_kpa=g.pressure_for_aperture(g.min_aperture_m),
-                    speeds=speeds,
-                    label="rough",
+                steps = rough_grab_steps(
+                    cell, cand, part_size_m=spec.size_m, open_aperture_m=g.max_aperture_m, speeds=speeds
                 )
                 runner = MotionRunner(cell, steps, name="rough grab")
                 runner.start()
@@ -284,6 +315,7 @@ def run_rough_grabs(
     held = np.array([r["held"] for r in grabs], float)
     first = np.array([r["held"] for r in grabs if r["rank"] == 0], float)
     return {
+        "rough": rough,
         "part": part,
         "bin_count": count,
         "piles": piles,
@@ -308,9 +340,14 @@ def eval_density_grabs(
     per_pile: Annotated[int, typer.Option(min=1, help="candidates grabbed per pile (best first)")] = 4,
     seed: Annotated[int, typer.Option()] = 0,
     config: Annotated[Path, typer.Option(help="sim cell config")] = Path("config/sim.yaml"),
+    rough: Annotated[
+        str, typer.Option(help="density (the --model U-Net) or depth (the heuristic, to compare)")
+    ] = "density",
     as_json: Annotated[bool, typer.Option("--json", help="print the figures as JSON on stdout")] = False,
 ) -> None:
-    """Rough grabs in the sim cell at the density candidates: distribution of parts held."""
+    """Rough grabs in the sim cell at the rough estimator's candidates: distribution of parts held."""
+    if rough not in ("density", "depth"):
+        raise ConfigError(f"--rough: '{rough}'; allowed: density, depth")
     with _progress() as bar:
         task = bar.add_task("rough grabs", total=piles * per_pile)
         result = run_rough_grabs(
@@ -321,6 +358,7 @@ def eval_density_grabs(
             piles=piles,
             per_pile=per_pile,
             seed=seed,
+            rough=rough,
             on_grab=lambda r: bar.advance(task, 1),
         )
     if as_json:
