@@ -28,7 +28,7 @@ full-frame label image.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -462,8 +462,10 @@ def segment(
     blob_boxes = ndimage.find_objects(blobs)
     lab, multi_seed_blobs = _assign(markers, dist, fg, blobs, blob_boxes, seeded_at)
 
+    # What the merge measured of the final labels of the blobs it looked at (blob-box crops).
+    merged: dict[int, tuple[tuple[slice, slice], _Measure]] = {}
     if classifier is not None:
-        _merge_by_library(lab, blobs, h, view, classifier, blob_boxes, multi_seed_blobs.tolist())
+        _merge_by_library(lab, blobs, h, view, classifier, blob_boxes, multi_seed_blobs.tolist(), merged)
 
     # Pieces first (an unrecognised blob may split into several), then the label image, then
     # the instances: whether another part covers a piece's edge needs its neighbours' labels.
@@ -477,7 +479,13 @@ def segment(
         area = int(sub.sum())
         if area < min_area_px:
             continue
-        measure = _measure(sub, sl, h, view)
+        known = merged.get(seed)
+        if known is None:
+            measure = _measure(sub, sl, h, view)
+        else:  # the same pixels, measured in the blob's box: only the contour's origin moves
+            blob_sl, measure = known
+            shift = (blob_sl[1].start - sl[1].start, blob_sl[0].start - sl[0].start)
+            measure = replace(measure, contour_px=measure.contour_px + np.array(shift, np.int32))
         plain = classifier.classify(measure.desc) if classifier is not None else None
         if plain is not None and plain.part_type is None and area >= 2 * min_area_px:
             split = _split_by_library(sub, sl, h, view, classifier, min_area_px)
@@ -518,10 +526,14 @@ def _merge_by_library(
     classifier: PartClassifier,
     boxes: list[tuple[slice, slice] | None] | None = None,
     multi: list[int] | None = None,
+    measures: dict[int, tuple[tuple[slice, slice], _Measure]] | None = None,
 ) -> None:
     """Merge (in place) touching seeds of one blob when their union matches a part well and
     better than the two pieces do together: a bolt's head stands higher than its shank, a step
-    the segmentation cuts at (the shank alone looks like a screw, the head like a nut on its side)."""
+    the segmentation cuts at (the shank alone looks like a screw, the head like a nut on its side).
+
+    `measures`, when given, receives for each label left in those blobs its blob's box and the
+    `_measure` of its final pixels in that box."""
     if multi is None:  # the blobs of several labels
         seeded = lab > 0
         stride = int(lab.max()) + 1
@@ -534,11 +546,12 @@ def _merge_by_library(
         boxes = ndimage.find_objects(blobs)
     kernel = np.ones((3, 3), np.uint8)
 
-    def fit(mask: np.ndarray, sl: tuple[slice, slice]) -> tuple[float, float]:
-        """Squared distance to the best common pose (inf when no part matches), and the top."""
+    def fit(mask: np.ndarray, sl: tuple[slice, slice]) -> tuple[float, float, _Measure]:
+        """Squared distance to the best common pose (inf when no part matches), the top, and
+        the measure."""
         measure = _measure(mask, sl, h_crop, view)
         match = classifier.classify(measure.desc, common_only=True)
-        return (match.distance2 if match.part_type is not None else math.inf), measure.height_m
+        return (match.distance2 if match.part_type is not None else math.inf), measure.height_m, measure
 
     for b in multi:
         sl = boxes[int(b) - 1]
@@ -549,21 +562,26 @@ def _merge_by_library(
         fits = {v: fit(masks[v], sl) for v in seeds}
         d2 = {v: f[0] for v, f in fits.items()}
         top = {v: f[1] for v, f in fits.items()}
+        measured = {v: f[2] for v, f in fits.items()}
         if len(seeds) > 2 and any(math.isinf(d2[v]) for v in seeds):
             # A part cut into several pieces (a bolt's head split in two, plus its shank).
             steps_m = max(top.values()) - min(top.values())
-            if steps_m <= _MAX_MERGE_STEP_M and fit(in_blob, sl)[0] <= _SPLIT_MAX_D2:
-                sub[in_blob] = seeds[0]
-                continue
+            if steps_m <= _MAX_MERGE_STEP_M:
+                whole_d2, _, whole = fit(in_blob, sl)
+                if whole_d2 <= _SPLIT_MAX_D2:
+                    sub[in_blob] = seeds[0]
+                    if measures is not None:
+                        measures[seeds[0]] = (sl, whole)
+                    continue
         # Best merge first (the largest gain over the pieces apart), until none gains.
         while len(seeds) > 1:
-            best: tuple[float, int, int, float, float] | None = None
+            best: tuple[float, int, int, float, float, _Measure] | None = None
             for a, c in [(a, c) for i, a in enumerate(seeds) for c in seeds[i + 1 :]]:
                 if abs(top[a] - top[c]) > _MAX_MERGE_STEP_M:
                     continue
                 if not (cv2.dilate(masks[a].view(np.uint8), kernel).view(bool) & masks[c]).any():
                     continue
-                union, union_top = fit(masks[a] | masks[c], sl)
+                union, union_top, union_measure = fit(masks[a] | masks[c], sl)
                 if math.isinf(d2[a] + d2[c]) and abs(top[a] - top[c]) <= _SAME_TOP_M and math.isinf(union):
                     # Two unrecognised fragments at one height: pieces of one part (a bolt's
                     # head cut in two) before they join what completes them.
@@ -573,13 +591,15 @@ def _merge_by_library(
                     if union > _SPLIT_MAX_D2:
                         continue
                 if gain > 0 and (best is None or gain > best[0]):
-                    best = (gain, a, c, union, union_top)
+                    best = (gain, a, c, union, union_top, union_measure)
             if best is None:
                 break
-            _, a, c, d2[a], top[a] = best
+            _, a, c, d2[a], top[a], measured[a] = best
             sub[masks[c]] = a
             masks[a] = masks[a] | masks.pop(c)
             seeds.remove(c)
+        if measures is not None:
+            measures.update((v, (sl, measured[v])) for v in seeds)
 
 
 def _split_by_library(
