@@ -378,24 +378,25 @@ def _grasp_instance(
         Drawn in the footprints' bounding box only (a shift by whole pixels rasterises the
         same), unless `whole`: then the canvas holds exactly the footprints afterwards."""
         # round() rounds half to even, as np.rint.
-        fixed = [[(round((u - ox) * _SUBPIXEL), round((v - oy) * _SUBPIXEL)) for u, v in f] for f in fingers]
+        us = [round((u - ox) * _SUBPIXEL) for f in fingers for u, _ in f]
+        vs = [round((v - oy) * _SUBPIXEL) for f in fingers for _, v in f]
         if whole:
             bx0 = by0 = 0
             by1, bx1 = canvas.shape
         else:
-            us = [u for f in fixed for u, _ in f]
-            vs = [v for f in fixed for _, v in f]
             bx0, by0 = max((min(us) >> _SUBPIXEL_BITS) - 1, 0), max((min(vs) >> _SUBPIXEL_BITS) - 1, 0)
             bx1, by1 = (max(us) >> _SUBPIXEL_BITS) + 2, (max(vs) >> _SUBPIXEL_BITS) + 2
-            sx, sy = bx0 << _SUBPIXEL_BITS, by0 << _SUBPIXEL_BITS
-            fixed = [[(u - sx, v - sy) for u, v in f] for f in fixed]
             if not codes[by0:by1, bx0:bx1].any():
                 return 0  # nothing under the footprints' bounding box at all
         sub = canvas[by0:by1, bx0:bx1]
         if sub.size == 0:
             return 0
         sub.fill(0)
-        cv2.fillPoly(sub, np.array(fixed, np.int32), 1, cv2.LINE_8, _SUBPIXEL_BITS)
+        # fillPoly adds the offset (in the points' fixed-point units) before rasterising: the
+        # same integers as shifting every vertex by the box's corner.
+        pts = np.array(list(zip(us, vs, strict=True)), np.int32).reshape(len(fingers), -1, 2)
+        offset = (-(bx0 << _SUBPIXEL_BITS), -(by0 << _SUBPIXEL_BITS))
+        cv2.fillPoly(sub, pts, 1, cv2.LINE_8, _SUBPIXEL_BITS, offset)
         return int(np.bitwise_or.reduce(codes[by0:by1, bx0:bx1][sub.view(bool)], initial=0))
 
     clearance_m = np.zeros(n_cand)
@@ -404,6 +405,7 @@ def _grasp_instance(
     chunks = ((0, 1),) if base_reason != "ok" else ((0, 1), (1, 5), (5, n_cand))
     max_aperture_m = gripper.max_aperture_m
     k = 0
+    tried: tuple[int, list[list[tuple[float, float]]]] | None = None
     for start, stop in chunks:
         stop = min(stop, n_cand)
         if stop <= start:
@@ -422,7 +424,8 @@ def _grasp_instance(
             clear_j = float(clearance_m[j])
             if clear_j < params.min_open_clearance_m:
                 continue
-            bits[j] = under(fingers_at(j, max(clear_j, 0.0) / m_per_px + thickness_px, 0.0))
+            tried = (j, fingers_at(j, max(clear_j, 0.0) / m_per_px + thickness_px, 0.0))
+            bits[j] = under(tried[1])
             if bits[j] == 0:
                 k, found = j, True
                 break
@@ -432,7 +435,8 @@ def _grasp_instance(
     band_m_k = (band_hi[k] - band_lo[k]) * m_per_px
     clearance_k = max(float(clearance_m[k]), 0.0)
     reach = clearance_k / m_per_px + thickness_px
-    fingers = fingers_at(k, reach, 0.0)
+    # The loop drew candidate k with this reach when it tested it last.
+    fingers = tried[1] if tried is not None and tried[0] == k else fingers_at(k, reach, 0.0)
     fingers_px = np.array(fingers)
     if base_reason != "ok":
         reason = base_reason
