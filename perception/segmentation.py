@@ -472,7 +472,7 @@ def segment(
     pieces: list[tuple[tuple[slice, slice], np.ndarray, _Measure]] = []
     # The match without occlusion of each unsplit piece, which `_describe` reuses.
     plain_matches: dict[int, TypeMatch | None] = {}
-    for seed, sl in enumerate(ndimage.find_objects(lab), start=1):
+    for seed, sl in enumerate(_label_boxes(lab, blobs, blob_boxes, multi_seed_blobs), start=1):
         if sl is None:
             continue
         sub = lab[sl] == seed
@@ -516,6 +516,39 @@ def segment(
         for idx, (sl, sub, measure) in enumerate(pieces)
     ]
     return Segmentation(labels_full, instances, full_h, cache.region, cache.bbox)
+
+
+def _label_boxes(
+    lab: np.ndarray, blobs: np.ndarray, blob_boxes: list[tuple[slice, slice] | None], multi: np.ndarray
+) -> list[tuple[slice, slice] | None]:
+    """`ndimage.find_objects(lab)` from the blobs' boxes: a blob of one seed is that label's
+    box; the labels of the blobs of several seeds are boxed in their blob's box only (`lab` is
+    `_assign`'s, merged in those blobs). Falls back to the full scan if a label is in two blobs."""
+    n = int(lab.max())
+    boxes: list[tuple[slice, slice] | None] = [None] * n
+    multi_set = set(multi.tolist())
+    for b, sl in enumerate(blob_boxes, start=1):
+        if sl is None or b in multi_set:
+            continue
+        label = int(lab[sl][blobs[sl] == b][0])
+        if label <= 0 or boxes[label - 1] is not None:
+            return ndimage.find_objects(lab, max_label=n)
+        boxes[label - 1] = sl
+    for b in multi_set:
+        sl = blob_boxes[b - 1]
+        assert sl is not None
+        inner = ndimage.find_objects(np.where(blobs[sl] == b, lab[sl], 0), max_label=n)
+        oy, ox = sl[0].start, sl[1].start
+        for i, box in enumerate(inner):
+            if box is None:
+                continue
+            if boxes[i] is not None:
+                return ndimage.find_objects(lab, max_label=n)
+            boxes[i] = (
+                slice(box[0].start + oy, box[0].stop + oy),
+                slice(box[1].start + ox, box[1].stop + ox),
+            )
+    return boxes
 
 
 def _merge_by_library(
