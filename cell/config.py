@@ -235,6 +235,11 @@ class TaskConfig(_Model):
     max_rough_grabs: int = Field(default=3, ge=1, le=20)
     singulation_budget: int = Field(default=8, ge=0, le=100)
     max_fine_attempts: int = Field(default=4, ge=1, le=50)
+    rough_estimator: Literal["depth", "density"] = Field(
+        default="depth",
+        description="rough-grasp estimator that `--rough auto` runs: the depth heuristic or the"
+        " density U-Net named by models.density",
+    )
     rough_open_part_sizes: float | None = Field(
         default=None,
         gt=0.0,

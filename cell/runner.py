@@ -206,11 +206,7 @@ class CellRun:
         part_name = options.part or cfg.sim.bin_part
         rough = options.rough
         if rough == "auto":
-            rough = (
-                "density"
-                if "density" in cfg.models and loaded.resolve(cfg.models["density"]).exists()
-                else "depth"
-            )
+            rough = cfg.task.rough_estimator
         self.rough_name = rough
         self.ctx = CycleContext(
             cell=self.cell,

@@ -26,6 +26,11 @@ geometry:
   # Out of both cameras' views: the arm waits here while a camera looks.
   home_pose: [0.33, 0.08, 0.20, 3.14159265, 0.0, 0.0]
 
+# The rough stage's density U-Net (docs/density.md; paths relative to the top config file).
+# `cell run --rough density` runs it; `--rough auto` (the default) runs task.rough_estimator.
+models:
+  density: ../models/density.pt
+
 cameras:
   # Overhead D415-like cameras looking straight down (optical z = base -z, image u = base +x,
   # image v = base -y).
@@ -83,5 +88,9 @@ task:
   max_rough_grabs: 3
   singulation_budget: 8
   max_fine_attempts: 4
+  # depth (the heuristic) or density (the U-Net of models.density). The depth heuristic is the
+  # default: in the sim its rough grabs came back empty 1 % of the time against the U-Net's 9 %
+  # (3 % protective stops), docs/density.md.
+  rough_estimator: depth
 
 parts_dir: parts

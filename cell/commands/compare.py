@@ -124,13 +124,8 @@ def compare(
 
     loaded = load_config(config)
     library = set(load_library(loaded.resolve(loaded.config.parts_dir)))
-    models = loaded.config.models
-    # Resolved once here (as CellRun resolves it), so a model landing mid-run cannot mix estimators.
-    rough_name = rough.value
-    if rough is Rough.auto:
-        rough_name = (
-            "density" if "density" in models and loaded.resolve(models["density"]).exists() else "depth"
-        )
+    # Resolved once here (as CellRun resolves it), so every trial runs the same estimator.
+    rough_name = loaded.config.task.rough_estimator if rough is Rough.auto else rough.value
     protocol = Protocol(
         parts=_parts(parts, quick, library),
         trials=1 if quick else trials,

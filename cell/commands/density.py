@@ -259,10 +259,17 @@ def run_rough_grabs(
             # Out of the camera's view first, as the tree's SenseBin does: the last grab left the
             # gripper over the bin (frames with it in view had hidden the pile, and the run ended
             # early with "no candidates").
-            clearing = MotionRunner(cell, transfer_to(cell, clear.x, clear.y, yaw_of_pose(clear), speeds))
-            clearing.start()
-            while clearing.poll() is RunState.RUNNING:
-                cell.clock.advance(cfg.sim.tick_s)
+            for attempt in range(3):
+                clearing = MotionRunner(cell, transfer_to(cell, clear.x, clear.y, yaw_of_pose(clear), speeds))
+                try:
+                    clearing.start()
+                    while clearing.poll() is RunState.RUNNING:
+                        cell.clock.advance(cfg.sim.tick_s)
+                    break
+                except (DeviceError, SafetyLimitError) as exc:
+                    # Leaving the pile after a stopped grab can stop again: unlock and try again.
+                    log.warning("clearing the view, try %d: %s", attempt + 1, exc)
+                    cell.arm.inner.unlock_protective_stop()  # type: ignore[attr-defined]
             world.reset_bin(part, count, seed + pile)
             base = world.save_state()
             frame = cell.cameras["bin_camera"].capture()

@@ -78,7 +78,9 @@ def run(
     speed: Annotated[
         float, typer.Option(min=0.01, max=1.0, help="robot speed fraction, as on the UR pendant")
     ] = 1.0,
-    rough: Annotated[Rough, typer.Option(help="rough-grasp estimator")] = Rough.auto,
+    rough: Annotated[
+        Rough, typer.Option(help="rough-grasp estimator (auto: the config's task.rough_estimator)")
+    ] = Rough.auto,
     log_dir: Annotated[Path | None, typer.Option(help="write ticks.jsonl and cycles.jsonl here")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object on stdout")] = False,
     resume: Annotated[
