@@ -503,6 +503,11 @@ class ChooseSingulation(CellBehaviour):
     load — a new one when the tray's singulation count is back at 0 — so a push that changed
     nothing is not repeated; when every cluster left has had its useless pushes, the tree gives
     up on the load (reflow) instead of pushing again.
+
+    A lone part the detector finds no grasp for gets one push (`lone_tries=1`): in the cell it is
+    usually against a wall or in an odd pose, and giving it up at once sent the whole load back to
+    the bin (in the Table II protocol at 100 % speed, 2 of 40 trials gave up after 3 rough grabs
+    of 1–2 parts with no push; both succeeded with one push allowed).
     """
 
     def __init__(self, name: str) -> None:
@@ -521,7 +526,7 @@ class ChooseSingulation(CellBehaviour):
         geom = GripperGeom.from_config(ctx.cell.config.gripper)
         tray = ctx.cell.config.geometry.manipulation_tray
         if self._history is None or int(self.get(keys.TRAY_SINGULATIONS)) == 0:
-            self._history = PushHistory()
+            self._history = PushHistory(lone_tries=1)
         try:
             push = plan(ctx.singulation_method, centres, radii, tray, geom, ctx.rng, history=self._history)
         except CellError as exc:
