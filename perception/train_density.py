@@ -230,17 +230,17 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, float]:
 
 @dataclass(frozen=True)
 class TrainSettings:
-    epochs: int = 60
+    epochs: int = 200
     crops_per_scene: int = 2
     batch: int = 8
-    crop_px: int = 64
+    crop_px: int = 80
     lr: float = 2e-3
     weight_decay: float = 1e-4
     ema_decay: float = 0.995
     base: int = 8
     val_fraction: float = 0.1
     seed: int = 0
-    max_minutes: float = 18.0
+    max_minutes: float = 25.0
     threads: int = 1
     target_part_px: float = TARGET_PART_PX
 

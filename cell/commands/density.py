@@ -102,13 +102,13 @@ def synth_density(
 def train_density(
     data: Annotated[Path, typer.Option(help="folder written by `cell synth density`")],
     out: Annotated[Path, typer.Option(help="checkpoint to write")] = DEFAULT_MODEL,
-    epochs: Annotated[int, typer.Option(min=1, help="passes over the training scenes")] = 60,
+    epochs: Annotated[int, typer.Option(min=1, help="passes over the training scenes")] = 200,
     crops_per_scene: Annotated[int, typer.Option(min=1, help="augmented crops per scene and epoch")] = 2,
     device: Annotated[str, typer.Option(help="cpu or cuda")] = "cpu",
     threads: Annotated[int, typer.Option(min=1, help="torch CPU threads (1: fastest when busy)")] = 1,
-    max_minutes: Annotated[float, typer.Option(help="stop (and save) after this wall time")] = 18.0,
+    max_minutes: Annotated[float, typer.Option(help="stop (and save) after this wall time")] = 25.0,
     base: Annotated[int, typer.Option(min=2, help="U-Net base width (channels 1-2-4-4 × base)")] = 8,
-    crop_px: Annotated[int, typer.Option(min=32, help="training crop side, network pixels")] = 64,
+    crop_px: Annotated[int, typer.Option(min=32, help="training crop side, network pixels")] = 80,
     target_px: Annotated[
         float | None,
         typer.Option(min=3.0, help="part length the image is rescaled to, network pixels [default: 8]"),
