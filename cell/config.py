@@ -240,13 +240,6 @@ class TaskConfig(_Model):
         description="rough-grasp estimator that `--rough auto` runs: the depth heuristic or the"
         " density U-Net named by models.density",
     )
-    rough_open_part_sizes: float | None = Field(
-        default=None,
-        gt=0.0,
-        le=50.0,
-        description="rough grab: open the fingers this many part lengths apart (capped at the gripper's"
-        " widest); unset: open fully",
-    )
 
 
 class CellConfig(_Model):

@@ -216,7 +216,6 @@ class CellRun:
             views=container_views(self.cell),
             rng=np.random.default_rng(options.seed),
             target_count=cfg.task.target_count,
-            rough_open_part_sizes=cfg.task.rough_open_part_sizes,
         )
         self.root = build_tree(
             options.strategy,

@@ -283,7 +283,7 @@ class EstimateRoughGrasp(CellBehaviour):
                 frame,
                 ctx.views["bin"],
                 part_size_m=ctx.part.size_m,
-                open_aperture_m=ctx.rough_aperture_m,
+                open_aperture_m=ctx.cell.gripper.max_aperture_m,
             )
         except CellError as exc:
             return self.fail(str(exc))
@@ -312,7 +312,7 @@ class RoughGrab(MotionBehaviour):
             self.ctx.cell,
             cand,
             part_size_m=self.ctx.part.size_m,
-            open_aperture_m=self.ctx.rough_aperture_m,
+            open_aperture_m=self.ctx.cell.gripper.max_aperture_m,
             speeds=self.ctx.speeds,
         )
 

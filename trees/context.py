@@ -26,7 +26,6 @@ class CycleContext:
         rng: seeded randomness (Algorithm 1 samples a cluster).
         target_count: parts to place per cycle.
         singulation_method: policy ChooseSingulation uses (default Algorithm 1).
-        rough_open_part_sizes: rough-grab opening in part lengths (None: fully open).
     """
 
     cell: Cell
@@ -38,16 +37,6 @@ class CycleContext:
     target_count: int = 1
     singulation_method: str = "algorithm1"
     stats: dict[str, float] = field(default_factory=dict)
-
-    rough_open_part_sizes: float | None = None
-
-    @property
-    def rough_aperture_m(self) -> float:
-        """How far the fingers open for a rough grab: fewer parts per grab with a narrower gap."""
-        g = self.cell.gripper
-        if self.rough_open_part_sizes is None:
-            return g.max_aperture_m
-        return min(g.max_aperture_m, max(self.rough_open_part_sizes * self.part.size_m, 0.0))
 
     @property
     def library(self) -> dict[str, PartSpec]:
