@@ -212,10 +212,9 @@ def rough_grab_steps(
     grasp: RoughGrasp,
     *,
     part_size_m: float,
-    open_aperture_m: float,
     speeds: Speeds,
 ) -> list[Step]:
-    """A rough grab: open to `open_aperture_m`, descend into the pile at `grasp`, close fully, lift.
+    """A rough grab: open fully, descend into the pile at `grasp`, close fully, lift.
 
     The slow descent starts three part lengths higher than a fine pick's: the open fingers' landing
     zones may sit over taller parts of the heap than the grasp point itself."""
@@ -226,7 +225,7 @@ def rough_grab_steps(
         grasp.y_m,
         grasp.yaw_rad,
         grasp_z_m=grasp.tip_z_m,
-        open_pressure_kpa=g.pressure_for_aperture(open_aperture_m),
+        open_pressure_kpa=g.pressure_for_aperture(g.max_aperture_m),
         close_pressure_kpa=g.pressure_for_aperture(g.min_aperture_m),
         speeds=speeds,
         label="rough",

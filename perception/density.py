@@ -234,7 +234,7 @@ class DensityModel:
     @property
     def tile_px(self) -> int:
         """Side of the tiles inference runs on: the training crop's (0: the whole image at once)."""
-        return int(self.meta.get("image", {}).get("crop_px", 0)) if self.meta.get("tiled", True) else 0
+        return int(self.meta.get("image", {}).get("crop_px", 0))
 
     def predict_net(self, rgb_net_u8: np.ndarray) -> np.ndarray:
         """Counts per pixel for an image already at the network's (size-normalised) scale.

@@ -1,9 +1,10 @@
 """Training and evaluation of the density U-Net on scenes from `sim_backend.synth_density`.
 
-Each scene's bin region is cropped and rescaled once (its part `TARGET_PART_PX` long), then every
-step samples crops with a random affine (any rotation, scale 0.8–1.25, flips), colour jitter,
-gamma, blur and Gaussian noise (paper §III-B); the GT density is re-splatted from the
-transformed dots with σ scaled alike, so the count is exact under every augmentation.
+Each scene's bin region is cropped once at full resolution. Every step cuts crops from it with a
+random affine (any rotation, scale 0.8–1.25, flips), downscales them until the part is
+`TARGET_PART_PX` long exactly as a run-time frame is downscaled, then adds colour jitter, gamma,
+blur and Gaussian noise (paper §III-B); the GT density is re-splatted from the transformed dots
+with σ scaled alike, so the count is exact under every augmentation.
 
 Loss: eq. 2's per-pixel MSE on `DENSITY_SCALE` × density, plus `COUNT_WEIGHT` × the squared
 relative count error of each crop (counts are what the rough stage uses). The saved weights are
@@ -208,7 +209,7 @@ def evaluate_scenes(model: DensityModel, scenes: list[Scene]) -> list[dict[str, 
                 "part": s.part,
                 "count_gt": len(inside),
                 "count_pred": float(pred.sum()),
-                "mse": float(np.mean(((pred - gt * s.mask) * DENSITY_SCALE)[s.mask] ** 2)),
+                "mse": float(np.mean(((pred - gt) * DENSITY_SCALE)[s.mask] ** 2)),
             }
         )
     return out

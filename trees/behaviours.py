@@ -312,7 +312,6 @@ class RoughGrab(MotionBehaviour):
             self.ctx.cell,
             cand,
             part_size_m=self.ctx.part.size_m,
-            open_aperture_m=self.ctx.cell.gripper.max_aperture_m,
             speeds=self.ctx.speeds,
         )
 

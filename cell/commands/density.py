@@ -284,9 +284,7 @@ def run_rough_grabs(
             predicted = last.count if last is not None else float("nan")
             for rank, cand in enumerate(cands):
                 world.restore_state(base)
-                steps = rough_grab_steps(
-                    cell, cand, part_size_m=spec.size_m, open_aperture_m=g.max_aperture_m, speeds=speeds
-                )
+                steps = rough_grab_steps(cell, cand, part_size_m=spec.size_m, speeds=speeds)
                 runner = MotionRunner(cell, steps, name="rough grab")
                 runner.start()
                 t0 = cell.clock.now_s()
