@@ -166,6 +166,12 @@ class SimPhysics(_Model):
     noslip_iterations: int = Field(default=5, ge=0, le=50)
     sleep_tolerance: float = Field(default=1e-2, gt=0.0, le=1.0)
     settle_max_s: float = Field(default=3.0, gt=0.0, le=30.0)
+    part_rotation_damping_tau_s: float = Field(
+        default=0.02,
+        gt=0.0,
+        le=10.0,
+        description="time constant of a free part's spin damping (sim_backend.mjcf_parts.part_body)",
+    )
 
 
 class SimGripperTruth(_Model):

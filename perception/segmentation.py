@@ -50,8 +50,9 @@ _SPLIT_MAX_D2 = 4.0
 _OCCLUDER_ABOVE_M = 0.001
 _MIN_OCCLUDER_PX = 4
 # Pieces whose tops differ more than this are never merged into one part: the library's largest
-# step within one part is a bolt's head over its shank (1.5 mm); a nut lying on a washer is two.
-_MAX_MERGE_STEP_M = 0.002
+# step within one part is a bolt's head over its shank (1.5 mm propped level, ~2.1 mm measured
+# on a settled bolt, whose shank tilts down to the floor); a nut lying on a washer is two.
+_MAX_MERGE_STEP_M = 0.0025
 _SAME_TOP_M = 0.0008
 # Pixels this close to a wall see the wall's foot (half a pixel of it reads ~1 mm high).
 _RIM_M = 0.001

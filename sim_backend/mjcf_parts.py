@@ -26,6 +26,15 @@ def part_assets(spec: PartSpec) -> str:
     return "\n".join(out)
 
 
+# A free part's joint damping (N·m·s per rad, N·s per m) and armature (kg·m²). Both are
+# 10²–10³× a gram part's rotational inertia, so a part in the bin or in the fingers barely
+# turns: that stands in for the soft fingers' compliance the rigid finger boxes lack (rough
+# grabs hold 3.3 M5 nuts with it, 0.25 with physical values). On the trays the world swaps in
+# physical values (`SimWorld._update_part_damping`), or tipping parts freeze mid-fall.
+PART_DAMPING = 5e-4
+PART_ARMATURE = 1e-6
+
+
 def part_body(
     spec: PartSpec,
     body_name: str,
@@ -54,7 +63,7 @@ def part_body(
     izz = spec.mass_kg / 12.0 * (e[0] ** 2 + e[1] ** 2)
     return (
         f'<body name="{body_name}" pos="{_fmt(pos_m)}" quat="{_fmt(quat_wxyz)}" sleep="{sleep}">'
-        f'<joint name="{body_name}_free" type="free" damping="0.0005" armature="1e-6"/>'
+        f'<joint name="{body_name}_free" type="free" damping="{PART_DAMPING}" armature="{PART_ARMATURE}"/>'
         f'<inertial pos="0 0 0" mass="{spec.mass_kg:.6g}" diaginertia="{ixx:.4g} {iyy:.4g} {izz:.4g}"/>'
         + "".join(geoms)
         + "</body>"

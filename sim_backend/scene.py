@@ -33,8 +33,9 @@ PARK_Z_M = -2.0
 PARK_SPACING_M = 0.06
 GROUND_Z_M = -0.005
 # Thick floors: a part pressed by the gripper sinks into a soft (default solref) contact and
-# tunnelled through a 5 mm slab in a rough grab.
-BIN_FLOOR_M = 0.02
+# tunnelled through a 5 mm slab in a rough grab; under a 300-part pour thin washers were pushed
+# through a 20 mm one (a box pushes a part out through its nearer face).
+BIN_FLOOR_M = 0.1
 TRAY_FLOOR_M = 0.01
 CARRIAGE_MASS_KG = 0.5
 FINGER_MASS_KG = 0.005

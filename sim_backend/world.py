@@ -26,6 +26,7 @@ from cell.geometry import pose_from_xyz_yaw, wrap_angle, yaw_of_pose
 from cell.hal import Pose
 from cell.parts import PartSpec, part_from_library
 from sim_backend import truth
+from sim_backend.mjcf_parts import PART_ARMATURE, PART_DAMPING
 from sim_backend.scene import SceneLayout, build_mjcf, flat_rotation, part_frame_extents_m, quat_from_matrix
 
 log = logging.getLogger(__name__)
@@ -44,6 +45,14 @@ PSTOP_AFTER_S = 0.02
 BIG_ISLAND_DOF = 180
 SMALL_ISLAND_DOF = 120
 BIG_ISLAND_ITERATIONS = 50
+# Parts on a tray get physical damping, elsewhere the model's heavy one
+# (`SimWorld._update_part_damping`), checked every this many steps (10 ms).
+DAMPING_CHECK_STEPS = 5
+TRAY_PHYSICS_BAND_M = 0.05
+# With no armature, MuJoCo's solver let gram parts tunnel through floors (17–36 of 150 washers
+# poured with these values in the bin too); 3× the smallest inertia did not (a part then turns
+# 4× slower under the same torque, which still lets a tipping washer fall flat).
+TRAY_ARMATURE_PER_INERTIA = 3.0
 
 
 # --------------------------------------------------------------------------- trajectories
@@ -362,6 +371,26 @@ class SimWorld:
         self._renderers: dict[str, CameraRenderer] = {}
         self._ids = self._lookup_ids()
         self.in_use = np.zeros(len(layout.pool), dtype=bool)
+        # Each part's free-joint dofs and their physical damping and armature on the trays.
+        self._part_dofs = self._ids.part_qvel[:, None] + np.arange(6)
+        bodies = self._ids.part_bodies
+        inertia_min = model.body_inertia[bodies].min(axis=1)
+        self._tray_damping = inertia_min / self._phys.part_rotation_damping_tau_s
+        self._tray_armature = TRAY_ARMATURE_PER_INERTIA * inertia_min
+        # The compiler derives the contacts' softness from each body's inverse weight, which
+        # depends on the armature: the trays' values come from a copy compiled with theirs
+        # (without them 7 % of washers dropped on the tray lay flat, not 72 %).
+        tray_model = copy.copy(model)
+        tray_model.dof_damping[self._part_dofs] = self._tray_damping[:, None]
+        tray_model.dof_armature[self._part_dofs] = self._tray_armature[:, None]
+        mujoco.mj_setConst(tray_model, mujoco.MjData(tray_model))
+        dofs = self._part_dofs
+        self._derived = {
+            on: (m.body_invweight0[bodies].copy(), m.dof_invweight0[dofs].copy(), m.dof_M0[dofs].copy())
+            for on, m in ((False, model), (True, tray_model))
+        }
+        self._on_tray_physics = np.zeros(len(layout.pool), dtype=bool)
+        self._steps_to_damping_check = 0
         home = Pose.from_list(config.geometry.home_pose)
         self.carriage = CarriageController(
             np.array([home.x, home.y, home.z, yaw_of_pose(home)]),
@@ -477,9 +506,56 @@ class SimWorld:
             finger = self.pneumatics.update(ts)
             d.ctrl[ctrl_l] = finger
             d.ctrl[ctrl_r] = finger
+            if self._steps_to_damping_check == 0:
+                self._update_part_damping()
+                self._steps_to_damping_check = DAMPING_CHECK_STEPS
+            self._steps_to_damping_check -= 1
             mujoco.mj_step(m, d)
             if self.carriage.moving:
                 self._monitor_carriage()
+
+    def _update_part_damping(self) -> None:
+        """Physical damping for the parts on the trays, the model's heavy one everywhere else.
+
+        On the trays, where the fine stage looks at single parts, a part tips and settles as it
+        would: its spin decays with `part_rotation_damping_tau_s` (the smallest principal
+        inertia over it) and its armature is `TRAY_ARMATURE_PER_INERTIA` × that inertia. With
+        the model's values (`mjcf_parts.PART_DAMPING`, 10²–10³× a gram part's inertia) tipping
+        parts froze mid-fall: of 60 washers dropped on the tray none lay flat and 58 % stood on
+        their edge (77 % flat, 12 % on edge with these). In the bin and in the fingers the heavy
+        damping stays (see `PART_DAMPING`). "On a tray": within its walls and less than
+        `TRAY_PHYSICS_BAND_M` above its floor (parts carried over it stay in the fingers)."""
+        pos = self.data.xpos[self._ids.part_bodies]
+        on_tray = np.zeros(len(pos), dtype=bool)
+        for c in (self.config.geometry.manipulation_tray, self.config.geometry.placing_tray):
+            cx, cy, cz = c.floor_center_m
+            hx = c.inner_size_m[0] / 2 + c.wall_thickness_m
+            hy = c.inner_size_m[1] / 2 + c.wall_thickness_m
+            on_tray |= (
+                (np.abs(pos[:, 0] - cx) <= hx)
+                & (np.abs(pos[:, 1] - cy) <= hy)
+                & (pos[:, 2] >= cz - 0.004)
+                & (pos[:, 2] <= cz + TRAY_PHYSICS_BAND_M)
+            )
+        changed = np.flatnonzero(self.in_use & (on_tray != self._on_tray_physics))
+        if len(changed) == 0:
+            return
+        for k in changed:
+            dofs = self._part_dofs[k]
+            body_w, dof_w, dof_m0 = self._derived[bool(on_tray[k])]
+            self.model.body_invweight0[self._ids.part_bodies[k]] = body_w[k]
+            self.model.dof_invweight0[dofs] = dof_w[k]
+            self.model.dof_M0[dofs] = dof_m0[k]
+            if on_tray[k]:
+                self.model.dof_damping[dofs] = self._tray_damping[k]
+                self.model.dof_armature[dofs] = self._tray_armature[k]
+                if self.data.tree_asleep[self._ids.part_tree[k]] >= 0:
+                    # Asleep in a pose the heavy damping held it in: wake it (see _set_part_pose).
+                    self.data.qvel[dofs[2]] = -1e-6
+            else:
+                self.model.dof_damping[dofs] = PART_DAMPING
+                self.model.dof_armature[dofs] = PART_ARMATURE
+        self._on_tray_physics[changed] = on_tray[changed]
 
     def _choose_solver(self) -> None:
         """Newton (stiff, accurate grasps) for small awake sets; CG when a large pile is awake,
@@ -577,7 +653,17 @@ class SimWorld:
         self.data.qpos[qa : qa + 3] = pos
         self.data.qpos[qa + 3 : qa + 7] = quat
         self.data.qvel[va : va + 6] = 0.0
+        # Wake it for a full countdown, or it may sleep where it was put (with lighter damping
+        # in the bin, a pile poured after another kept 93 of 150 M8 nuts asleep in mid-air):
+        # MuJoCo wakes a sleeping tree whose velocity is not exactly zero (1 µm/s down is
+        # nothing physically), and an awake tree that had been still sleeps at its next step
+        # unless its countdown restarts.
+        self.data.qvel[va + 2] = -1e-6
+        tree = self._ids.part_tree[k]
+        if self.data.tree_asleep[tree] < 0:
+            self.data.tree_asleep[tree] = -(1 + mujoco.mjMINAWAKE)
         self.in_use[k] = True
+        self._steps_to_damping_check = 0
 
     def _settle(self, indices: np.ndarray, max_s: float) -> float:
         """Step until the given parts are asleep (or `max_s`); returns the sim time spent."""
@@ -709,6 +795,8 @@ class SimWorld:
         self.pneumatics.state = copy.deepcopy(state.pneumatics)
         self.in_use = state.in_use.copy()
         self._time_debt_s = state.time_debt_s
+        self._update_part_damping()
+        self._steps_to_damping_check = DAMPING_CHECK_STEPS
 
     # ------------------------------------------------------------------ rendering
 

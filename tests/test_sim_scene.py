@@ -149,3 +149,47 @@ def test_tray_pool_free_counts_what_place_on_tray_can_use(world: SimWorld) -> No
     assert world.tray_pool_free()["m6_nut"] == 3
     assert world.clear_tray() == 2 and world.count_in("tray") == 0
     world.restore_state(snap)
+
+
+def test_washers_dropped_on_the_tray_fall_flat(setup) -> None:
+    """On the trays a part tips over as it would: with the heavy damping the bin uses, none of
+    these washers lay flat (they froze on their edge or leaning)."""
+    config, library = setup
+    world = SimWorld.build(
+        config, library, seed=0, bin_part="m5_nut", bin_count=0, tray_pool={"m6_washer": 1}
+    )
+    tray = config.geometry.manipulation_tray
+    cx, cy, floor_z = tray.floor_center_m
+    rng = np.random.default_rng(3)
+    (k,) = [e.index for e in world.layout.pool if e.part == "m6_washer"]
+    heights_mm = []
+    for _ in range(8):
+        quat = rng.normal(size=4)
+        world.put_part(k, np.array([cx, cy, floor_z + 0.012]), quat / np.linalg.norm(quat))
+        world.step_for(1.5)
+        state = next(s for s in world.part_states() if s.index == k)
+        assert state.container == "tray"
+        heights_mm.append((state.position_m[2] - floor_z) * 1e3)
+    flat = sum(h < 1.2 for h in heights_mm)  # its centre at half its 1.6 mm thickness
+    assert flat >= 5, f"centre heights {np.round(heights_mm, 1)} mm"
+
+
+def test_a_part_put_in_the_air_falls_even_if_it_was_about_to_sleep(setup) -> None:
+    """MuJoCo puts an awake body to sleep at its next step once its countdown has run out and it
+    is still; a part put somewhere new at that moment stayed asleep there (seen as piles poured
+    after a previous one hanging in mid-air)."""
+    config, library = setup
+    world = SimWorld.build(config, library, seed=0, bin_part="m5_nut", bin_count=0, tray_pool={"m6_nut": 1})
+    (k,) = [e.index for e in world.layout.pool if e.part == "m6_nut"]
+    tree = world._ids.part_tree[k]
+    world.put_part(k, np.array([0.45, -0.03, 0.2]), np.array([1.0, 0.0, 0.0, 0.0]))
+    world.step(1)
+    assert world.data.tree_asleep[tree] < -1  # awake, counting down
+    # The state of a part that has rested long enough in an island some other part keeps awake
+    # (not reachable for a lone part, which sleeps in the step its countdown ends).
+    world.data.tree_asleep[tree] = -1
+    world.data.qvel[world._ids.part_qvel[k] : world._ids.part_qvel[k] + 6] = 0.0
+    start = np.array([0.45, -0.03, 0.12])
+    world.put_part(k, start, np.array([1.0, 0.0, 0.0, 0.0]))
+    world.step(25)
+    assert world.data.xpos[world._ids.part_bodies[k]][2] < start[2] - 0.002
