@@ -246,6 +246,11 @@ class TaskConfig(_Model):
         description="rough-grasp estimator that `--rough auto` runs: the depth heuristic or the"
         " density U-Net named by models.density",
     )
+    keep_tray_leftovers: bool = Field(
+        default=False,
+        description="after a pick, leave the other parts on the manipulation tray for the next"
+        " cycle (which starts there) instead of reflowing them into the bin, as the paper does",
+    )
 
 
 class CellConfig(_Model):

@@ -223,6 +223,7 @@ class CellRun:
             max_rough_grabs=cfg.task.max_rough_grabs,
             singulation_budget=cfg.task.singulation_budget,
             max_fine_attempts=cfg.task.max_fine_attempts,
+            keep_tray_leftovers=cfg.task.keep_tray_leftovers,
             cycle_timeout_s=options.cycle_timeout_s,
         )
         self.tree = py_trees.trees.BehaviourTree(self.root)

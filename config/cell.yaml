@@ -92,5 +92,10 @@ task:
   # default: in the sim its rough grabs came back empty 1 % of the time against the U-Net's 9 %
   # (3 % protective stops), docs/density.md.
   rough_estimator: depth
+  # true: after a pick the other parts stay on the manipulation tray and the next cycle starts
+  # there (no rough grab while the tray has parts; reflow only when the fine stage gives a load
+  # up). false: the paper's cycle, leftovers reflowed after every pick (`cell experiment compare`
+  # always runs it so). 6 cycles on 150 M5 nuts: 7.8 s (sim) per cycle against 15.8 s.
+  keep_tray_leftovers: true
 
 parts_dir: parts

@@ -192,6 +192,7 @@ def test_tray_overflow_pours_bin_parts_and_the_tree_reflows(run: CellRun) -> Non
 
 def test_unattended_empty_bin_safe_stops_the_cycle(run: CellRun) -> None:
     injector = inject(run, empty_bin={"at": [0]})
+    run.cell.world.clear_tray()  # leftovers of earlier tests would serve the cycle without the bin
     record = run.run_cycle(0)
     assert record.outcome == "safe-stopped" and "empty bin" in record.message
     assert injector.fired("empty_bin") and record.rough_grabs == 0

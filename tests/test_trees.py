@@ -42,6 +42,23 @@ def test_two_stage_cycle_succeeds(tmp_path: Path) -> None:
     assert json.loads(lines[0])["outcome"] == "success"
 
 
+@pytest.mark.parametrize("keep", [True, False])
+def test_leftovers_on_the_tray_start_the_next_cycle(tmp_path: Path, keep: bool) -> None:
+    loaded = load_config(CONFIG)
+    task = loaded.config.task.model_copy(update={"keep_tray_leftovers": keep})
+    loaded.config = loaded.config.model_copy(update={"task": task})
+    opts = RunOptions(
+        log_dir=tmp_path / "logs", bin_count=60, rough="depth", strategy="two-stage", cycles=3, seed=0
+    )
+    cycles = CellRun(loaded, opts).run().cycles
+    assert [c.outcome for c in cycles] == ["success"] * 3
+    grabs = [c.rough_grabs for c in cycles]
+    if keep:  # a rough grab lands several parts: the next cycles pick them without grabbing again
+        assert grabs[0] >= 1 and 0 in grabs[1:], grabs
+    else:  # the paper's cycle: leftovers go back to the bin, every cycle grabs
+        assert all(g >= 1 for g in grabs), grabs
+
+
 def test_one_stage_cycle_runs(tmp_path: Path) -> None:
     run = _run(tmp_path, strategy="one-stage", cycles=1, seed=3)
     (record,) = run.run().cycles

@@ -408,6 +408,15 @@ class TrayHasParts(CellBehaviour):
         return Status.SUCCESS if n > 0 else Status.FAILURE
 
 
+class TargetPlaced(CellBehaviour):
+    """SUCCESS once VerifyPlaced counted the cycle's target in the placing tray."""
+
+    def update(self) -> Status:
+        n = int(self.get(keys.PLACED_COUNT))
+        self.feedback_message = f"{n}/{self.ctx.target_count} placed"
+        return Status.SUCCESS if n >= self.ctx.target_count else Status.FAILURE
+
+
 class FinePick(MotionBehaviour):
     """Pick exactly one part with the selected grasp: open to the planned width, descend, close."""
 

@@ -7,6 +7,9 @@ Both read like the cycle they run (see DESIGN.md):
                collision-free grasp, else Algorithm 1 and push; look again) until the target is
                placed, the tray is empty or the singulation budget is spent; reflow leftovers
                to the bin; the whole attempt repeated (bounded) until the target is placed.
+               With `keep_tray_leftovers` (config/cell.yaml) the attempt starts by looking at
+               the tray and skips the rough stage while parts are left there, and reflows only
+               a load the fine stage gave up.
     one-stage: sense bin → detect grasps in the bin → pick one → place → verify, a few tries.
 
 Each root is `Selector[cycle, SafeState→FAILURE]`, so SafeState (vent, retreat) always runs
@@ -72,8 +75,16 @@ def reflow_overflow(tray_empty: Callable[[], bool]) -> Behaviour:
 
 
 def two_stage_tree(
-    *, target_count: int, max_rough_grabs: int, max_fine_iterations: int, cycle_timeout_s: float
+    *,
+    target_count: int,
+    max_rough_grabs: int,
+    max_fine_iterations: int,
+    cycle_timeout_s: float,
+    keep_tray_leftovers: bool = False,
 ) -> Behaviour:
+    """The paper's cycle. With `keep_tray_leftovers` a cycle first looks at the manipulation
+    tray and, when parts are left there from the previous cycle, goes straight to the fine stage;
+    the leftovers are reflowed only when the fine stage gives a tray load up, not after a pick."""
     bb = _reader("two-stage conditions")
 
     def placed() -> bool:
@@ -142,7 +153,33 @@ def two_stage_tree(
             name="FineStage", child=fine_iteration, done=placed, max_iterations=max_fine_iterations
         ),
     )
-    reflow = sweep_until_empty("Reflow", ("SenseLeftovers", "FindLeftovers", "Reflow"), tray_empty)
+    # One pass: a part a sweep missed is found by the next look at the tray (every tray load is
+    # looked at after PlaceOnTray), so a look to confirm the tray is empty would only cost time
+    # (~0.9 s: the arm leaves the camera's view and comes back).
+    reflow = Sequence(
+        name="ReflowPass",
+        memory=True,
+        children=[b.SenseTray("SenseLeftovers"), b.DetectGrasps("FindLeftovers"), b.Reflow("Reflow")],
+    )
+    if keep_tray_leftovers:
+        leftovers = Sequence(
+            name="UseLeftovers",
+            memory=True,
+            children=[
+                b.SenseTray("LookForLeftovers"),
+                b.DetectGrasps("DetectLeftovers"),
+                b.TrayHasParts("Leftovers?"),
+            ],
+        )
+        rough_stage = Selector(name="LeftoversOrRough", memory=True, children=[leftovers, rough_stage])
+        reflow = Selector(
+            name="ReflowUnlessPlaced",
+            memory=True,
+            children=[
+                b.TargetPlaced("Placed?"),
+                reflow,
+            ],
+        )
     attempt = Sequence(name="Attempt", memory=True, children=[rough_stage, fine_stage, reflow])
     cycle = SimTimeout(
         name="CycleTimeout",
@@ -195,6 +232,7 @@ def build_tree(
     singulation_budget: int,
     max_fine_attempts: int,
     cycle_timeout_s: float = 240.0,
+    keep_tray_leftovers: bool = False,
 ) -> Behaviour:
     if strategy == "two-stage":
         return two_stage_tree(
@@ -202,6 +240,7 @@ def build_tree(
             max_rough_grabs=max_rough_grabs,
             max_fine_iterations=max_fine_attempts + singulation_budget,
             cycle_timeout_s=cycle_timeout_s,
+            keep_tray_leftovers=keep_tray_leftovers,
         )
     if strategy == "one-stage":
         return one_stage_tree(

@@ -196,6 +196,7 @@ def render_tree(strategy: str, fmt: str, cfg_path: Path) -> str | bytes:
         max_rough_grabs=cfg.task.max_rough_grabs,
         singulation_budget=cfg.task.singulation_budget,
         max_fine_attempts=cfg.task.max_fine_attempts,
+        keep_tray_leftovers=cfg.task.keep_tray_leftovers,
     )
     if fmt == "ascii":
         return py_trees.display.ascii_tree(root)

@@ -277,14 +277,16 @@ class GrabObserver:
 
 
 def task_config(config_path: Path) -> LoadedConfig:
-    """The config with the task set to "pick one part"."""
+    """The config with the task set to "pick one part" (leftovers reflowed, as in the paper)."""
     loaded = load_config(config_path)
     cfg = loaded.config
     if any(
         getattr(cfg.devices, d).backend != "sim" for d in ("arm", "regulator", "bin_camera", "tray_camera")
     ):
         raise ConfigError(f"{config_path}: the compare experiment needs every device on the sim backend")
-    loaded.config = cfg.model_copy(update={"task": cfg.task.model_copy(update={"target_count": 1})})
+    # The paper's cycle: one part, and the leftovers reflowed within the cycle.
+    task = cfg.task.model_copy(update={"target_count": 1, "keep_tray_leftovers": False})
+    loaded.config = cfg.model_copy(update={"task": task})
     return loaded
 
 
