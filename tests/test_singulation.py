@@ -383,3 +383,32 @@ def test_sim_outsweep_separates_a_touching_pair() -> None:
     gap_m = float(np.linalg.norm(after[0].xy_m - after[1].xy_m)) - 2 * R_NUT
     assert gap_m > 0.008
     assert all(feasible_grasp(after, k, bench.tray, bench.gripper) is not None for k in range(2))
+
+
+def test_sensing_counts_a_rolled_pin_as_lying_flat() -> None:
+    """Pushed pins roll about their axis; they still lie flat and can be grasped (the first
+    check, on the part frame's up axis, left rolled pins as "stuck" on an empty tray)."""
+    pytest.importorskip("sim_backend.world", reason="the sim world is not importable")
+    from cell.experiments.singulation import SingulationBench, feasible_grasp
+    from sim_backend.scene import flat_rotation
+
+    bench = SingulationBench(ROOT / "config" / "sim.yaml")
+    bench.world.place_on_tray([("pin_4x16", CX, CY, 0.3)])
+    (pin,) = [s for s in bench.world.part_states() if s.container == "tray"]
+    spec = bench.cell.library["pin_4x16"]
+    roll = 1.2  # rad about the pin's long axis (world x before the yaw)
+    c, s = math.cos(roll), math.sin(roll)
+    rolled = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]]) @ flat_rotation(spec)
+    yaw = np.array(
+        [[math.cos(0.3), -math.sin(0.3), 0.0], [math.sin(0.3), math.cos(0.3), 0.0], [0.0, 0.0, 1.0]]
+    )
+    import mujoco
+
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, (yaw @ rolled).reshape(9))
+    bench.world.put_part(pin.index, pin.position_m, quat)
+    bench.world.step_for(0.3)
+    (part,) = bench.sense()
+    assert part.lying_flat
+    assert feasible_grasp([part], 0, bench.tray, bench.gripper) is not None
+    assert abs(math.remainder(part.yaw_rad - 0.3, math.pi)) < 0.05

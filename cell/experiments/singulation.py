@@ -267,7 +267,13 @@ class SingulationBench:
             rot = self.world.data.xmat[s.body_id].reshape(3, 3) @ flat_rotation(spec).T
             length, width = self.footprints[s.part]
             thickness = float(spec.rest_height_m)
-            flat = s.position_m[2] < floor_z + thickness / 2 + 0.0015 and abs(rot[2, 2]) > 0.9
+            low = s.position_m[2] < floor_z + thickness / 2 + 0.0015
+            if length > 1.3 * width:
+                # Long parts (pins, screws, bolts) roll about their axis and still lie flat: the
+                # axis must be level (within 25°), whatever the roll.
+                flat = low and abs(rot[2, 0]) < 0.42
+            else:
+                flat = low and abs(rot[2, 2]) > 0.9
             out.append(
                 TrayPart(
                     s.index,
