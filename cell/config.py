@@ -170,7 +170,7 @@ class SimPhysics(_Model):
         default=0.02,
         gt=0.0,
         le=10.0,
-        description="time constant of a free part's spin damping (sim_backend.mjcf_parts.part_body)",
+        description="time constant of a part's spin damping on the trays (SimWorld._update_part_damping)",
     )
 
 

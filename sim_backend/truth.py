@@ -59,11 +59,23 @@ def held_parts(world: SimWorld) -> set[int]:
     return held
 
 
-def _inside(c: Container, p: np.ndarray, z_below_m: float, z_above_m: float) -> bool:
+def inside(c: Container, points_m: np.ndarray, z_below_m: float, z_above_m: float) -> np.ndarray:
+    """Which points (…×3) lie within container `c`'s outer walls and from `z_below_m` under its
+    floor to `z_above_m` over it (a bool per point)."""
+    p = np.asarray(points_m, dtype=float)
     cx, cy, cz = c.floor_center_m
     hx = c.inner_size_m[0] / 2 + c.wall_thickness_m
     hy = c.inner_size_m[1] / 2 + c.wall_thickness_m
-    return abs(p[0] - cx) <= hx and abs(p[1] - cy) <= hy and cz - z_below_m <= p[2] <= cz + z_above_m
+    return (
+        (np.abs(p[..., 0] - cx) <= hx)
+        & (np.abs(p[..., 1] - cy) <= hy)
+        & (p[..., 2] >= cz - z_below_m)
+        & (p[..., 2] <= cz + z_above_m)
+    )
+
+
+def _inside(c: Container, p: np.ndarray, z_below_m: float, z_above_m: float) -> bool:
+    return bool(inside(c, p, z_below_m, z_above_m))
 
 
 def container_of(world: SimWorld, position_m: np.ndarray) -> str:

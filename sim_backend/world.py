@@ -526,17 +526,10 @@ class SimWorld:
         damping stays (see `PART_DAMPING`). "On a tray": within its walls and less than
         `TRAY_PHYSICS_BAND_M` above its floor (parts carried over it stay in the fingers)."""
         pos = self.data.xpos[self._ids.part_bodies]
-        on_tray = np.zeros(len(pos), dtype=bool)
-        for c in (self.config.geometry.manipulation_tray, self.config.geometry.placing_tray):
-            cx, cy, cz = c.floor_center_m
-            hx = c.inner_size_m[0] / 2 + c.wall_thickness_m
-            hy = c.inner_size_m[1] / 2 + c.wall_thickness_m
-            on_tray |= (
-                (np.abs(pos[:, 0] - cx) <= hx)
-                & (np.abs(pos[:, 1] - cy) <= hy)
-                & (pos[:, 2] >= cz - 0.004)
-                & (pos[:, 2] <= cz + TRAY_PHYSICS_BAND_M)
-            )
+        geo = self.config.geometry
+        on_tray = truth.inside(geo.manipulation_tray, pos, 0.004, TRAY_PHYSICS_BAND_M) | truth.inside(
+            geo.placing_tray, pos, 0.004, TRAY_PHYSICS_BAND_M
+        )
         changed = np.flatnonzero(self.in_use & (on_tray != self._on_tray_physics))
         if len(changed) == 0:
             return

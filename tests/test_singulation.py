@@ -390,7 +390,8 @@ def test_sensing_counts_a_rolled_pin_as_lying_flat() -> None:
     check, on the part frame's up axis, left rolled pins as "stuck" on an empty tray)."""
     pytest.importorskip("sim_backend.world", reason="the sim world is not importable")
     from cell.experiments.singulation import SingulationBench, feasible_grasp
-    from sim_backend.scene import flat_rotation
+    from cell.geometry import rot_z
+    from sim_backend.scene import flat_rotation, quat_from_matrix
 
     bench = SingulationBench(ROOT / "config" / "sim.yaml")
     bench.world.place_on_tray([("pin_4x16", CX, CY, 0.3)])
@@ -399,14 +400,7 @@ def test_sensing_counts_a_rolled_pin_as_lying_flat() -> None:
     roll = 1.2  # rad about the pin's long axis (world x before the yaw)
     c, s = math.cos(roll), math.sin(roll)
     rolled = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]]) @ flat_rotation(spec)
-    yaw = np.array(
-        [[math.cos(0.3), -math.sin(0.3), 0.0], [math.sin(0.3), math.cos(0.3), 0.0], [0.0, 0.0, 1.0]]
-    )
-    import mujoco
-
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, (yaw @ rolled).reshape(9))
-    bench.world.put_part(pin.index, pin.position_m, quat)
+    bench.world.put_part(pin.index, pin.position_m, np.array(quat_from_matrix(rot_z(0.3) @ rolled)))
     bench.world.step_for(0.3)
     (part,) = bench.sense()
     assert part.lying_flat
