@@ -72,7 +72,8 @@ class Scene:
     scale: float
     image: np.ndarray
     dots: np.ndarray
-    count: int
+    weights: np.ndarray
+    count: float
     mask: np.ndarray
 
 
@@ -104,8 +105,7 @@ def load_scene(
 ) -> Scene:
     """Crop a scene around its bin (plus `margin_px` network pixels), at full and at network scale."""
     rgb = cv2.cvtColor(cv2.imread(str(data_dir / f"{record['stem']}_rgb.png")), cv2.COLOR_BGR2RGB)
-    with np.load(data_dir / f"{record['stem']}.npz") as z:
-        dots = z["dots_uv"][z["visible"]].astype(np.float64).reshape(-1, 2)
+    dots, weights = read_counted_dots(data_dir, record)
     view = scene_view(record)
     scale = target_part_px / part_px_at_floor(record["size_m"], view)
     u0, v0, u1, v1 = container_roi(view, int(math.ceil(margin_px / scale)))
@@ -118,19 +118,41 @@ def load_scene(
     box = (float(bu0 - u0), float(bv0 - v0), float(bu1 - u0), float(bv1 - v0))
     mask = container_mask(view, (u0, v0, u1, v1), image.shape[:2])
     return Scene(
-        record["stem"], record["part"], source, source_dots, box, scale, image, dots_net, len(dots), mask
+        record["stem"],
+        record["part"],
+        source,
+        source_dots,
+        box,
+        scale,
+        image,
+        dots_net,
+        weights,
+        float(weights.sum()),
+        mask,
     )
 
 
+def read_counted_dots(data_dir: Path, record: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """(N×2 pixel centres, N weights) of the parts that count in a scene (weight > 0).
+
+    Scenes rendered before the weights existed (no `weight` array) count each visible part as 1.
+    """
+    with np.load(data_dir / f"{record['stem']}.npz") as z:
+        visible = z["visible"]
+        dots = z["dots_uv"][visible].astype(np.float64).reshape(-1, 2)
+        weights = z["weight"][visible].astype(np.float64) if "weight" in z.files else np.ones(len(dots))
+    return dots, weights
+
+
 def _inside(dots: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """The dots (N×2, pixel coordinates) that fall on true pixels of `mask`."""
+    """bool per dot (N×2, pixel coordinates): does it fall on a true pixel of `mask`."""
     h, w = mask.shape
     u = np.round(dots[:, 0]).astype(int)
     v = np.round(dots[:, 1]).astype(int)
     ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     keep = np.zeros(len(dots), bool)
     keep[ok] = mask[v[ok], u[ok]]
-    return dots[keep]
+    return keep
 
 
 def _jitter_colour(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -183,7 +205,7 @@ def sample_crop(
     dots = scene.source_dots @ m[:, :2].T + m[:, 2] if len(scene.source_dots) else scene.source_dots
     dots = (dots + 0.5) * k - 0.5
     sigma_px = NET_SIGMA_PER_SIZE * target_part_px * zoom * k / scene.scale
-    density = splat_gaussians(dots, (crop_px, crop_px), sigma_px)
+    density = splat_gaussians(dots, (crop_px, crop_px), sigma_px, scene.weights)
     return _jitter_colour(img, rng), density * DENSITY_SCALE
 
 
@@ -202,12 +224,14 @@ def evaluate_scenes(model: DensityModel, scenes: list[Scene]) -> list[dict[str, 
     for s in scenes:
         pred = model.predict_net(s.image) * s.mask
         inside = _inside(s.dots, s.mask)
-        gt = splat_gaussians(inside, s.image.shape[:2], NET_SIGMA_PER_SIZE * model.target_part_px)
+        gt = splat_gaussians(
+            s.dots[inside], s.image.shape[:2], NET_SIGMA_PER_SIZE * model.target_part_px, s.weights[inside]
+        )
         out.append(
             {
                 "stem": s.stem,
                 "part": s.part,
-                "count_gt": len(inside),
+                "count_gt": float(s.weights[inside].sum()),
                 "count_pred": float(pred.sum()),
                 "mse": float(np.mean(((pred - gt) * DENSITY_SCALE)[s.mask] ** 2)),
             }
@@ -410,8 +434,7 @@ def evaluate(
     examples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     for rec in manifest["records"]:
         rgb = cv2.cvtColor(cv2.imread(str(data_dir / f"{rec['stem']}_rgb.png")), cv2.COLOR_BGR2RGB)
-        with np.load(data_dir / f"{rec['stem']}.npz") as z:
-            dots = z["dots_uv"][z["visible"]].astype(np.float64)
+        dots, weights = read_counted_dots(data_dir, rec)
         view = scene_view(rec)
         res = model.predict(rgb, view, rec["size_m"])
         u0, v0, u1, v1 = res.roi
@@ -420,19 +443,21 @@ def evaluate(
         dn = np.stack([(dots[:, 0] - u0 + 0.5) * sx - 0.5, (dots[:, 1] - v0 + 0.5) * sy - 0.5], 1)
         mask = container_mask(view, res.roi, (h, w))
         inside = _inside(dn, mask)
-        dots = (inside + 0.5) / np.array([sx, sy]) - 0.5 + np.array([u0, v0])
-        gt = splat_gaussians(inside, (h, w), NET_SIGMA_PER_SIZE * model.target_part_px) * mask
+        dots, weights = dots[inside], weights[inside]
+        gt = splat_gaussians(dn[inside], (h, w), NET_SIGMA_PER_SIZE * model.target_part_px, weights) * mask
         rows.append(
             {
                 "stem": rec["stem"],
                 "part": rec["part"],
-                "count_gt": len(inside),
+                "count_gt": float(weights.sum()),
                 "count_pred": res.count,
                 "mse": float(np.mean(((res.density - gt) * DENSITY_SCALE)[mask] ** 2)),
             }
         )
         if rec["part"] not in examples:
-            full_gt = splat_gaussians(dots, rgb.shape[:2], NET_SIGMA_PER_SIZE * rec["part_px_at_floor"])
+            full_gt = splat_gaussians(
+                dots, rgb.shape[:2], NET_SIGMA_PER_SIZE * rec["part_px_at_floor"], weights
+            )
             examples[rec["part"]] = (rgb, full_gt, res.frame_density(rgb.shape[:2]))
     per_part: dict[str, Any] = {}
     for part in sorted({r["part"] for r in rows}):

@@ -7,18 +7,20 @@ settled by physics. A scene writes:
 
 - `scene_NNNNN_rgb.png`    640×480 colour,
 - `scene_NNNNN_depth.png`  uint16 depth in 0.1 mm (0 = invalid),
-- `scene_NNNNN.npz`        `dots_uv` (N×2 px, all parts), `visible` (N bool), `density` (H×W
-                           float32 GT over the visible dots, see `gt_density`),
+- `scene_NNNNN.npz`        `dots_uv` (N×2 px, all parts), `weight` (N, how much each counts),
+                           `visible` (weight > 0), `visible_px` and `silhouette_px` (N),
+                           `density` (H×W float32 GT, see `gt_density`),
 - `scene_NNNNN.json`       the scene's metadata, written last: a scene whose JSON exists is done,
                            so an interrupted run resumes where it stopped.
 
 `manifest.json` (all scene records plus the generator settings) is rewritten at the end.
 
-Ground truth: a part is *counted* when at least `VISIBLE_FRACTION_OF_WIDTH2` × w² of its pixels
-are visible in the segmentation render (w = its second-largest extent in pixels at its depth):
-parts buried under the pile cannot be counted from an image, and the rough grab only cares
-about the top. The GT density puts a Gaussian of σ = `SIGMA_PER_SIZE` × (part size in px at the
-bin floor) on each counted dot, each kernel summing to 1, so the density integrates to the count.
+Ground truth: a part *counts* by how much of it the camera sees: the fraction of its own
+silhouette (the part drawn alone, `silhouette_px`) that is visible in the segmentation render of
+the pile, through the ramp of `counted_weight` (0 up to 25 %, 1 from 75 %). Parts buried under
+the pile cannot be counted from an image, and the rough grab only cares about the top. The GT
+density puts a Gaussian of σ = `SIGMA_PER_SIZE` × (part size in px at the bin floor) on each
+counted dot, each kernel summing to its weight, so the density integrates to the count.
 
 `mujoco.Renderer` binds one model, and every scene here is a new model, so a worker holds ONE
 `OffscreenRenderer`: one EGL context and framebuffer for the process (the expensive part),
@@ -49,7 +51,9 @@ from sim_backend.mjcf_parts import part_assets, part_body
 
 log = logging.getLogger(__name__)
 
-VISIBLE_FRACTION_OF_WIDTH2 = 0.3
+COUNTED_FRACTION_RAMP = (0.25, 0.75)
+"""A part counts 0 when at most 25 % of its own silhouette is visible, 1 from 75 %, linearly between."""
+HIDDEN_GEOM_GROUP = 5
 DEPTH_UNIT_M = 1e-4
 RANDOM_SHAPE = "random_shape"
 
@@ -179,7 +183,26 @@ class SynthSettings:
     random_fraction: float = 0.4
     count_range: tuple[int, int] = (100, 300)
     nominal: NominalCell = field(default_factory=NominalCell)
-    settle_s: float = 0.6
+    settle_s: float = 1.0
+
+
+def use_physical_part_dynamics(model: mujoco.MjModel, data: mujoco.MjData, body_ids: np.ndarray) -> None:
+    """Give the parts' free joints physical damping and armature, as the sim cell's trays do.
+
+    `mjcf_parts` writes heavy values (they stand in for soft fingers in the cell's bin), with which
+    a tipping part freezes mid-fall: 80 % of dropped washers ended up on edge or leaning, a pile no
+    real bin shows. With these (damping = smallest principal inertia / τ, armature = 3 × it, the
+    compiler's derived constants recomputed) 61–65 % lie flat and layered.
+    """
+    from cell.config import SimPhysics
+    from sim_backend.world import TRAY_ARMATURE_PER_INERTIA
+
+    tau_s = SimPhysics().part_rotation_damping_tau_s
+    inertia_min = model.body_inertia[body_ids].min(axis=1)
+    dofs = model.body_dofadr[body_ids][:, None] + np.arange(6)
+    model.dof_damping[dofs] = (inertia_min / tau_s)[:, None]
+    model.dof_armature[dofs] = (TRAY_ARMATURE_PER_INERTIA * inertia_min)[:, None]
+    mujoco.mj_setConst(model, data)
 
 
 def scene_seed(seed: int, index: int) -> int:
@@ -300,7 +323,7 @@ def build_scene_xml(
     xml = f"""
 <mujoco model="synth_density">
   <compiler angle="radian"/>
-  <option timestep="0.004" solver="PGS" iterations="5" sleep_tolerance="0.05">
+  <option timestep="0.004" solver="PGS" iterations="10" sleep_tolerance="0.05">
     <flag sleep="enable"/>
   </option>
   <statistic extent="1" center="0 0 0"/>
@@ -331,8 +354,8 @@ def build_scene_xml(
     {"".join(lights)}
     <geom name="background" type="plane" pos="0 0 -{rng.uniform(0.0, 0.05):.4g}" size="1 1 0.01"
           material="bg_mat" contype="0" conaffinity="0"/>
-    <geom name="bin_floor" type="box" pos="0 0 -0.0025"
-          size="{bx / 2 + wall_t:.5g} {by / 2 + wall_t:.5g} 0.0025" material="floor_mat"/>
+    <geom name="bin_floor" type="box" pos="0 0 -0.025"
+          size="{bx / 2 + wall_t:.5g} {by / 2 + wall_t:.5g} 0.025" material="floor_mat"/>
     {"".join(walls)}
     <camera name="cam" pos="{_fmt(t_base_cam[:3, 3])}" xyaxes="{_fmt(x_cv)} {_fmt(-y_cv)}"
             fovy="{fovy_deg:.6g}"/>
@@ -398,6 +421,13 @@ class OffscreenRenderer:
         depth = (d / (depth_raw.astype(np.float64) + c)).astype(np.float32)
         depth[depth_raw >= 1.0] = 0.0
 
+        geom_id = self._segmentation()
+        return np.flipud(rgb).copy(), np.flipud(depth).copy(), geom_id
+
+    def _segmentation(self) -> np.ndarray:
+        """Geom id per pixel (-1 = none) of the scene as last updated, top row first."""
+        assert self._scene is not None and self._ctx is not None
+        h, w = self.height, self.width
         flags = self._scene.flags.copy()
         self._scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
         self._scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
@@ -411,8 +441,58 @@ class OffscreenRenderer:
         for g in self._scene.geoms[: self._scene.ngeom]:
             if g.segid != -1 and g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
                 lut[g.segid + 1] = g.objid
-        geom_id = lut[np.minimum(segimage, len(lut) - 1)]
-        return np.flipud(rgb).copy(), np.flipud(depth).copy(), np.flipud(geom_id).copy()
+        return np.flipud(lut[np.minimum(segimage, len(lut) - 1)]).copy()
+
+    def segmentation_of_geoms(self, data: mujoco.MjData, camera: str, shown: np.ndarray) -> np.ndarray:
+        """Geom id per pixel when only the geoms where `shown` (bool per geom) are drawn."""
+        assert self._model is not None and self._scene is not None
+        model = self._model
+        groups = model.geom_group.copy()
+        model.geom_group[:] = np.where(shown, 0, HIDDEN_GEOM_GROUP)
+        option = mujoco.MjvOption()
+        option.geomgroup[:] = 1
+        option.geomgroup[HIDDEN_GEOM_GROUP] = 0
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        cam.fixedcamid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        try:
+            mujoco.mjv_updateScene(model, data, option, None, cam, mujoco.mjtCatBit.mjCAT_ALL, self._scene)
+            return self._segmentation()
+        finally:
+            model.geom_group[:] = groups
+
+
+def silhouette_px(
+    renderer: OffscreenRenderer,
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    camera: str,
+    body_ids: np.ndarray,
+    uv: np.ndarray,
+    radius_px: np.ndarray,
+) -> np.ndarray:
+    """Each part's unoccluded silhouette in pixels (inside the frame): what the camera would see of it alone.
+
+    Parts are drawn alone in batches whose image discs (`radius_px` around `uv`) do not overlap,
+    one segmentation render per batch; a 300-part pile needs ~10–30 renders.
+    """
+    n = len(body_ids)
+    batches: list[list[int]] = []
+    for i in range(n):
+        for batch in batches:
+            d = np.hypot(*(uv[batch] - uv[i]).T)
+            if np.all(d > radius_px[batch] + radius_px[i]):
+                batch.append(i)
+                break
+        else:
+            batches.append([i])
+    full_px = np.zeros(n, np.int64)
+    for batch in batches:
+        shown = np.isin(model.geom_bodyid, body_ids[batch])
+        geom_id = renderer.segmentation_of_geoms(data, camera, shown)
+        body = model.geom_bodyid[geom_id[geom_id >= 0]]
+        full_px[batch] = np.bincount(body, minlength=model.nbody)[body_ids[batch]]
+    return full_px
 
 
 def part_px_at_floor(
@@ -424,9 +504,24 @@ def part_px_at_floor(
     return size_m * fx / depth
 
 
-def gt_density(dots_uv: np.ndarray, shape_hw: tuple[int, int], size_px: float) -> np.ndarray:
+def counted_weight(visible_px: np.ndarray, silhouette_px: np.ndarray) -> np.ndarray:
+    """How much each part counts (0–1): a ramp over the visible fraction of its own silhouette.
+
+    The fraction is the same measure for every shape, so a part type the network never saw is
+    counted by the same rule (a threshold on pixels relative to w², the first rule, counted a washer
+    from 57 % of it visible but a pin from 8 %). The ramp (`COUNTED_FRACTION_RAMP`) instead of a
+    hard threshold keeps the label a smooth function of the image: a part half hidden counts ½.
+    """
+    lo, hi = COUNTED_FRACTION_RAMP
+    fraction = np.asarray(visible_px, float) / np.maximum(np.asarray(silhouette_px, float), 1.0)
+    return np.clip((fraction - lo) / (hi - lo), 0.0, 1.0)
+
+
+def gt_density(
+    dots_uv: np.ndarray, shape_hw: tuple[int, int], size_px: float, weights: np.ndarray | None = None
+) -> np.ndarray:
     """The ground-truth density of `dots_uv` for parts `size_px` wide: σ = SIGMA_PER_SIZE × size_px."""
-    return splat_gaussians(dots_uv, shape_hw, SIGMA_PER_SIZE * size_px)
+    return splat_gaussians(dots_uv, shape_hw, SIGMA_PER_SIZE * size_px, weights)
 
 
 class SceneWriter:
@@ -456,6 +551,10 @@ class SceneWriter:
         xml, params = build_scene_xml(spec, count, rng, st.nominal)
         model = mujoco.MjModel.from_xml_string(xml)
         data = mujoco.MjData(model)
+        body_ids = np.array(
+            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"p{i}") for i in range(count)]
+        )
+        use_physical_part_dynamics(model, data, body_ids)
         # PGS at 4 ms with a loose sleep tolerance: only plausible resting poses are needed here
         # (not grasp physics), and it settles a 300-part drop ~5× faster than CG/Newton at 2 ms.
         for step in range(int(st.settle_s / model.opt.timestep)):
@@ -467,9 +566,6 @@ class SceneWriter:
         rgb, depth, geom_id = self.renderer.render(data, "cam")
         nom = st.nominal
         t_base_cam = np.array(params["t_base_cam"])
-        body_ids = np.array(
-            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"p{i}") for i in range(count)]
-        )
         centres = data.xpos[body_ids]
         t_cam_base = np.linalg.inv(t_base_cam)
         cam = centres @ t_cam_base[:3, :3].T + t_cam_base[:3, 3]
@@ -478,8 +574,10 @@ class SceneWriter:
         body_of_pixel = np.where(geom_id >= 0, model.geom_bodyid[np.maximum(geom_id, 0)], -1)
         px_per_body = np.bincount(body_of_pixel[body_of_pixel >= 0].ravel(), minlength=model.nbody)
         visible_px = px_per_body[body_ids]
-        width_px = spec.extents_m[1] * nom.fx / np.maximum(cam[:, 2], 1e-3)
-        visible = visible_px >= np.maximum(VISIBLE_FRACTION_OF_WIDTH2 * width_px**2, 4.0)
+        size_px_at_depth = spec.size_m * nom.fx / np.maximum(cam[:, 2], 1e-3)
+        silhouette = silhouette_px(self.renderer, model, data, "cam", body_ids, uv, size_px_at_depth)
+        weight = counted_weight(visible_px, silhouette)
+        visible = weight > 0.0
         in_bin = (
             (np.abs(centres[:, 0]) < params["bin_inner_size_m"][0] / 2 + 0.003)
             & (np.abs(centres[:, 1]) < params["bin_inner_size_m"][1] / 2 + 0.003)
@@ -487,7 +585,7 @@ class SceneWriter:
         )
 
         size_px = part_px_at_floor(spec.size_m, nom.fx, t_base_cam, params["floor_center_m"])
-        density = gt_density(uv[visible], (nom.height, nom.width), size_px)
+        density = gt_density(uv[visible], (nom.height, nom.width), size_px, weight[visible])
 
         stem = f"scene_{index:05d}"
         cv2.imwrite(str(self.out_dir / f"{stem}_rgb.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
@@ -497,6 +595,9 @@ class SceneWriter:
             self.out_dir / f"{stem}.npz",
             dots_uv=uv.astype(np.float32),
             visible=visible,
+            weight=weight.astype(np.float32),
+            visible_px=visible_px.astype(np.int32),
+            silhouette_px=silhouette.astype(np.int32),
             in_bin=in_bin,
             density=density.astype(np.float32),
         )
@@ -509,7 +610,7 @@ class SceneWriter:
             "extents_m": [float(x) for x in spec.extents_m],
             "count_total": count,
             "count_in_bin": int(in_bin.sum()),
-            "count_visible": int(visible.sum()),
+            "count_visible": float(weight.sum()),
             "part_px_at_floor": size_px,
             "sigma_px": SIGMA_PER_SIZE * size_px,
             "intrinsics": {
@@ -591,7 +692,7 @@ def generate(
         "random_fraction": settings.random_fraction,
         "count_range": list(settings.count_range),
         "sigma_per_size": SIGMA_PER_SIZE,
-        "visible_fraction_of_width2": VISIBLE_FRACTION_OF_WIDTH2,
+        "counted_fraction_ramp": list(COUNTED_FRACTION_RAMP),
         "depth_unit_m": DEPTH_UNIT_M,
         "nominal": dataclasses.asdict(settings.nominal),
         "records": records,

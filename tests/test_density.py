@@ -86,7 +86,15 @@ def test_synthetic_scenes_and_manifest(tiny_set: Path) -> None:
         assert rec["sigma_px"] == pytest.approx(SIGMA_PER_SIZE * rec["part_px_at_floor"])
         with np.load(tiny_set / f"{rec['stem']}.npz") as z:
             assert z["dots_uv"].shape == (rec["count_total"], 2)
-            assert int(z["visible"].sum()) == rec["count_visible"]
+            # a part counts by the visible fraction of its own silhouette (drawn alone)
+            assert (z["silhouette_px"] >= z["visible_px"]).all()
+            assert (z["silhouette_px"] > 0).mean() > 0.9
+            assert float(z["weight"].sum()) == pytest.approx(rec["count_visible"], abs=1e-3)
+            assert ((z["weight"] > 0) == z["visible"]).all()
+            fraction = z["visible_px"] / np.maximum(z["silhouette_px"], 1)
+            assert (z["weight"][fraction >= 0.75] == 1.0).all() and (z["weight"][fraction <= 0.25] == 0.0).all()
+            if rec["part"] == "m5_nut":  # ~100 M5 nuts lie mostly in one layer: most are seen whole
+                assert np.median(fraction[z["in_bin"]]) > 0.8
             # the stored GT density integrates to the visible count (the bin is far from the border)
             assert float(z["density"].sum()) == pytest.approx(rec["count_visible"], rel=0.02)
         assert (tiny_set / f"{rec['stem']}_rgb.png").stat().st_size > 10_000
@@ -109,7 +117,7 @@ def test_loaded_scene_keeps_the_count(tiny_set: Path) -> None:
         (scene.dots[:, 0] >= 0) & (scene.dots[:, 0] < w) & (scene.dots[:, 1] >= 0) & (scene.dots[:, 1] < h)
     )
     assert inside.all()
-    assert scene.count == rec["count_visible"]
+    assert scene.count == pytest.approx(rec["count_visible"])
 
 
 def test_tiny_training_lowers_the_loss_and_round_trips(tiny_set: Path, tmp_path: Path) -> None:
@@ -180,9 +188,10 @@ def test_rough_grasp_goes_to_the_pile_and_keeps_off_the_walls() -> None:
     grasps = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036, max_candidates=3)
     assert grasps
     best = grasps[0]
-    # the whole open footprint (fingers' outer faces, finger width) stays 4 mm inside the walls
+    # the whole open footprint stays 4 mm inside the walls: the fingers' outer faces along the
+    # closing axis (18 + 2 mm) and, across it, the gripper body above them (24 mm wide)
     c, s_ = abs(math.cos(best.yaw_rad)), abs(math.sin(best.yaw_rad))
-    half_len, half_wid = 0.036 / 2 + 0.002 + 0.004, 0.005 + 0.004
+    half_len, half_wid = 0.036 / 2 + 0.002 + 0.004, 0.024 / 2 + 0.004
     assert abs(best.x_m) + c * half_len + s_ * half_wid <= 0.065 + 1e-3
     assert abs(best.y_m) + s_ * half_len + c * half_wid <= 0.05 + 1e-3
     assert best.expected_count > 0.5
@@ -193,6 +202,22 @@ def test_rough_grasp_goes_to_the_pile_and_keeps_off_the_walls() -> None:
     assert min(math.hypot(g.x_m - 0.02, g.y_m + 0.01) for g in grasps) < 0.005
     # the corner pile (-0.05, 0.04) is only grabbed from reachable points beside it
     assert all(math.hypot(g.x_m + 0.05, g.y_m - 0.04) > 0.005 for g in grasps)
+
+
+def test_rough_grasp_keeps_the_gripper_body_off_the_walls() -> None:
+    """A pile against a wall: the fingers alone would fit closing along the wall, but the body above
+    them (48 × 24 mm) would hit it, so the grasp point keeps the body's half width off the wall."""
+    from perception.rough_density import FootprintSettings
+
+    view = _top_view()
+    res = _blob_result(view, [(0.0, 0.041)], [8.0])  # 9 mm from the +y wall
+    depth = np.full((480, 640), 0.36, np.float32)
+    fingers_only = FootprintSettings(body_length_m=0.0, body_width_m=0.0)
+    g = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036, settings=fingers_only)[0]
+    assert g.y_m > 0.05 - 0.005 - 0.004 - 0.002  # the fingers' 5 mm half width + 4 mm clearance
+    g = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036)[0]
+    c, s_ = abs(math.cos(g.yaw_rad)), abs(math.sin(g.yaw_rad))
+    assert g.y_m + s_ * (0.018 + 0.002 + 0.004) + c * (0.012 + 0.004) <= 0.05 + 1e-3
 
 
 def test_rough_grasp_descends_into_a_heap_but_not_onto_parts_under_the_fingers() -> None:
@@ -291,8 +316,8 @@ def test_augmented_crops_keep_density_on_the_parts() -> None:
         src[int(v) - 3 : int(v) + 4, int(u) - 3 : int(u) + 4] = 255
     scale = 0.5
     scene = Scene(
-        "s", "p", src, dots, (100.0, 100.0, 200.0, 200.0), scale, src[::2, ::2], dots * scale, 30,
-        np.ones((150, 150), bool),
+        "s", "p", src, dots, (100.0, 100.0, 200.0, 200.0), scale, src[::2, ::2], dots * scale,
+        np.ones(30), 30.0, np.ones((150, 150), bool),
     )  # fmt: skip
     for _ in range(10):
         img, den = sample_crop(scene, 64, rng, target_part_px=TARGET_PART_PX)
