@@ -121,6 +121,11 @@ class GripperConfig(_Model):
     finger_thickness_m: float = Field(gt=0.0, le=0.02, description="finger size along the closing axis")
     finger_width_m: float = Field(gt=0.0, le=0.05, description="finger size across the closing axis")
     finger_length_m: float = Field(gt=0.0, le=0.1)
+    body_footprint_m: tuple[float, float] = Field(
+        default=(0.048, 0.024),
+        description="the gripper body above the fingers, seen from above: [length along the closing"
+        " axis, width across it]; it must clear a container's walls when the fingers reach in",
+    )
     squeeze_m: float = Field(
         default=0.004, ge=0.0, le=0.02, description="closing target below the part width"
     )

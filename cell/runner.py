@@ -161,6 +161,7 @@ def make_rough_estimator(cell: Cell, name: str) -> RoughGraspEstimator:
             cell.loaded.resolve(ckpt),
             finger_thickness_m=g.finger_thickness_m,
             finger_width_m=g.finger_width_m,
+            body_footprint_m=g.body_footprint_m,
         )
     raise CellError(f"unknown rough estimator '{name}'; choose density or depth")
 

@@ -79,6 +79,9 @@ gripper:
   finger_thickness_m: 0.002
   finger_width_m: 0.010
   finger_length_m: 0.025
+  # The body above the fingers from above, [along the closing axis, across]: it must clear the
+  # bin's walls when the open fingers reach into the pile (the sim's housing has this size).
+  body_footprint_m: [0.048, 0.024]
   squeeze_m: 0.004
   settle_tolerance_kpa: 3.0
   tcp_to_tip_m: 0.0

@@ -46,6 +46,8 @@ class FootprintSettings:
     min_expected_count: float = 0.3
     land_on_top: bool = False
     landing_tip_clearance_m: float = 0.0005
+    body_length_m: float = 0.048
+    body_width_m: float = 0.024
 
 
 def _rect_kernel(
@@ -139,9 +141,13 @@ def plan_from_density(
     u_fr, v_fr = res.net_to_frame(u_net, v_net)
     x, y = _floor_xy(view, u_fr, v_fr, view.floor_z_m + part_size_m)
     cx, cy, _ = view.floor_center_m
-    reach_len = open_aperture_m / 2 + fp.finger_thickness_m + fp.wall_clearance_m
-    reach_wid = fp.finger_width_m / 2 + fp.wall_clearance_m
+    # The open fingers and, once they reach into the bin, the gripper's body above them must clear
+    # the walls. (With the fingers' footprint alone, the body hit the rim at steep yaws: those
+    # were the protective stops of the first density grabs.)
+    reach_len = max(open_aperture_m / 2 + fp.finger_thickness_m, fp.body_length_m / 2) + fp.wall_clearance_m
+    reach_wid = max(fp.finger_width_m / 2, fp.body_width_m / 2) + fp.wall_clearance_m
 
+    heights = view.height_above_floor_m(depth_m) if depth_m is not None else None
     best_score = np.full((h, w), -np.inf, np.float32)
     best_count = np.zeros((h, w), np.float32)
     best_angle = np.zeros((h, w), np.float32)
@@ -163,7 +169,6 @@ def plan_from_density(
         best_count = np.where(better, e_gap, best_count)
         best_angle = np.where(better, a, best_angle)
 
-    heights = view.height_above_floor_m(depth_m) if depth_m is not None else None
     nms_px = max(1, int(round(open_aperture_m / 2 / mpp)))
     work = best_score.copy()
     out: list[RoughGrasp] = []
@@ -227,10 +232,20 @@ class DensityRoughEstimator:
 
     @classmethod
     def from_checkpoint(
-        cls, path: Path | str, *, finger_thickness_m: float, finger_width_m: float
+        cls,
+        path: Path | str,
+        *,
+        finger_thickness_m: float,
+        finger_width_m: float,
+        body_footprint_m: tuple[float, float] = (0.048, 0.024),
     ) -> DensityRoughEstimator:
         """Load the checkpoint now (a missing or bad one is a `CheckpointError` at start-up)."""
-        fp = FootprintSettings(finger_thickness_m=finger_thickness_m, finger_width_m=finger_width_m)
+        fp = FootprintSettings(
+            finger_thickness_m=finger_thickness_m,
+            finger_width_m=finger_width_m,
+            body_length_m=body_footprint_m[0],
+            body_width_m=body_footprint_m[1],
+        )
         return cls(load_checkpoint(path), checkpoint=path, settings=fp)
 
     @property

@@ -42,7 +42,7 @@ FINGER_MASS_KG = 0.005
 LIFT_RANGE_M = 0.004
 LIFT_STIFFNESS_NPM = 400.0
 LIFT_PRELOAD_N = 0.8
-HOUSING_HALF_M = (0.024, 0.012, 0.015)
+HOUSING_HALF_HEIGHT_M = 0.015
 # No multisampling: in Mesa's software GL 4× MSAA cost 2.4× per frame (240 vs 100 ms CPU at
 # 640×480), and it blends the id colours of segmentation renders at part edges.
 OFFSAMPLES = 0
@@ -178,7 +178,7 @@ def _gripper(config: CellConfig, home: np.ndarray, home_yaw_rad: float, neutral_
     tt, tw, tl = g.finger_thickness_m / 2, g.finger_width_m / 2, g.finger_length_m / 2
     x0 = neutral_aperture_m / 2 + tt
     quat = quat_from_matrix(rot_z(home_yaw_rad))
-    hx, hy, hz = HOUSING_HALF_M
+    hx, hy, hz = g.body_footprint_m[0] / 2, g.body_footprint_m[1] / 2, HOUSING_HALF_HEIGHT_M
     lift_ref = -LIFT_PRELOAD_N / LIFT_STIFFNESS_NPM
     fingers = []
     for side, sign in (("l", -1.0), ("r", 1.0)):
