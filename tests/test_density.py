@@ -92,7 +92,8 @@ def test_synthetic_scenes_and_manifest(tiny_set: Path) -> None:
             assert float(z["weight"].sum()) == pytest.approx(rec["count_visible"], abs=1e-3)
             assert ((z["weight"] > 0) == z["visible"]).all()
             fraction = z["visible_px"] / np.maximum(z["silhouette_px"], 1)
-            assert (z["weight"][fraction >= 0.75] == 1.0).all() and (z["weight"][fraction <= 0.25] == 0.0).all()
+            assert (z["weight"][fraction >= 0.75] == 1.0).all()
+            assert (z["weight"][fraction <= 0.25] == 0.0).all()
             if rec["part"] == "m5_nut":  # ~100 M5 nuts lie mostly in one layer: most are seen whole
                 assert np.median(fraction[z["in_bin"]]) > 0.8
             # the stored GT density integrates to the visible count (the bin is far from the border)
@@ -212,8 +213,9 @@ def test_rough_grasp_keeps_the_gripper_body_off_the_walls() -> None:
     view = _top_view()
     res = _blob_result(view, [(0.0, 0.041)], [8.0])  # 9 mm from the +y wall
     depth = np.full((480, 640), 0.36, np.float32)
-    fingers_only = FootprintSettings(body_length_m=0.0, body_width_m=0.0)
-    g = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036, settings=fingers_only)[0]
+    fingers = FootprintSettings(body_length_m=0.0, body_width_m=0.0)
+    only = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036, settings=fingers)
+    g = only[0]
     assert g.y_m > 0.05 - 0.005 - 0.004 - 0.002  # the fingers' 5 mm half width + 4 mm clearance
     g = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036)[0]
     c, s_ = abs(math.cos(g.yaw_rad)), abs(math.sin(g.yaw_rad))
