@@ -91,10 +91,9 @@ task:
   max_rough_grabs: 3
   singulation_budget: 8
   max_fine_attempts: 4
-  # depth (the heuristic) or density (the U-Net of models.density). The depth heuristic is the
-  # default: in the sim its rough grabs came back empty 1 % of the time against the U-Net's 9 %
-  # (3 % protective stops), docs/density.md.
-  rough_estimator: depth
+  # density (the U-Net of models.density, the default) or depth (the heuristic). In the sim, 100
+  # rough grabs each: the U-Net held 2.6 M5 nuts, 2 % empty; the heuristic 2.7, 2 % (docs/density.md).
+  rough_estimator: density
   # true: after a pick the other parts stay on the manipulation tray and the next cycle starts
   # there (no rough grab while the tray has parts; reflow only when the fine stage gives a load
   # up). false: the paper's cycle, leftovers reflowed after every pick (`cell experiment compare`

@@ -9,12 +9,12 @@ open gripper's footprint seen from above:
   parts there are what the fingers land on instead of reaching down, so they are penalised.
 
 Only points whose whole footprint stays `wall_clearance_m` inside the bin walls are kept. The
-fingertips descend half a part size below the local top of the pile (from depth; the 90th
+fingertips descend 0.7 part size below the local top of the pile (from depth; the 90th
 percentile of the height within one part size of the grasp centre), never closer to the floor
 than `min_tip_above_floor_m`, and with `land_on_top` never below what lies under the landing
-zones (+ 0.5 mm). Measured in the sim cell (`cell eval density-grabs`: 100 grabs, 150 M5 nuts): a
-descent of one part size pressed the fingertips into nuts (13 protective stops in 100 grabs);
-half a part size is what the depth heuristic uses too. See docs/density.md for the figures.
+zones (+ 0.5 mm). Measured in the sim cell (`cell eval density-grabs`: 100 grabs, 150 M5 nuts),
+once the gripper's body is kept off the walls: half a part size held 2.05 parts, 7 % empty;
+0.7 held 2.6, 2 % empty; neither stopped. See docs/density.md for the figures.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ class FootprintSettings:
     landing_penalty: float = 3.0
     wall_clearance_m: float = 0.004
     angles: int = 6
-    descend_part_sizes: float = 0.5
+    descend_part_sizes: float = 0.7
     min_tip_above_floor_m: float = 0.001
     min_expected_count: float = 0.3
     land_on_top: bool = False

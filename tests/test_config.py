@@ -98,7 +98,7 @@ def test_part_with_unknown_shape(cfg_dir: Path) -> None:
 
 
 def test_rough_estimator_is_one_config_line(cfg_dir: Path) -> None:
-    """`--rough auto` runs task.rough_estimator: the depth heuristic as shipped, the U-Net on request."""
+    """`--rough auto` runs task.rough_estimator: the U-Net as shipped, the depth heuristic on request."""
     from cell.runner import CellRun, RunOptions
     from perception.rough_density import DensityRoughEstimator
     from perception.rough_depth import DepthPeakEstimator
@@ -106,10 +106,10 @@ def test_rough_estimator_is_one_config_line(cfg_dir: Path) -> None:
     model = CONFIG_DIR.parent / "models" / "density.pt"
     _edit(cfg_dir / "cell.yaml", lambda d: d["models"].update(density=str(model)))
     shipped = CellRun(load_config(cfg_dir / "sim.yaml"), RunOptions(bin_count=5))
-    assert shipped.rough_name == "depth" and isinstance(shipped.ctx.rough, DepthPeakEstimator)
-    _edit(cfg_dir / "cell.yaml", lambda d: d["task"].update(rough_estimator="density"))
+    assert shipped.rough_name == "density" and isinstance(shipped.ctx.rough, DensityRoughEstimator)
+    _edit(cfg_dir / "cell.yaml", lambda d: d["task"].update(rough_estimator="depth"))
     chosen = CellRun(load_config(cfg_dir / "sim.yaml"), RunOptions(bin_count=5))
-    assert chosen.rough_name == "density" and isinstance(chosen.ctx.rough, DensityRoughEstimator)
+    assert chosen.rough_name == "depth" and isinstance(chosen.ctx.rough, DepthPeakEstimator)
     _edit(cfg_dir / "cell.yaml", lambda d: d["task"].update(rough_estimator="u-net"))
     with pytest.raises(ConfigError, match="rough_estimator"):
         load_config(cfg_dir / "sim.yaml")

@@ -229,7 +229,7 @@ def test_rough_grasp_descends_into_a_heap_but_not_onto_parts_under_the_fingers()
     res = _blob_result(view, [(0.0, 0.0)], [12.0])
     depth = np.full((480, 640), 0.36 - 0.025, np.float32)  # a 25 mm high heap everywhere
     g = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036)[0]
-    assert g.tip_z_m == pytest.approx(0.025 - 0.5 * 0.009, abs=1e-3)  # half a part into the heap
+    assert g.tip_z_m == pytest.approx(0.025 - 0.7 * 0.009, abs=1e-3)  # 0.7 part into the heap
     # land_on_top: parts under the landing zones too, so the tips stop on them (+0.5 mm)
     on_top = FootprintSettings(land_on_top=True)
     g = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036, settings=on_top)[0]
@@ -238,7 +238,7 @@ def test_rough_grasp_descends_into_a_heap_but_not_onto_parts_under_the_fingers()
     depth = np.full((480, 640), 0.36, np.float32)
     depth[225:256, 305:336] = 0.36 - 0.025
     g = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036, settings=on_top)[0]
-    assert g.tip_z_m == pytest.approx(0.025 - 0.5 * 0.009, abs=1e-3)
+    assert g.tip_z_m == pytest.approx(0.025 - 0.7 * 0.009, abs=1e-3)
 
 
 def test_empty_bin_gives_no_candidates() -> None:
