@@ -249,7 +249,8 @@ class TaskConfig(_Model):
     rough_estimator: Literal["depth", "density"] = Field(
         default="depth",
         description="rough-grasp estimator that `--rough auto` runs: the depth heuristic or the"
-        " density U-Net named by models.density",
+        " density U-Net named by models.density (config/cell.yaml picks density; a config that"
+        " names none gets depth, which needs no model file)",
     )
     keep_tray_leftovers: bool = Field(
         default=False,
