@@ -19,6 +19,7 @@ once the gripper's body is kept off the walls: half a part size held 2.05 parts,
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -147,7 +148,6 @@ def plan_from_density(
     reach_len = max(open_aperture_m / 2 + fp.finger_thickness_m, fp.body_length_m / 2) + fp.wall_clearance_m
     reach_wid = max(fp.finger_width_m / 2, fp.body_width_m / 2) + fp.wall_clearance_m
 
-    heights = view.height_above_floor_m(depth_m) if depth_m is not None else None
     best_score = np.full((h, w), -np.inf, np.float32)
     best_count = np.zeros((h, w), np.float32)
     best_angle = np.zeros((h, w), np.float32)
@@ -169,6 +169,7 @@ def plan_from_density(
         best_count = np.where(better, e_gap, best_count)
         best_angle = np.where(better, a, best_angle)
 
+    heights = view.height_above_floor_m(depth_m) if depth_m is not None else None
     nms_px = max(1, int(round(open_aperture_m / 2 / mpp)))
     work = best_score.copy()
     out: list[RoughGrasp] = []
@@ -237,15 +238,16 @@ class DensityRoughEstimator:
         *,
         finger_thickness_m: float,
         finger_width_m: float,
-        body_footprint_m: tuple[float, float] = (0.048, 0.024),
+        body_footprint_m: tuple[float, float] | None = None,
     ) -> DensityRoughEstimator:
-        """Load the checkpoint now (a missing or bad one is a `CheckpointError` at start-up)."""
-        fp = FootprintSettings(
-            finger_thickness_m=finger_thickness_m,
-            finger_width_m=finger_width_m,
-            body_length_m=body_footprint_m[0],
-            body_width_m=body_footprint_m[1],
-        )
+        """Load the checkpoint now (a missing or bad one is a `CheckpointError` at start-up).
+
+        `body_footprint_m`: the gripper body's [length, width] from above (`gripper.body_footprint_m`);
+        None keeps `FootprintSettings`' defaults.
+        """
+        fp = FootprintSettings(finger_thickness_m=finger_thickness_m, finger_width_m=finger_width_m)
+        if body_footprint_m is not None:
+            fp = dataclasses.replace(fp, body_length_m=body_footprint_m[0], body_width_m=body_footprint_m[1])
         return cls(load_checkpoint(path), checkpoint=path, settings=fp)
 
     @property
