@@ -73,8 +73,12 @@ class Scene:
     image: np.ndarray
     dots: np.ndarray
     weights: np.ndarray
-    count: float
     mask: np.ndarray
+
+    @property
+    def count(self) -> float:
+        """How many parts count in the scene (the sum of their weights)."""
+        return float(self.weights.sum())
 
 
 def scene_view(record: dict[str, Any]) -> ContainerView:
@@ -127,7 +131,6 @@ def load_scene(
         image,
         dots_net,
         weights,
-        float(weights.sum()),
         mask,
     )
 

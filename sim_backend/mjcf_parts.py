@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
+
 from cell.parts import PartSpec
 
 
@@ -33,6 +35,21 @@ def part_assets(spec: PartSpec) -> str:
 # physical values (`SimWorld._update_part_damping`), or tipping parts freeze mid-fall.
 PART_DAMPING = 5e-4
 PART_ARMATURE = 1e-6
+# With no armature, MuJoCo's solver let gram parts tunnel through floors (17–36 of 150 washers
+# poured with these values in the bin too); 3× the smallest inertia did not (a part then turns
+# 4× slower under the same torque, which still lets a tipping washer fall flat).
+PHYSICAL_ARMATURE_PER_INERTIA = 3.0
+
+
+def physical_part_dynamics(body_inertia: np.ndarray, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(damping, armature) per part for a part that tips and settles as it would.
+
+    `body_inertia`: N×3 principal inertias. The spin decays with `tau_s` (damping = the smallest
+    principal inertia / τ) and the armature is `PHYSICAL_ARMATURE_PER_INERTIA` × that inertia.
+    Used on the sim cell's trays (`SimWorld`) and in the synthetic density scenes.
+    """
+    inertia_min = np.asarray(body_inertia, float).min(axis=1)
+    return inertia_min / tau_s, PHYSICAL_ARMATURE_PER_INERTIA * inertia_min
 
 
 def part_body(

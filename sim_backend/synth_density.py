@@ -47,7 +47,7 @@ import numpy as np
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from cell.parts import MM, PartSpec, Primitive
 from perception.density import SIGMA_PER_SIZE, splat_gaussians
-from sim_backend.mjcf_parts import part_assets, part_body
+from sim_backend.mjcf_parts import part_assets, part_body, physical_part_dynamics
 
 log = logging.getLogger(__name__)
 
@@ -191,17 +191,17 @@ def use_physical_part_dynamics(model: mujoco.MjModel, data: mujoco.MjData, body_
 
     `mjcf_parts` writes heavy values (they stand in for soft fingers in the cell's bin), with which
     a tipping part freezes mid-fall: 80 % of dropped washers ended up on edge or leaning, a pile no
-    real bin shows. With these (damping = smallest principal inertia / τ, armature = 3 × it, the
-    compiler's derived constants recomputed) 61–65 % lie flat and layered.
+    real bin shows. With `mjcf_parts.physical_part_dynamics` (and the compiler's derived constants
+    recomputed) 61–65 % lie flat and layered.
     """
     from cell.config import SimPhysics
-    from sim_backend.world import TRAY_ARMATURE_PER_INERTIA
 
-    tau_s = SimPhysics().part_rotation_damping_tau_s
-    inertia_min = model.body_inertia[body_ids].min(axis=1)
+    damping, armature = physical_part_dynamics(
+        model.body_inertia[body_ids], SimPhysics().part_rotation_damping_tau_s
+    )
     dofs = model.body_dofadr[body_ids][:, None] + np.arange(6)
-    model.dof_damping[dofs] = (inertia_min / tau_s)[:, None]
-    model.dof_armature[dofs] = (TRAY_ARMATURE_PER_INERTIA * inertia_min)[:, None]
+    model.dof_damping[dofs] = damping[:, None]
+    model.dof_armature[dofs] = armature[:, None]
     mujoco.mj_setConst(model, data)
 
 

@@ -26,7 +26,7 @@ from cell.geometry import pose_from_xyz_yaw, wrap_angle, yaw_of_pose
 from cell.hal import Pose
 from cell.parts import PartSpec, part_from_library
 from sim_backend import truth
-from sim_backend.mjcf_parts import PART_ARMATURE, PART_DAMPING
+from sim_backend.mjcf_parts import PART_ARMATURE, PART_DAMPING, physical_part_dynamics
 from sim_backend.scene import SceneLayout, build_mjcf, flat_rotation, part_frame_extents_m, quat_from_matrix
 
 log = logging.getLogger(__name__)
@@ -49,10 +49,6 @@ BIG_ISLAND_ITERATIONS = 50
 # (`SimWorld._update_part_damping`), checked every this many steps (10 ms).
 DAMPING_CHECK_STEPS = 5
 TRAY_PHYSICS_BAND_M = 0.05
-# With no armature, MuJoCo's solver let gram parts tunnel through floors (17–36 of 150 washers
-# poured with these values in the bin too); 3× the smallest inertia did not (a part then turns
-# 4× slower under the same torque, which still lets a tipping washer fall flat).
-TRAY_ARMATURE_PER_INERTIA = 3.0
 
 
 # --------------------------------------------------------------------------- trajectories
@@ -374,9 +370,9 @@ class SimWorld:
         # Each part's free-joint dofs and their physical damping and armature on the trays.
         self._part_dofs = self._ids.part_qvel[:, None] + np.arange(6)
         bodies = self._ids.part_bodies
-        inertia_min = model.body_inertia[bodies].min(axis=1)
-        self._tray_damping = inertia_min / self._phys.part_rotation_damping_tau_s
-        self._tray_armature = TRAY_ARMATURE_PER_INERTIA * inertia_min
+        self._tray_damping, self._tray_armature = physical_part_dynamics(
+            model.body_inertia[bodies], self._phys.part_rotation_damping_tau_s
+        )
         # The compiler derives the contacts' softness from each body's inverse weight, which
         # depends on the armature: the trays' values come from a copy compiled with theirs
         # (without them 7 % of washers dropped on the tray lay flat, not 72 %).
@@ -519,7 +515,7 @@ class SimWorld:
 
         On the trays, where the fine stage looks at single parts, a part tips and settles as it
         would: its spin decays with `part_rotation_damping_tau_s` (the smallest principal
-        inertia over it) and its armature is `TRAY_ARMATURE_PER_INERTIA` × that inertia. With
+        inertia over it) and its armature is `mjcf_parts.PHYSICAL_ARMATURE_PER_INERTIA` × that inertia. With
         the model's values (`mjcf_parts.PART_DAMPING`, 10²–10³× a gram part's inertia) tipping
         parts froze mid-fall: of 60 washers dropped on the tray none lay flat and 58 % stood on
         their edge (77 % flat, 12 % on edge with these). In the bin and in the fingers the heavy

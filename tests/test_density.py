@@ -319,7 +319,7 @@ def test_augmented_crops_keep_density_on_the_parts() -> None:
     scale = 0.5
     scene = Scene(
         "s", "p", src, dots, (100.0, 100.0, 200.0, 200.0), scale, src[::2, ::2], dots * scale,
-        np.ones(30), 30.0, np.ones((150, 150), bool),
+        np.ones(30), np.ones((150, 150), bool),
     )  # fmt: skip
     for _ in range(10):
         img, den = sample_crop(scene, 64, rng, target_part_px=TARGET_PART_PX)

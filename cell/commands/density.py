@@ -6,7 +6,7 @@ import json
 import logging
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -15,9 +15,6 @@ from cell.cli import console, eval_app, synth_app, train_app
 from cell.config import LoadedConfig, load_config
 from cell.errors import ConfigError
 from cell.parts import PartSpec, load_library
-
-if TYPE_CHECKING:
-    from perception.rough_density import FootprintSettings
 
 log = logging.getLogger(__name__)
 
@@ -211,7 +208,6 @@ def run_rough_grabs(
     per_pile: int,
     seed: int,
     rough: str = "density",
-    footprint: FootprintSettings | None = None,
     on_grab: Callable[[dict], None] | None = None,
 ) -> dict:
     """Rough grabs in the sim cell at the rough estimator's candidates; parts held counted from truth.
@@ -251,8 +247,6 @@ def run_rough_grabs(
         if rough == "density"
         else make_rough_estimator(cell, rough)
     )
-    if footprint is not None and isinstance(est, DensityRoughEstimator):
-        est.settings = footprint
     spec = cell.library[part]
     cam = cfg.cameras["bin_camera"]
     view = view_of(cam.intrinsics.to_intrinsics(), cam.t_base_cam, cfg.geometry.bin)
