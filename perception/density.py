@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,50 +33,51 @@ from perception.views import ContainerView
 
 log = logging.getLogger(__name__)
 
-TARGET_PART_PX = 8.0
+TARGET_PART_PX = 12.0
 DENSITY_SCALE = 100.0
 SIGMA_PER_SIZE = 0.25
 NET_SIGMA_PER_SIZE = 0.4
-CHECKPOINT_FORMAT = "twostage-density/1"
+CHECKPOINT_FORMAT = "twostage-density/2"
+"""/2: BatchNorm, whole-image inference, shape inputs, count calibration (/1: GroupNorm, tiled)."""
 ROI_MARGIN_PX = 16
 HEAD_GAIN = 3.0
 """Fixed gain on the head: scaled densities reach ~3 per pixel in a pile, and Adam moves a weight
 by ~lr per step, so without it the output needs thousands of steps just to reach the right scale."""
-TILE_CONTEXT = 0.1
-"""Fraction of a tile's side predicted on each border for context only and then dropped."""
 MAKE_ONE = "make one with `cell train density --data DIR --out models/density.pt` (see docs/density.md)"
 _MEAN, _STD = 0.5, 0.25
 
 
-def _block(c_in: int, c_out: int, groups: int) -> nn.Sequential:
+def _block(c_in: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, 3, padding=1, bias=False),
-        nn.GroupNorm(groups, c_out),
+        nn.BatchNorm2d(c_out),
         nn.ReLU(inplace=True),
         nn.Conv2d(c_out, c_out, 3, padding=1, bias=False),
-        nn.GroupNorm(groups, c_out),
+        nn.BatchNorm2d(c_out),
         nn.ReLU(inplace=True),
     )
 
 
 class DensityUNet(nn.Module):
-    """U-Net with three downsamplings (widths base, 2·base, 4·base, 4·base) and GroupNorm.
+    """U-Net with three downsamplings (widths base, 2·base, 4·base, 4·base) and BatchNorm.
 
-    GroupNorm rather than BatchNorm: training sees crops, inference the whole bin, and GroupNorm's
-    per-image statistics do not depend on the batch's content.
+    BatchNorm at inference is a fixed affine map, so a network trained on crops runs unchanged on
+    the whole bin in one pass. (The first models used GroupNorm, whose per-image statistics differ
+    between a crop and a whole bin with its walls and background: one full-image pass over-counted
+    by 15 %, so they ran in overlapping tiles, which cost 3× the time and left seams.)
     """
 
-    def __init__(self, base: int = 8, groups: int = 4, head_gain: float = HEAD_GAIN) -> None:
+    def __init__(self, base: int = 8, head_gain: float = HEAD_GAIN, shape_inputs: int = 0) -> None:
         super().__init__()
         b = base
-        self.base, self.groups, self.head_gain = base, groups, head_gain
-        self.enc1 = _block(3, b, groups)
-        self.enc2 = _block(b, 2 * b, groups)
-        self.enc3 = _block(2 * b, 4 * b, groups)
-        self.bottom = _block(4 * b, 4 * b, groups)
-        self.dec3 = _block(8 * b, 2 * b, groups)
-        self.dec2 = _block(4 * b, b, groups)
-        self.dec1 = _block(2 * b, b, groups)
+        self.base, self.head_gain, self.shape_inputs = base, head_gain, shape_inputs
+        self.enc1 = _block(3 + shape_inputs, b)
+        self.enc2 = _block(b, 2 * b)
+        self.enc3 = _block(2 * b, 4 * b)
+        self.bottom = _block(4 * b, 4 * b)
+        self.dec3 = _block(8 * b, 2 * b)
+        self.dec2 = _block(4 * b, b)
+        self.dec1 = _block(2 * b, b)
         self.head = nn.Conv2d(b, 1, 1)
         self.pool = nn.MaxPool2d(2)
 
@@ -83,8 +85,16 @@ class DensityUNet(nn.Module):
     def _up(x: torch.Tensor) -> torch.Tensor:
         return nn.functional.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: N×3×H×W normalised RGB, H and W multiples of 8 → N×1×H×W scaled density."""
+    def forward(self, x: torch.Tensor, shape: torch.Tensor | None = None) -> torch.Tensor:
+        """x: N×3×H×W normalised RGB, H and W multiples of 8 → N×1×H×W scaled density.
+
+        shape: N×`shape_inputs` part-shape features (`shape_features`), fed as constant planes.
+        """
+        if self.shape_inputs:
+            if shape is None or shape.shape != (x.shape[0], self.shape_inputs):
+                raise ValueError(f"this network needs N×{self.shape_inputs} shape features")
+            planes = shape[:, :, None, None].to(x.dtype).expand(-1, -1, x.shape[2], x.shape[3])
+            x = torch.cat([x, planes], 1)
         e1 = self.enc1(x)
         e2 = self.enc2(self.pool(e1))
         e3 = self.enc3(self.pool(e2))
@@ -93,6 +103,22 @@ class DensityUNet(nn.Module):
         d2 = self.dec2(torch.cat([self._up(d3), e2], 1))
         d1 = self.dec1(torch.cat([self._up(d2), e1], 1))
         return self.head(d1) * self.head_gain
+
+
+SHAPE_FEATURES = 2
+
+
+def shape_features(extents_m: Sequence[float]) -> np.ndarray:
+    """What the network is told about the part's shape: its bounding box's two aspect ratios.
+
+    (second / largest, smallest / largest extent), centred: a flat washer is (1, 0.13), a nut
+    about (0.87, 0.43), a pin (0.25, 0.25). Size-normalisation fixes how long a part looks; these
+    tell how wide and how flat it is, which sets how much of the image one part covers.
+    """
+    e = np.sort(np.asarray(extents_m, np.float64))[::-1]
+    if len(e) != 3 or e[0] <= 0:
+        raise PerceptionError(f"part extents {list(extents_m)}: need three positive lengths")
+    return ((np.array([e[1] / e[0], e[2] / e[0]]) - 0.5) / 0.25).astype(np.float32)
 
 
 def normalise_rgb(rgb_u8: np.ndarray) -> np.ndarray:
@@ -232,42 +258,16 @@ class DensityModel:
         return float(self.meta.get("target_part_px", TARGET_PART_PX))
 
     @property
-    def tile_px(self) -> int:
-        """Side of the tiles inference runs on: the training crop's (0: the whole image at once)."""
-        return int(self.meta.get("image", {}).get("crop_px", 0))
+    def count_calibration(self) -> float:
+        """Factor on the network's output, fit at the end of training on the validation scenes
+        (`perception.train_density.fit_count_calibration`); 1 for checkpoints without one."""
+        return float(self.meta.get("count_calibration", 1.0))
 
-    def predict_net(self, rgb_net_u8: np.ndarray) -> np.ndarray:
-        """Counts per pixel for an image already at the network's (size-normalised) scale.
+    def predict_net(self, rgb_net_u8: np.ndarray, shape: np.ndarray | None = None) -> np.ndarray:
+        """Counts per pixel for an image already at the network's (size-normalised) scale."""
+        return self._forward(rgb_net_u8[None], shape)[0]
 
-        The image is cut into tiles of the training crop's size, each keeping its centre (a
-        `TILE_CONTEXT` margin of context on every side is predicted and dropped), and the tiles run
-        as one batch. GroupNorm normalises over the whole input, so a whole bin (walls, background)
-        has other statistics than the crops the network learnt on: measured on 60 evaluation
-        scenes, one full-image pass over-counted by 15 % (relative count error 21 %); tiles with
-        10 % context are unbiased (13 %).
-        """
-        tile = self.tile_px
-        if tile <= 0:
-            return self._forward(rgb_net_u8[None])[0]
-        h, w = rgb_net_u8.shape[:2]
-        ctx = int(round(tile * TILE_CONTEXT))
-        keep = tile - 2 * ctx
-        ny, nx = math.ceil(h / keep), math.ceil(w / keep)
-        pad = cv2.copyMakeBorder(
-            rgb_net_u8, ctx, ny * keep - h + ctx, ctx, nx * keep - w + ctx, cv2.BORDER_REFLECT_101
-        )
-        tiles = np.stack(
-            [
-                pad[y * keep : y * keep + tile, x * keep : x * keep + tile]
-                for y in range(ny)
-                for x in range(nx)
-            ]
-        )
-        out = self._forward(tiles)[:, ctx : ctx + keep, ctx : ctx + keep]
-        full = out.reshape(ny, nx, keep, keep).transpose(0, 2, 1, 3).reshape(ny * keep, nx * keep)
-        return np.ascontiguousarray(full[:h, :w])
-
-    def _forward(self, batch_u8: np.ndarray) -> np.ndarray:
+    def _forward(self, batch_u8: np.ndarray, shape: np.ndarray | None = None) -> np.ndarray:
         """N×H×W×3 uint8 → N×H×W counts per pixel (H, W padded to multiples of 8 internally)."""
         n, h, w = batch_u8.shape[:3]
         ph, pw = (-h) % 8, (-w) % 8
@@ -275,12 +275,27 @@ class DensityModel:
         if ph or pw:
             x = nn.functional.pad(x, (0, pw, 0, ph), mode="replicate")
         x = x.contiguous(memory_format=torch.channels_last)
+        f = None
+        if self.net.shape_inputs:
+            if shape is None:
+                raise PerceptionError("this density model needs the part's extents (shape features)")
+            f = torch.from_numpy(np.repeat(np.asarray(shape, np.float32)[None], n, 0)).to(self.device)
         with torch.inference_mode():
-            out = self.net(x)[:, 0, :h, :w].float().cpu().numpy()
-        return out / DENSITY_SCALE
+            out = self.net(x, f)[:, 0, :h, :w].float().cpu().numpy()
+        return out * (self.count_calibration / DENSITY_SCALE)
 
-    def predict(self, rgb: np.ndarray, view: ContainerView, part_size_m: float) -> DensityResult:
-        """Density over the container's region of a full frame, for parts `part_size_m` long."""
+    def predict(
+        self,
+        rgb: np.ndarray,
+        view: ContainerView,
+        part_size_m: float,
+        part_extents_m: Sequence[float] | None = None,
+    ) -> DensityResult:
+        """Density over the container's region of a full frame, for parts `part_size_m` long.
+
+        `part_extents_m` (the part's three bounding-box lengths) is needed by a model trained with
+        shape inputs (`DensityUNet.shape_inputs`).
+        """
         if (
             rgb.ndim != 3
             or rgb.shape[2] != 3
@@ -294,7 +309,8 @@ class DensityModel:
         margin = int(math.ceil(ROI_MARGIN_PX / scale))
         u0, v0, u1, v1 = container_roi(view, margin)
         net_img = resize_to_scale(np.ascontiguousarray(rgb[v0:v1, u0:u1]), scale)
-        density = self.predict_net(net_img)
+        shape = None if part_extents_m is None else shape_features(part_extents_m)
+        density = self.predict_net(net_img, shape)
         density *= container_mask(view, (u0, v0, u1, v1), density.shape)
         return DensityResult(density=density, count=float(density.sum()), roi=(u0, v0, u1, v1), scale=scale)
 
@@ -307,7 +323,11 @@ def save_checkpoint(path: Path, net: DensityUNet, meta: dict[str, Any]) -> None:
     }
     payload = {
         "format": CHECKPOINT_FORMAT,
-        "arch": {"base": net.base, "groups": net.groups, "head_gain": net.head_gain},
+        "arch": {
+            "base": net.base,
+            "head_gain": net.head_gain,
+            "shape_inputs": net.shape_inputs,
+        },
         "state_dict": state,
         "meta": {
             "target_part_px": TARGET_PART_PX,
@@ -348,7 +368,7 @@ def load_checkpoint(path: Path | str, device: str = "cpu") -> DensityModel:
     try:
         arch = payload["arch"]
         gain = float(arch.get("head_gain", HEAD_GAIN))
-        net = DensityUNet(base=int(arch["base"]), groups=int(arch["groups"]), head_gain=gain)
+        net = DensityUNet(base=int(arch["base"]), head_gain=gain, shape_inputs=int(arch["shape_inputs"]))
         net.load_state_dict(
             {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
         )
@@ -377,14 +397,14 @@ def nominal_bin_view() -> ContainerView:
 def bench_density_ms(
     model: DensityModel | None = None,
     *,
-    part_size_m: float = 0.00635,
+    part_extents_m: Sequence[float] = (0.00635, 0.0055, 0.0024),
     repeats: int = 20,
     threads: int = 1,
     view: ContainerView | None = None,
 ) -> dict[str, float]:
     """Wall time of `DensityModel.predict` on a 640×480 frame: crop, rescale, network, read-back.
 
-    The default part size is the library's smallest part (M3 nut, 6.35 mm), whose rescale makes
+    The default part is the library's smallest (M3 nut, 6.35 × 5.5 × 2.4 mm), whose rescale makes
     the network's input largest: the worst case. One thread by default: on a busy 2-core machine
     two OpenMP threads thrash (measured 810 ms against 109 ms with one, load average 10).
 
@@ -398,12 +418,13 @@ def bench_density_ms(
     view = view or nominal_bin_view()
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 255, (view.intrinsics.height, view.intrinsics.width, 3), dtype=np.uint8)
+    size_m = max(part_extents_m)
     for _ in range(3):
-        res = model.predict(frame, view, part_size_m)
+        res = model.predict(frame, view, size_m, part_extents_m)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        res = model.predict(frame, view, part_size_m)
+        res = model.predict(frame, view, size_m, part_extents_m)
         times.append((time.perf_counter() - t0) * 1000.0)
     return {
         "density_ms": float(np.median(times)),

@@ -7,6 +7,7 @@ brought nothing can retry at the next one.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -38,6 +39,10 @@ class RoughGraspEstimator(Protocol):
         part_size_m: float,
         open_aperture_m: float,
         max_candidates: int = 5,
+        part_extents_m: Sequence[float] | None = None,
     ) -> list[RoughGrasp]:
-        """Candidates best first; an empty list means the bin looks empty."""
+        """Candidates best first; an empty list means the bin looks empty.
+
+        `part_extents_m`: the part's bounding box (largest first), for estimators that use its shape.
+        """
         ...

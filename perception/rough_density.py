@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -264,9 +265,10 @@ class DensityRoughEstimator:
         part_size_m: float,
         open_aperture_m: float,
         max_candidates: int = 5,
+        part_extents_m: Sequence[float] | None = None,
     ) -> list[RoughGrasp]:
         """Candidates best first; an empty list means the bin looks empty."""
-        res = self.model.predict(frame.color, view, part_size_m)
+        res = self.model.predict(frame.color, view, part_size_m, part_extents_m)
         self.last_result = res
         return plan_from_density(
             res,

@@ -11,6 +11,7 @@ by one part's footprint (0.7 × size²) — a crude estimate that the density U-
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -64,6 +65,7 @@ class DepthPeakEstimator:
         part_size_m: float,
         open_aperture_m: float,
         max_candidates: int = 5,
+        part_extents_m: Sequence[float] | None = None,
     ) -> list[RoughGrasp]:
         mpp = view.metres_per_pixel()
         height = view.height_above_floor_m(frame.depth_m)

@@ -33,6 +33,7 @@ from cell.hal import Intrinsics
 from perception.density import (
     DENSITY_SCALE,
     NET_SIGMA_PER_SIZE,
+    SHAPE_FEATURES,
     TARGET_PART_PX,
     DensityModel,
     DensityUNet,
@@ -43,6 +44,7 @@ from perception.density import (
     part_px_at_floor,
     resize_to_scale,
     save_checkpoint,
+    shape_features,
     splat_gaussians,
 )
 from perception.views import ContainerView
@@ -74,6 +76,7 @@ class Scene:
     dots: np.ndarray
     weights: np.ndarray
     mask: np.ndarray
+    shape: np.ndarray
 
     @property
     def count(self) -> float:
@@ -132,6 +135,7 @@ def load_scene(
         dots_net,
         weights,
         mask,
+        shape_features(record["extents_m"]),
     )
 
 
@@ -212,20 +216,22 @@ def sample_crop(
     return _jitter_colour(img, rng), density * DENSITY_SCALE
 
 
-def density_loss(pred: torch.Tensor, gt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def density_loss(
+    pred: torch.Tensor, gt: torch.Tensor, count_weight: float = COUNT_WEIGHT
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(total, eq. 2 MSE, count term) for N×1×H×W scaled densities."""
     mse = torch.mean((pred - gt) ** 2)
     c_pred = pred.sum(dim=(1, 2, 3)) / DENSITY_SCALE
     c_gt = gt.sum(dim=(1, 2, 3)) / DENSITY_SCALE
     count = torch.mean(((c_pred - c_gt) / (c_gt + 5.0)) ** 2)
-    return mse + COUNT_WEIGHT * count, mse, count
+    return mse + count_weight * count, mse, count
 
 
 def evaluate_scenes(model: DensityModel, scenes: list[Scene]) -> list[dict[str, Any]]:
     """Per scene: GT and predicted count, density MSE (× `DENSITY_SCALE`, network resolution)."""
     out = []
     for s in scenes:
-        pred = model.predict_net(s.image) * s.mask
+        pred = model.predict_net(s.image, s.shape) * s.mask
         inside = _inside(s.dots, s.mask)
         gt = splat_gaussians(
             s.dots[inside], s.image.shape[:2], NET_SIGMA_PER_SIZE * model.target_part_px, s.weights[inside]
@@ -240,6 +246,20 @@ def evaluate_scenes(model: DensityModel, scenes: list[Scene]) -> list[dict[str, 
             }
         )
     return out
+
+
+def fit_count_calibration(rows: list[dict[str, Any]]) -> float:
+    """The factor that makes the predicted counts of these scenes sum to their true counts.
+
+    Fit on the validation split (training part types, scenes no gradient step saw): the trained
+    network's output is a few per cent low on average even on its own training crops, a global
+    scale error that one factor removes. Clipped to 0.5–2 so a broken run cannot hide behind it.
+    """
+    gt = sum(r["count_gt"] for r in rows)
+    pred = sum(r["count_pred"] for r in rows)
+    if pred <= 0:
+        return 1.0
+    return float(np.clip(gt / pred, 0.5, 2.0))
 
 
 def summarise(rows: list[dict[str, Any]]) -> dict[str, float]:
@@ -261,7 +281,7 @@ class TrainSettings:
     epochs: int = 200
     crops_per_scene: int = 2
     batch: int = 8
-    crop_px: int = 80
+    crop_px: int = 96
     lr: float = 2e-3
     weight_decay: float = 1e-4
     ema_decay: float = 0.995
@@ -271,6 +291,8 @@ class TrainSettings:
     max_minutes: float = 25.0
     threads: int = 1
     target_part_px: float = TARGET_PART_PX
+    count_weight: float = COUNT_WEIGHT
+    shape_inputs: bool = True
 
 
 def train(
@@ -315,13 +337,19 @@ def train(
 
     t_train = time.perf_counter()
     load_min = (t_train - t_start) / 60
-    net = DensityUNet(base=settings.base)
+    net = DensityUNet(base=settings.base, shape_inputs=SHAPE_FEATURES if settings.shape_inputs else 0)
     if init is not None:
         start = load_checkpoint(init)
-        if start.net.base != settings.base or start.target_part_px != settings.target_part_px:
+        if (start.net.base, start.target_part_px, start.net.shape_inputs) != (
+            settings.base,
+            settings.target_part_px,
+            net.shape_inputs,
+        ):
             raise PerceptionError(
-                f"--init {init}: base {start.net.base}, {start.target_part_px} px per part; this training"
-                f" uses base {settings.base}, {settings.target_part_px} px (pass the same --base/--target-px)"
+                f"--init {init}: base {start.net.base}, {start.target_part_px} px per part,"
+                f" {start.net.shape_inputs} shape inputs; this training uses base {settings.base},"
+                f" {settings.target_part_px} px, {net.shape_inputs} shape inputs"
+                " (pass the same --base/--target-px/--shape-inputs)"
             )
         net.load_state_dict(start.net.state_dict())
     net = net.to(device)
@@ -355,17 +383,21 @@ def train(
             ]
             x = torch.from_numpy(np.stack([normalise_rgb(c[0]) for c in crops])).to(device)
             y = torch.from_numpy(np.stack([c[1] for c in crops])[:, None]).to(device)
+            f = torch.from_numpy(np.stack([train_scenes[i].shape for i in idx])).to(device)
             for g in opt.param_groups:
                 g["lr"] = lr_at(step)
-            loss, _, _ = density_loss(net(x), y)
+            loss, _, _ = density_loss(net(x, f if net.shape_inputs else None), y, settings.count_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
             opt.step()
             decay = min(settings.ema_decay, (1 + step) / (10 + step))
-            with torch.no_grad():
-                for pe, pn in zip(ema.parameters(), net.parameters(), strict=True):
-                    pe.mul_(decay).add_(pn.detach(), alpha=1 - decay)
+            with torch.no_grad():  # weights and BatchNorm statistics alike
+                for ve, vn in zip(ema.state_dict().values(), net.state_dict().values(), strict=True):
+                    if ve.is_floating_point():
+                        ve.mul_(decay).add_(vn.detach(), alpha=1 - decay)
+                    else:
+                        ve.copy_(vn)
             losses.append(loss.item())
             step += 1
             if on_step is not None:
@@ -396,7 +428,13 @@ def train(
             )
             break
 
+    final = DensityModel(
+        ema, {"target_part_px": settings.target_part_px, "image": {"crop_px": settings.crop_px}}, device
+    )
+    calibration = fit_count_calibration(evaluate_scenes(final, val_scenes))
+    log.info("count calibration on the %d validation scenes: × %.3f", n_val, calibration)
     meta: dict[str, Any] = {
+        "count_calibration": calibration,
         "target_part_px": settings.target_part_px,
         "parts": manifest.get("parts", []),
         "random_fraction": manifest.get("random_fraction"),
@@ -439,7 +477,7 @@ def evaluate(
         rgb = cv2.cvtColor(cv2.imread(str(data_dir / f"{rec['stem']}_rgb.png")), cv2.COLOR_BGR2RGB)
         dots, weights = read_counted_dots(data_dir, rec)
         view = scene_view(rec)
-        res = model.predict(rgb, view, rec["size_m"])
+        res = model.predict(rgb, view, rec["size_m"], rec["extents_m"])
         u0, v0, u1, v1 = res.roi
         h, w = res.density.shape
         sx, sy = w / (u1 - u0), h / (v1 - v0)
@@ -498,8 +536,11 @@ def write_overlay(examples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
         row = np.hstack([rgb, heat(gt), heat(pred)])
         row = cv2.resize(row, (row.shape[1] // 2, row.shape[0] // 2), interpolation=cv2.INTER_AREA)
         label = f"{part}: GT {gt.sum():.0f}  pred {pred.sum():.1f}"
-        cv2.putText(row, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 2, cv2.LINE_AA)
-        cv2.putText(row, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        # White on a black box: an outline drawn at a second thickness advances glyphs differently
+        # (OpenCV adds the thickness to each glyph's advance), which made the label look doubled.
+        (w, h), base = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
+        cv2.rectangle(row, (2, 2), (10 + w, 10 + h + base), (0, 0, 0), -1)
+        cv2.putText(row, label, (6, 6 + h), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
         rows.append(row)
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))

@@ -109,15 +109,30 @@ def _hex(af_m: float, h_m: float, z0_m: float = 0.0) -> Primitive:
 
 
 def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomShape:
-    """A random generic shape, 5–20 mm: box, rod/disc, capsule, ball, hex prism or a 2–3-body compound.
+    """A random generic shape, 5–20 mm: box, rod/disc, capsule, ball, hex prism, flat plate or a
+    2–3-body compound.
 
     None is built from the bolt or washer parameterisations of `cell.parts`, so the held-out
-    library types stay unseen as shape classes.
+    library types stay unseen as part types. The flat plates (discs, squares, hexagons 5–20 % as
+    thick as they are long) exist because flat parts lie overlapping like scales, a look no
+    thicker shape gives: without them the washer, the library's one flat part, was under-counted
+    by a third.
     """
     size = rng.uniform(5.0, 20.0) * MM
-    family = str(rng.choice(["box", "cylinder", "capsule", "sphere", "hex", "L", "cross", "dumbbell"]))
+    family = str(
+        rng.choice(["box", "cylinder", "capsule", "sphere", "hex", "plate", "L", "cross", "dumbbell"])
+    )
     prims: list[Primitive]
-    if family == "box":
+    if family == "plate":
+        half_t = max(size / 2 * rng.uniform(0.05, 0.2), 0.4 * MM)  # thinner ones tunnel
+        outline = rng.integers(3)
+        if outline == 0:
+            prims = [Primitive("cylinder", (size / 2, half_t))]
+        elif outline == 1:
+            prims = [Primitive("box", (size / 2, size / 2 * rng.uniform(0.5, 1.0), half_t))]
+        else:
+            prims = [_hex(size * math.sqrt(3.0) / 2, 2 * half_t)]
+    elif family == "box":
         a = size / 2
         prims = [Primitive("box", (a, a * rng.uniform(0.25, 1.0), a * rng.uniform(0.15, 0.8)))]
     elif family == "cylinder":

@@ -23,6 +23,7 @@ from perception.density import (
     bench_density_ms,
     load_checkpoint,
     save_checkpoint,
+    shape_features,
     size_scale,
     splat_gaussians,
 )
@@ -121,20 +122,28 @@ def test_loaded_scene_keeps_the_count(tiny_set: Path) -> None:
     assert scene.count == pytest.approx(rec["count_visible"])
 
 
-def test_tiny_training_lowers_the_loss_and_round_trips(tiny_set: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("shape_inputs", [False, True])
+def test_tiny_training_lowers_the_loss_and_round_trips(
+    tiny_set: Path, tmp_path: Path, shape_inputs: bool
+) -> None:
     out = tmp_path / "d.pt"
-    settings = TrainSettings(epochs=2, crops_per_scene=12, batch=4, crop_px=48, lr=3e-3, base=4, seed=1)
+    settings = TrainSettings(
+        epochs=2, crops_per_scene=12, batch=4, crop_px=48, lr=3e-3, base=4, seed=1, shape_inputs=shape_inputs
+    )
     meta = train(tiny_set, out, settings)
     assert meta["steps"] == 2 * (2 * 12 // 4)
     assert meta["loss_last_quarter"] < meta["loss_first_quarter"]
     assert len(meta["validation"]) == 2
 
     model = load_checkpoint(out)
+    assert model.net.shape_inputs == (2 if shape_inputs else 0)
+    assert 0.5 <= model.count_calibration <= 2.0
     assert model.meta["data_manifest_sha256_16"] == read_manifest(tiny_set)[1]
     assert model.meta["density_scale"] == DENSITY_SCALE
     x = np.random.default_rng(0).integers(0, 255, (40, 56, 3), dtype=np.uint8)
     reloaded = load_checkpoint(out)
-    np.testing.assert_allclose(model.predict_net(x), reloaded.predict_net(x), rtol=0, atol=0)
+    shape = np.zeros(2, np.float32) if shape_inputs else None
+    np.testing.assert_allclose(model.predict_net(x, shape), reloaded.predict_net(x, shape), rtol=0, atol=0)
 
     result = evaluate(model, tiny_set, held_out=("m4x12_bolt",), figure_path=tmp_path / "fig.png")
     assert (tmp_path / "fig.png").stat().st_size > 1000
@@ -178,7 +187,7 @@ def _blob_result(
     for (x, y), n in zip(centres_m, counts, strict=True):
         uv = project_points(np.array([[x, y, 0.0]]), view.intrinsics, view.t_base_cam)[0, :2]
         net = ((uv[0] - u0 + 0.5) * w / (u1 - u0) - 0.5, (uv[1] - v0 + 0.5) * h / (v1 - v0) - 0.5)
-        dens += n * splat_gaussians(np.array([net]), (h, w), 4.0)
+        dens += n * splat_gaussians(np.array([net]), (h, w), 0.5 * TARGET_PART_PX)  # σ = half a part
     return DensityResult(density=dens, count=float(dens.sum()), roi=(u0, v0, u1, v1), scale=scale)
 
 
@@ -289,21 +298,34 @@ def test_scene_view_matches_the_manifest(tiny_set: Path) -> None:
 class _RedChannel(torch.nn.Module):
     """A stand-in network whose output at a pixel is that pixel's (normalised) red value × scale."""
 
-    base, groups, head_gain = 2, 1, 1.0
+    base, head_gain, shape_inputs = 2, 1.0, 0
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, shape: torch.Tensor | None = None) -> torch.Tensor:
         return x[:, :1] * DENSITY_SCALE
 
 
-def test_tiled_inference_stitches_tiles_back_in_place() -> None:
+def test_whole_image_inference_keeps_pixels_in_place_and_applies_the_calibration() -> None:
     rng = np.random.default_rng(3)
-    image = rng.integers(0, 255, (77, 131, 3), dtype=np.uint8)  # not a multiple of the tile
-    model = DensityModel(_RedChannel(), {"image": {"crop_px": 40}})  # type: ignore[arg-type]
-    assert model.tile_px == 40
-    tiled = model.predict_net(image)
-    expected = (image[..., 0].astype(np.float32) / 255.0 - 0.5) / 0.25
-    assert tiled.shape == image.shape[:2]
-    np.testing.assert_allclose(tiled, expected, atol=1e-5)
+    image = rng.integers(0, 255, (77, 131, 3), dtype=np.uint8)  # not a multiple of 8: padded, cut back
+    model = DensityModel(_RedChannel(), {"count_calibration": 1.25})  # type: ignore[arg-type]
+    out = model.predict_net(image)
+    expected = (image[..., 0].astype(np.float32) / 255.0 - 0.5) / 0.25 * 1.25
+    assert out.shape == image.shape[:2]
+    np.testing.assert_allclose(out, expected, atol=1e-5)
+
+
+def test_shape_inputs_are_required_and_used() -> None:
+    torch.manual_seed(0)
+    model = DensityModel(DensityUNet(base=4, shape_inputs=2), {})
+    x = np.random.default_rng(0).integers(0, 255, (40, 48, 3), dtype=np.uint8)
+    with pytest.raises(PerceptionError, match="extents"):
+        model.predict_net(x)
+    washer = shape_features((0.012, 0.012, 0.0016))
+    pin = shape_features((0.016, 0.004, 0.004))
+    assert washer == pytest.approx([2.0, -1.4667], abs=1e-3)
+    assert not np.allclose(model.predict_net(x, washer), model.predict_net(x, pin))
+    with pytest.raises(PerceptionError, match="extents"):
+        shape_features((0.01, 0.0))
 
 
 def test_augmented_crops_keep_density_on_the_parts() -> None:
@@ -319,10 +341,10 @@ def test_augmented_crops_keep_density_on_the_parts() -> None:
     scale = 0.5
     scene = Scene(
         "s", "p", src, dots, (100.0, 100.0, 200.0, 200.0), scale, src[::2, ::2], dots * scale,
-        np.ones(30), np.ones((150, 150), bool),
+        np.ones(30), np.ones((150, 150), bool), np.zeros(2, np.float32),
     )  # fmt: skip
     for _ in range(10):
-        img, den = sample_crop(scene, 64, rng, target_part_px=TARGET_PART_PX)
+        img, den = sample_crop(scene, 64, rng, target_part_px=8.0)  # σ 3.2 px, about a 3.5 px square
         assert den.shape == (64, 64) and img.shape == (64, 64, 3)
         if den.sum() < 0.5 * DENSITY_SCALE:
             continue

@@ -108,14 +108,21 @@ def train_density(
     threads: Annotated[int, typer.Option(min=1, help="torch CPU threads (1: fastest when busy)")] = 1,
     max_minutes: Annotated[float, typer.Option(help="stop (and save) after this wall time")] = 25.0,
     base: Annotated[int, typer.Option(min=2, help="U-Net base width (channels 1-2-4-4 × base)")] = 8,
-    crop_px: Annotated[int, typer.Option(min=32, help="training crop side, network pixels")] = 80,
+    crop_px: Annotated[int, typer.Option(min=32, help="training crop side, network pixels")] = 96,
     target_px: Annotated[
         float | None,
-        typer.Option(min=3.0, help="part length the image is rescaled to, network pixels [default: 8]"),
+        typer.Option(min=3.0, help="part length the image is rescaled to, network pixels [default: 12]"),
     ] = None,
     init: Annotated[
         Path | None, typer.Option(help="start from this checkpoint's weights (fine-tune it)")
     ] = None,
+    count_weight: Annotated[
+        float | None,
+        typer.Option(min=0.0, help="weight of the per-crop relative count term in the loss [default: 1]"),
+    ] = None,
+    shape_inputs: Annotated[
+        bool, typer.Option(help="tell the network the part's aspect ratios (constant input planes)")
+    ] = True,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Train the density U-Net; prints validation figures per epoch and saves a checkpoint with metadata."""
@@ -124,7 +131,7 @@ def train_density(
     import torch
 
     from perception.density import TARGET_PART_PX
-    from perception.train_density import TrainSettings, train
+    from perception.train_density import COUNT_WEIGHT, TrainSettings, train
 
     if device not in ("cpu", "cuda"):
         raise ConfigError(f"--device: '{device}'; allowed: cpu, cuda")
@@ -139,6 +146,8 @@ def train_density(
         seed=seed,
         max_minutes=max_minutes,
         threads=threads,
+        count_weight=COUNT_WEIGHT if count_weight is None else count_weight,
+        shape_inputs=shape_inputs,
     )
     with _progress() as bar:
         task = bar.add_task("training", total=None)
@@ -280,6 +289,7 @@ def run_rough_grabs(
                 part_size_m=spec.size_m,
                 open_aperture_m=g.max_aperture_m,
                 max_candidates=per_pile,
+                part_extents_m=spec.extents_m,
             )
             last = getattr(est, "last_result", None)
             predicted = last.count if last is not None else float("nan")
