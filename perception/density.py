@@ -2,12 +2,14 @@
 
 The bin holds one known part type, and the part library knows its size, so before the network
 the bin's region of the image is rescaled until that part is `TARGET_PART_PX` pixels long
-(`size_scale`). The network then always sees parts of one apparent size whatever the part,
-which is what lets it count part types it never saw in training.
+(`size_scale`), and the network is told the part's proportions (`shape_features`, two constant
+input planes). It then always sees parts of one apparent size and knows how wide and flat they
+are, which is what lets it count part types it never saw in training.
 
-The network regresses `DENSITY_SCALE` × density (counts per pixel of its input). Its ground
-truth is a Gaussian per visible part, each summing to 1, so the integral is the (visible) part
-count: σ = `NET_SIGMA_PER_SIZE` × `TARGET_PART_PX` = 0.4 × 6 = 2.4 px at the network's
+The network regresses `DENSITY_SCALE` × density (counts per pixel of its input), times the
+checkpoint's count calibration. Its ground truth is a Gaussian per counted part, each summing to
+its weight, so the integral is the (visible) part count: σ = `NET_SIGMA_PER_SIZE` ×
+`TARGET_PART_PX` = 0.4 × 12 = 4.8 px at the network's
 resolution (a smoother target than the full-resolution maps `sim_backend.synth_density` saves
 with σ = `SIGMA_PER_SIZE` × part size = 0.25 × size; the counts are identical).
 """

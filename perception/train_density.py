@@ -407,11 +407,7 @@ def train(
                 break
         summary = summarise(
             evaluate_scenes(
-                DensityModel(
-                    copy.deepcopy(ema),
-                    {"target_part_px": settings.target_part_px, "image": {"crop_px": settings.crop_px}},
-                    device,
-                ),
+                DensityModel(copy.deepcopy(ema), {"target_part_px": settings.target_part_px}, device),
                 val_scenes,
             )
         )
@@ -428,9 +424,7 @@ def train(
             )
             break
 
-    final = DensityModel(
-        ema, {"target_part_px": settings.target_part_px, "image": {"crop_px": settings.crop_px}}, device
-    )
+    final = DensityModel(ema, {"target_part_px": settings.target_part_px}, device)
     calibration = fit_count_calibration(evaluate_scenes(final, val_scenes))
     log.info("count calibration on the %d validation scenes: × %.3f", n_val, calibration)
     meta: dict[str, Any] = {
