@@ -251,9 +251,10 @@ def evaluate_scenes(model: DensityModel, scenes: list[Scene]) -> list[dict[str, 
 def fit_count_calibration(rows: list[dict[str, Any]]) -> float:
     """The factor that makes the predicted counts of these scenes sum to their true counts.
 
-    Fit on the validation split (training part types, scenes no gradient step saw): the trained
-    network's output is a few per cent low on average even on its own training crops, a global
-    scale error that one factor removes. Clipped to 0.5–2 so a broken run cannot hide behind it.
+    Fit on the validation split (training part types and random shapes, scenes no gradient step
+    saw): the trained network's counts come out low even on data like its training data (3–5 % on
+    whole validation scenes), a global scale error that one factor removes. Clipped to 0.5–2 so
+    a broken run cannot hide behind it.
     """
     gt = sum(r["count_gt"] for r in rows)
     pred = sum(r["count_pred"] for r in rows)
