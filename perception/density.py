@@ -399,15 +399,15 @@ def nominal_bin_view() -> ContainerView:
 def bench_density_ms(
     model: DensityModel | None = None,
     *,
-    part_extents_m: Sequence[float] = (0.00635, 0.0055, 0.0024),
+    part_extents_m: Sequence[float] | None = None,
     repeats: int = 20,
     threads: int = 1,
     view: ContainerView | None = None,
 ) -> dict[str, float]:
     """Wall time of `DensityModel.predict` on a 640×480 frame: crop, rescale, network, read-back.
 
-    The default part is the library's smallest (M3 nut, 6.35 × 5.5 × 2.4 mm), whose rescale makes
-    the network's input largest: the worst case. One thread by default: on a busy 2-core machine
+    The default part is the library's smallest (`config/parts`: the M3 nut, 6.35 mm), whose rescale
+    makes the network's input largest: the worst case. One thread by default: on a busy 2-core machine
     two OpenMP threads thrash (measured 810 ms against 109 ms with one, load average 10).
 
     Returns:
@@ -418,6 +418,11 @@ def bench_density_ms(
         repo = Path(__file__).resolve().parents[1]
         model = load_checkpoint(repo / "models" / "density.pt")
     view = view or nominal_bin_view()
+    if part_extents_m is None:
+        from cell.parts import load_library
+
+        library = load_library(Path(__file__).resolve().parents[1] / "config" / "parts")
+        part_extents_m = min(library.values(), key=lambda p: p.size_m).extents_m
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 255, (view.intrinsics.height, view.intrinsics.width, 3), dtype=np.uint8)
     size_m = max(part_extents_m)

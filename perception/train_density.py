@@ -406,12 +406,10 @@ def train(
             if (time.perf_counter() - t_start) / 60 > settings.max_minutes:
                 stopped_early = True
                 break
-        summary = summarise(
-            evaluate_scenes(
-                DensityModel(copy.deepcopy(ema), {"target_part_px": settings.target_part_px}, device),
-                val_scenes,
-            )
+        val_rows = evaluate_scenes(
+            DensityModel(copy.deepcopy(ema), {"target_part_px": settings.target_part_px}, device), val_scenes
         )
+        summary = summarise(val_rows)
         summary.update(
             {"epoch": epoch + 1, "step": step, "train_loss": float(np.mean(losses[-steps_per_epoch:]))}
         )
@@ -425,8 +423,7 @@ def train(
             )
             break
 
-    final = DensityModel(ema, {"target_part_px": settings.target_part_px}, device)
-    calibration = fit_count_calibration(evaluate_scenes(final, val_scenes))
+    calibration = fit_count_calibration(val_rows)  # the last epoch's validation: the saved weights
     log.info("count calibration on the %d validation scenes: × %.3f", n_val, calibration)
     meta: dict[str, Any] = {
         "count_calibration": calibration,
