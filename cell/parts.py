@@ -2,12 +2,15 @@
 
 Each shape family turns its dimensions (mm) into collision primitives in the part frame
 (origin at the body's centre, z along the part's axis), a mass, and the sizes perception needs.
-A user adds a part by writing one YAML file; nothing else changes.
+Parts with a hole (nuts, washers, spacers) also give a visual mesh with the hole: MuJoCo collides
+convex hulls, so the collision shape stays solid while the cameras see the hole. A user adds a
+part by writing one YAML file; nothing else changes.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -31,6 +34,55 @@ class Primitive:
     vertices_m: tuple[tuple[float, float, float], ...] = ()
 
 
+@dataclass(frozen=True)
+class VisualMesh:
+    """A shape that is drawn but does not collide (a hole the convex collision hull cannot have)."""
+
+    vertices_m: tuple[tuple[float, float, float], ...]
+    faces: tuple[tuple[int, int, int], ...]
+
+
+RING_SEGMENTS = 24  # around a hole: a multiple of 6, so a hex outline keeps its corners
+
+
+def ring_mesh(
+    outer_radius_at: Callable[[float], float], inner_radius_m: float, height_m: float
+) -> VisualMesh:
+    """A closed prism with a round through-hole: `outer_radius_at(angle)` gives the outline.
+
+    Vertices: outer top, outer bottom, inner top, inner bottom, `RING_SEGMENTS` each; faces wound
+    counter-clockwise seen from outside (MuJoCo computes normals from them).
+    """
+    n = RING_SEGMENTS
+    verts = []
+    for radius_at in (outer_radius_at, lambda _a: inner_radius_m):
+        for z in (height_m / 2, -height_m / 2):
+            for k in range(n):
+                a = 2 * math.pi * k / n
+                r = radius_at(a)
+                verts.append((r * math.cos(a), r * math.sin(a), z))
+    ot, ob, it, ib = 0, n, 2 * n, 3 * n
+    faces = []
+    for k in range(n):
+        j = (k + 1) % n
+        faces += [(ot + k, ot + j, it + j), (ot + k, it + j, it + k)]  # top, facing +z
+        faces += [(ob + k, ib + j, ob + j), (ob + k, ib + k, ib + j)]  # bottom, facing -z
+        faces += [(ob + k, ob + j, ot + j), (ob + k, ot + j, ot + k)]  # outer wall, facing out
+        faces += [(ib + k, it + j, ib + j), (ib + k, it + k, it + j)]  # hole wall, facing in
+    return VisualMesh(tuple(verts), tuple(faces))
+
+
+def _hex_radius(across_flats_m: float) -> Callable[[float], float]:
+    """The hexagon's outline radius at an angle, flats facing 0°, 60°, ... (corners at 30° + k·60°)."""
+    apothem = across_flats_m / 2
+
+    def radius_at(angle: float) -> float:
+        off = (angle + math.pi / 6) % (math.pi / 3) - math.pi / 6
+        return apothem / math.cos(off)
+
+    return radius_at
+
+
 def _hex_prism(across_flats_m: float, height_m: float, z0_m: float) -> Primitive:
     r = across_flats_m / math.sqrt(3.0)  # circumradius
     verts = []
@@ -43,6 +95,10 @@ def _hex_prism(across_flats_m: float, height_m: float, z0_m: float) -> Primitive
 
 class _Shape(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+    def visual_meshes(self) -> list[VisualMesh]:
+        """What the cameras see instead of the collision primitives; empty: the primitives themselves."""
+        return []
 
 
 class HexNut(_Shape):
@@ -59,6 +115,10 @@ class HexNut(_Shape):
 
     def primitives(self) -> list[Primitive]:
         return [_hex_prism(self.across_flats * MM, self.thickness * MM, 0.0)]
+
+    def visual_meshes(self) -> list[VisualMesh]:
+        outline = _hex_radius(self.across_flats * MM)
+        return [ring_mesh(outline, self.hole_diameter / 2 * MM, self.thickness * MM)]
 
     def volume_m3(self) -> float:
         hexa = math.sqrt(3.0) / 2.0 * self.across_flats**2
@@ -82,6 +142,10 @@ class Washer(_Shape):
 
     def primitives(self) -> list[Primitive]:
         return [Primitive("cylinder", (self.outer_diameter / 2 * MM, self.thickness / 2 * MM))]
+
+    def visual_meshes(self) -> list[VisualMesh]:
+        r_out = self.outer_diameter / 2 * MM
+        return [ring_mesh(lambda _a: r_out, self.inner_diameter / 2 * MM, self.thickness * MM)]
 
     def volume_m3(self) -> float:
         return math.pi / 4 * (self.outer_diameter**2 - self.inner_diameter**2) * self.thickness * MM**3
@@ -119,6 +183,10 @@ class Spacer(_Shape):
 
     def primitives(self) -> list[Primitive]:
         return [Primitive("cylinder", (self.outer_diameter / 2 * MM, self.length / 2 * MM))]
+
+    def visual_meshes(self) -> list[VisualMesh]:
+        r_out = self.outer_diameter / 2 * MM
+        return [ring_mesh(lambda _a: r_out, self.inner_diameter / 2 * MM, self.length * MM)]
 
     def volume_m3(self) -> float:
         return math.pi / 4 * (self.outer_diameter**2 - self.inner_diameter**2) * self.length * MM**3
@@ -215,6 +283,10 @@ class PartSpec(BaseModel):
 
     def primitives(self) -> list[Primitive]:
         return self.dimensions_mm.primitives()
+
+    def visual_meshes(self) -> list[VisualMesh]:
+        """Drawn in place of the primitives where a part has a hole (nuts, washers, spacers)."""
+        return self.dimensions_mm.visual_meshes()
 
     @property
     def extents_m(self) -> np.ndarray:

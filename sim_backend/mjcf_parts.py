@@ -14,12 +14,16 @@ def _fmt(values: Sequence[float]) -> str:
 
 
 def part_assets(spec: PartSpec) -> str:
-    """`<asset>` children for one part type: its hull meshes and its material."""
+    """`<asset>` children for one part type: its hull meshes, visual meshes and its material."""
     out = []
     for k, prim in enumerate(spec.primitives()):
         if prim.kind == "mesh":
             verts = " ".join(_fmt(v) for v in prim.vertices_m)
             out.append(f'<mesh name="{spec.name}_mesh{k}" vertex="{verts}"/>')
+    for k, vis in enumerate(spec.visual_meshes()):
+        verts = " ".join(_fmt(v) for v in vis.vertices_m)
+        faces = " ".join(f"{a} {b} {c}" for a, b, c in vis.faces)
+        out.append(f'<mesh name="{spec.name}_vis{k}" vertex="{verts}" face="{faces}"/>')
     r, g, b, a = spec.rgba
     out.append(
         f'<material name="{spec.name}_mat" rgba="{r:.3g} {g:.3g} {b:.3g} {a:.3g}" '
@@ -39,6 +43,11 @@ PART_ARMATURE = 1e-6
 # poured with these values in the bin too); 3× the smallest inertia did not (a part then turns
 # 4× slower under the same torque, which still lets a tipping washer fall flat).
 PHYSICAL_ARMATURE_PER_INERTIA = 3.0
+
+
+# Collision geoms of a part drawn by its visual meshes go to this geom group, which the cell's and
+# the synthetic scenes' renderers do not draw (MuJoCo's default shows groups 0–2).
+COLLISION_ONLY_GROUP = 3
 
 
 def physical_part_dynamics(body_inertia: np.ndarray, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -65,13 +74,20 @@ def part_body(
     `sleep` is MuJoCo's body sleep policy ("init" starts the body asleep, e.g. when parked)."""
     geoms = []
     prims = spec.primitives()
+    visuals = spec.visual_meshes()
+    hidden = f' group="{COLLISION_ONLY_GROUP}"' if visuals else ""
     for k, prim in enumerate(prims):
-        common = f'class="{geom_class}" material="{spec.name}_mat" pos="{_fmt(prim.pos_m)}"'
+        common = f'class="{geom_class}" material="{spec.name}_mat" pos="{_fmt(prim.pos_m)}"{hidden}'
         if prim.kind == "mesh":
             geoms.append(f'<geom name="{body_name}_g{k}" type="mesh" mesh="{spec.name}_mesh{k}" {common}/>')
         else:
             size = _fmt(prim.size_m)
             geoms.append(f'<geom name="{body_name}_g{k}" type="{prim.kind}" size="{size}" {common}/>')
+    for k in range(len(visuals)):
+        geoms.append(
+            f'<geom name="{body_name}_v{k}" type="mesh" mesh="{spec.name}_vis{k}" material="{spec.name}_mat"'
+            ' contype="0" conaffinity="0" mass="0" group="0"/>'
+        )
     e = spec.extents_m
     # Diagonal inertia of a box with the part's extents: close enough for gram-scale parts and
     # independent of MuJoCo's mesh-inertia heuristics.

@@ -45,9 +45,9 @@ import mujoco
 import numpy as np
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from cell.parts import MM, PartSpec, Primitive
+from cell.parts import MM, PartSpec, Primitive, VisualMesh
 from perception.density import SIGMA_PER_SIZE, splat_gaussians
-from sim_backend.mjcf_parts import part_assets, part_body, physical_part_dynamics
+from sim_backend.mjcf_parts import COLLISION_ONLY_GROUP, part_assets, part_body, physical_part_dynamics
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +71,9 @@ class RandomShape:
 
     def primitives(self) -> list[Primitive]:
         return list(self.prims)
+
+    def visual_meshes(self) -> list[VisualMesh]:
+        return []  # drawn as their collision primitives: none has a hole
 
     @property
     def extents_m(self) -> np.ndarray:
@@ -463,7 +466,8 @@ class OffscreenRenderer:
         assert self._model is not None and self._scene is not None
         model = self._model
         groups = model.geom_group.copy()
-        model.geom_group[:] = np.where(shown, 0, HIDDEN_GEOM_GROUP)
+        # a part's collision-only geoms stay hidden: its visual meshes stand for it
+        model.geom_group[:] = np.where(shown & (groups != COLLISION_ONLY_GROUP), 0, HIDDEN_GEOM_GROUP)
         option = mujoco.MjvOption()
         option.geomgroup[:] = 1
         option.geomgroup[HIDDEN_GEOM_GROUP] = 0

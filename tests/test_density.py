@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from cell.errors import CheckpointError, PerceptionError
 from cell.hal import Intrinsics, RGBDFrame
 from cell.parts import load_library
@@ -108,6 +109,36 @@ def test_synthetic_scenes_and_manifest(tiny_set: Path) -> None:
         tiny_set, 3, 7, SynthSettings(parts=("m5_nut",)), load_library(REPO / "config" / "parts"), workers=1
     )
     assert {p.name: p.stat().st_mtime_ns for p in tiny_set.glob("scene_*_rgb.png")} == before
+
+
+def test_silhouettes_show_a_washer_with_its_hole() -> None:
+    """A part's silhouette (what counts as all of it) is its visual ring, not the solid collision
+    cylinder the renderer keeps hidden."""
+    import mujoco
+
+    from sim_backend.mjcf_parts import part_assets, part_body
+    from sim_backend.synth_density import OffscreenRenderer, silhouette_px
+
+    washer = load_library(REPO / "config" / "parts")["m6_washer"]
+    xml = f"""<mujoco><visual><global offwidth="640" offheight="480"/></visual>
+      <default><default class="part"/></default>
+      <asset>{part_assets(washer)}</asset>
+      <worldbody><camera name="cam" pos="0 0 0.3" fovy="40"/>
+        {part_body(washer, "p0", (0.0, 0.0, 0.0))}</worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    renderer = OffscreenRenderer(640, 480)
+    renderer.bind(model)
+    body = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "p0")])
+    (px,) = silhouette_px(renderer, model, data, "cam", body, np.array([[320.0, 240.0]]), np.array([40.0]))
+    f_px = 240 / math.tan(math.radians(20))
+    d = washer.dimensions_mm
+    disc_px = math.pi / 4 * (d.outer_diameter * 1e-3 * f_px / 0.3) ** 2
+    ring = 1 - (d.inner_diameter / d.outer_diameter) ** 2  # 0.72 of the disc
+    assert px == pytest.approx(ring * disc_px, rel=0.1)
+    _, _, geom_id = renderer.render(data, "cam")
+    assert (geom_id >= 0).sum() == pytest.approx(px, rel=0.02)  # the full render draws the same ring
 
 
 def test_loaded_scene_keeps_the_count(tiny_set: Path) -> None:

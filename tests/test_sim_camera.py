@@ -60,6 +60,36 @@ def test_part_centres_project_onto_their_segmentation_masks(loaded, variant: str
     world.close()
 
 
+def test_a_washer_is_seen_with_its_hole(loaded) -> None:
+    """The camera sees through a washer's hole to the tray (its visual ring mesh; it collides as
+    its solid cylinder, which the cameras do not draw)."""
+    config = loaded.config
+    library = load_library(loaded.resolve(config.parts_dir))
+    washer = library["m6_washer"].dimensions_mm
+    world = SimWorld.build(
+        config, library, seed=0, bin_part="m6_washer", bin_count=0, tray_pool={"m6_washer": 1}
+    )
+    x, y = SPOTS[0]
+    world.place_on_tray([("m6_washer", x, y, 0.0)])
+    (state,) = world.part_states()
+    cam = config.cameras["tray_camera"]
+    intr = cam.intrinsics.to_intrinsics()
+    masks = world.instance_masks("tray_camera")
+    _, depth = world.render_rgbd("tray_camera")
+    top = state.position_m + np.array([0.0, 0.0, 0.8e-3])
+    ring_r_m = (washer.outer_diameter + washer.inner_diameter) / 4 * 1e-3
+    pts = [top] + [top + ring_r_m * np.array([np.cos(a), np.sin(a), 0.0]) for a in np.linspace(0, 6, 6)]
+    (u0, v0, z0), *ring = project_points(np.array(pts), intr, cam.t_base_cam)
+    assert masks[int(round(v0)), int(round(u0))] == -1  # the hole: no part there
+    assert depth[int(round(v0)), int(round(u0))] > z0 + 0.5e-3  # the tray below, not the top face
+    assert all(masks[int(round(v)), int(round(u))] == state.index for u, v, _ in ring)
+    hole_r_px = washer.inner_diameter / 2 * 1e-3 * intr.fx / z0
+    vv, uu = np.mgrid[: masks.shape[0], : masks.shape[1]]
+    in_hole = np.hypot(uu - u0, vv - v0) < 0.7 * hole_r_px
+    assert in_hole.sum() > 30 and np.all(masks[in_hole] == -1)
+    world.close()
+
+
 def test_capture_depth_of_the_tray_floor_deprojects_to_its_height(loaded) -> None:
     config = loaded.config
     ctx = BuildContext(loaded, load_library(loaded.resolve(config.parts_dir)), 0, "m5_nut", 0)
