@@ -18,7 +18,9 @@ library types:
 Metrics:
 
 - `instance_count_accuracy`: scenes whose instance count equals the ground truth's;
-- `mask_iou_mean`: over ground-truth parts, the IoU of the best-matching instance (0 if none);
+- `mask_iou_mean`: over ground-truth parts, the IoU of the best-matching instance (0 if none),
+  against the part's footprint: its visible pixels plus the tray seen through its bore, which the
+  segmentation fills too (`_footprint`);
 - `type_accuracy`: over parts matched with IoU ≥ 0.5, the instance's type is the part's;
 - `feasible_precision`: executed feasible grasps that lifted exactly one part / executed;
 - `feasible_recall`: scenes with a ground-truth isolated part (no other part within
@@ -234,11 +236,23 @@ def _isolated_parts(gt: np.ndarray, region: np.ndarray, tray_ids: list[int], m_p
     return out
 
 
+def _footprint(gt: np.ndarray, k: int) -> np.ndarray:
+    """Part `k`'s pixels with its bore filled: background (-1) enclosed by its outer contour.
+
+    The sim draws nuts and washers with their hole, and the segmentation fills bores by design;
+    another part seen through a bore stays that part's."""
+    mine = (gt == k).astype(np.uint8)
+    contours, _ = cv2.findContours(mine, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    outline = cv2.drawContours(np.zeros_like(mine), contours, -1, 1, thickness=cv2.FILLED)
+    return (mine > 0) | ((outline > 0) & (gt == -1))
+
+
 def _match(seg: Segmentation, gt: np.ndarray, tray_ids: list[int]) -> dict[int, tuple[int, float]]:
-    """For each ground-truth part, (best instance, IoU); instance −1 when nothing overlaps."""
+    """For each ground-truth part, (best instance, IoU with its footprint); instance −1 when
+    nothing overlaps."""
     out: dict[int, tuple[int, float]] = {}
     for k in tray_ids:
-        mine = gt == k
+        mine = _footprint(gt, k)
         labels = seg.labels[mine]
         labels = labels[labels >= 0]
         if labels.size == 0:
