@@ -290,3 +290,20 @@ def test_frame_obstacle_map_crops_equal_the_per_instance_crops(setup) -> None:
             slow = _obstacle_crop(inst, seg.labels, seg.height_m, seg.region, pad_px=pad, params=params)
             assert fast[1:] == slow[1:]
             np.testing.assert_array_equal(fast[0], slow[0])
+
+
+def test_grasp_eval_scores_masks_against_footprints_with_the_bore_filled() -> None:
+    """The sim draws a washer as a ring; its footprint (what the segmentation reports, bores
+    filled) is the disc, and a part seen through the bore stays that part's."""
+    from cell.experiments.grasp_eval import _footprint
+
+    gt = np.full((60, 60), -1, np.int32)
+    cv2.circle(gt, (30, 30), 20, 0, thickness=-1)
+    cv2.circle(gt, (30, 30), 10, -1, thickness=-1)  # the bore: tray seen through it
+    gt[28:32, 28:32] = 1  # another part's corner showing in the bore
+    foot = _footprint(gt, 0)
+    disc = np.zeros_like(gt, np.uint8)
+    cv2.circle(disc, (30, 30), 20, 1, thickness=-1)
+    assert foot[30, 20] and foot[22, 30]  # bore pixels belong to the footprint
+    assert not foot[29, 29] and not foot[0, 0]  # the other part's pixels and the tray outside do not
+    assert foot.sum() == disc.sum() - 16
