@@ -83,7 +83,8 @@ def _hex_radius(across_flats_m: float) -> Callable[[float], float]:
     return radius_at
 
 
-def _hex_prism(across_flats_m: float, height_m: float, z0_m: float) -> Primitive:
+def hex_prism(across_flats_m: float, height_m: float, z0_m: float = 0.0) -> Primitive:
+    """A hexagonal prism along z (corners at 30° + k·60°) as a convex mesh primitive."""
     r = across_flats_m / math.sqrt(3.0)  # circumradius
     verts = []
     for z in (z0_m - height_m / 2, z0_m + height_m / 2):
@@ -114,7 +115,7 @@ class HexNut(_Shape):
         return self
 
     def primitives(self) -> list[Primitive]:
-        return [_hex_prism(self.across_flats * MM, self.thickness * MM, 0.0)]
+        return [hex_prism(self.across_flats * MM, self.thickness * MM, 0.0)]
 
     def visual_meshes(self) -> list[VisualMesh]:
         outline = _hex_radius(self.across_flats * MM)
@@ -220,7 +221,7 @@ class Bolt(_HeadedFastener):
 
     def primitives(self) -> list[Primitive]:
         zh, _ = self._layout()
-        return [_hex_prism(self.head_across_flats * MM, self.head_height * MM, zh * MM), self._shank()]
+        return [hex_prism(self.head_across_flats * MM, self.head_height * MM, zh * MM), self._shank()]
 
     def volume_m3(self) -> float:
         head = math.sqrt(3.0) / 2.0 * self.head_across_flats**2 * self.head_height

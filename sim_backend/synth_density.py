@@ -45,7 +45,7 @@ import mujoco
 import numpy as np
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from cell.parts import MM, PartSpec, Primitive, VisualMesh
+from cell.parts import MM, PartSpec, Primitive, VisualMesh, hex_prism
 from perception.density import SIGMA_PER_SIZE, splat_gaussians
 from sim_backend.mjcf_parts import COLLISION_ONLY_GROUP, part_assets, part_body, physical_part_dynamics
 
@@ -101,16 +101,6 @@ class RandomShape:
         return float(self.extents_m[0])
 
 
-def _hex(af_m: float, h_m: float, z0_m: float = 0.0) -> Primitive:
-    r = af_m / math.sqrt(3.0)
-    verts = [
-        (r * math.cos(math.pi / 6 + k * math.pi / 3), r * math.sin(math.pi / 6 + k * math.pi / 3), z)
-        for z in (z0_m - h_m / 2, z0_m + h_m / 2)
-        for k in range(6)
-    ]
-    return Primitive("mesh", (), (0.0, 0.0, 0.0), tuple(verts))
-
-
 def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomShape:
     """A random generic shape, 5–20 mm: box, rod/disc, capsule, ball, hex prism, flat plate or a
     2–3-body compound.
@@ -134,7 +124,7 @@ def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomSh
         elif outline == 1:
             prims = [Primitive("box", (size / 2, size / 2 * rng.uniform(0.5, 1.0), half_t))]
         else:
-            prims = [_hex(size * math.sqrt(3.0) / 2, 2 * half_t)]
+            prims = [hex_prism(size * math.sqrt(3.0) / 2, 2 * half_t)]
     elif family == "box":
         a = size / 2
         prims = [Primitive("box", (a, a * rng.uniform(0.25, 1.0), a * rng.uniform(0.15, 0.8)))]
@@ -151,7 +141,7 @@ def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomSh
         prims = [Primitive("sphere", (size / 2,))]
     elif family == "hex":
         af = size * math.sqrt(3.0) / 2
-        prims = [_hex(af, af * rng.uniform(0.2, 1.2))]
+        prims = [hex_prism(af, af * rng.uniform(0.2, 1.2))]
     elif family == "L":
         t = size * rng.uniform(0.12, 0.3) / 2
         a = size / 2
@@ -334,7 +324,8 @@ def build_scene_xml(
             ext = (top_z - wall_h) / 2
             walls.append(
                 f'<geom name="wall{k}_ext" type="box" pos="{pos[0]:.5g} {pos[1]:.5g} {wall_h + ext:.5g}" '
-                f'size="{size[0]:.5g} {size[1]:.5g} {ext:.5g}" group="3" rgba="0 0 0 0"/>'
+                f'size="{size[0]:.5g} {size[1]:.5g} {ext:.5g}" group="{COLLISION_ONLY_GROUP}"'
+                ' rgba="0 0 0 0"/>'
             )
 
     x_cv, y_cv = t_base_cam[:3, 0], t_base_cam[:3, 1]
@@ -405,7 +396,7 @@ class OffscreenRenderer:
         self._model: mujoco.MjModel | None = None
         self._scene: mujoco.MjvScene | None = None
         self._option = mujoco.MjvOption()
-        self._option.geomgroup[3] = 0
+        self._option.geomgroup[COLLISION_ONLY_GROUP] = 0
         self._rect = mujoco.MjrRect(0, 0, width, height)
 
     def bind(self, model: mujoco.MjModel) -> None:
