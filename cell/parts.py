@@ -72,7 +72,7 @@ def ring_mesh(
     return VisualMesh(tuple(verts), tuple(faces))
 
 
-def _hex_radius(across_flats_m: float) -> Callable[[float], float]:
+def hex_outline_radius(across_flats_m: float) -> Callable[[float], float]:
     """The hexagon's outline radius at an angle, flats facing 0°, 60°, ... (corners at 30° + k·60°)."""
     apothem = across_flats_m / 2
 
@@ -118,7 +118,7 @@ class HexNut(_Shape):
         return [hex_prism(self.across_flats * MM, self.thickness * MM, 0.0)]
 
     def visual_meshes(self) -> list[VisualMesh]:
-        outline = _hex_radius(self.across_flats * MM)
+        outline = hex_outline_radius(self.across_flats * MM)
         return [ring_mesh(outline, self.hole_diameter / 2 * MM, self.thickness * MM)]
 
     def volume_m3(self) -> float:

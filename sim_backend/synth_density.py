@@ -45,7 +45,7 @@ import mujoco
 import numpy as np
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from cell.parts import MM, PartSpec, Primitive, VisualMesh, hex_prism
+from cell.parts import MM, PartSpec, Primitive, VisualMesh, hex_outline_radius, hex_prism, ring_mesh
 from perception.density import SIGMA_PER_SIZE, splat_gaussians
 from sim_backend.mjcf_parts import COLLISION_ONLY_GROUP, part_assets, part_body, physical_part_dynamics
 
@@ -56,6 +56,8 @@ COUNTED_FRACTION_RAMP = (0.25, 0.75)
 HIDDEN_GEOM_GROUP = 5
 DEPTH_UNIT_M = 1e-4
 RANDOM_SHAPE = "random_shape"
+HOLED_FRACTION = 0.5
+"""Share of the round and hexagonal random shapes (plates, discs, hex prisms) drawn with a hole."""
 
 
 @dataclass(frozen=True)
@@ -68,12 +70,14 @@ class RandomShape:
     mass_kg: float
     rgba: tuple[float, float, float, float] = (0.7, 0.7, 0.72, 1.0)
     metallic: float = 0.8
+    visuals: tuple[VisualMesh, ...] = ()
+    """What the camera sees instead of `prims` (a shape with a hole); empty: the prims themselves."""
 
     def primitives(self) -> list[Primitive]:
         return list(self.prims)
 
     def visual_meshes(self) -> list[VisualMesh]:
-        return []  # drawn as their collision primitives: none has a hole
+        return list(self.visuals)
 
     @property
     def extents_m(self) -> np.ndarray:
@@ -109,22 +113,30 @@ def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomSh
     library types stay unseen as part types. The flat plates (discs, squares, hexagons 5–20 % as
     thick as they are long) exist because flat parts lie overlapping like scales, a look no
     thicker shape gives: without them the washer, the library's one flat part, was under-counted
-    by a third.
+    by a third. Half of the round and hexagonal ones (plates, discs and short tubes, hex prisms)
+    have a round through-hole, 30–70 % of their width, drawn as a ring mesh over the solid
+    collider as for the library's nuts (`HOLED_FRACTION`): small parts often have a bore, and
+    without any thin ring in training the washer was over-counted by 11–33 %.
     """
     size = rng.uniform(5.0, 20.0) * MM
     family = str(
         rng.choice(["box", "cylinder", "capsule", "sphere", "hex", "plate", "L", "cross", "dumbbell"])
     )
     prims: list[Primitive]
+    # A round or hexagonal prism may get a hole: (outline radius at an angle, apothem, height).
+    holeable: tuple[Callable[[float], float], float, float] | None = None
     if family == "plate":
         half_t = max(size / 2 * rng.uniform(0.05, 0.2), 0.4 * MM)  # thinner ones tunnel
         outline = rng.integers(3)
         if outline == 0:
             prims = [Primitive("cylinder", (size / 2, half_t))]
+            holeable = (lambda _a, r=size / 2: r, size / 2, 2 * half_t)
         elif outline == 1:
             prims = [Primitive("box", (size / 2, size / 2 * rng.uniform(0.5, 1.0), half_t))]
         else:
-            prims = [hex_prism(size * math.sqrt(3.0) / 2, 2 * half_t)]
+            af = size * math.sqrt(3.0) / 2
+            prims = [hex_prism(af, 2 * half_t)]
+            holeable = (hex_outline_radius(af), af / 2, 2 * half_t)
     elif family == "box":
         a = size / 2
         prims = [Primitive("box", (a, a * rng.uniform(0.25, 1.0), a * rng.uniform(0.15, 0.8)))]
@@ -132,7 +144,9 @@ def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomSh
         if rng.random() < 0.5:  # rod
             prims = [Primitive("cylinder", (size / 2 * rng.uniform(0.15, 0.5), size / 2))]
         else:  # disc or short tube
-            prims = [Primitive("cylinder", (size / 2, size / 2 * rng.uniform(0.25, 0.9)))]
+            half_h = size / 2 * rng.uniform(0.25, 0.9)
+            prims = [Primitive("cylinder", (size / 2, half_h))]
+            holeable = (lambda _a, r=size / 2: r, size / 2, 2 * half_h)
     elif family == "capsule":
         r = size / 2 * rng.uniform(0.15, 0.45)
         prims = [Primitive("capsule", (r, size / 2 - r))]
@@ -141,7 +155,9 @@ def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomSh
         prims = [Primitive("sphere", (size / 2,))]
     elif family == "hex":
         af = size * math.sqrt(3.0) / 2
-        prims = [hex_prism(af, af * rng.uniform(0.2, 1.2))]
+        height = af * rng.uniform(0.2, 1.2)
+        prims = [hex_prism(af, height)]
+        holeable = (hex_outline_radius(af), af / 2, height)
     elif family == "L":
         t = size * rng.uniform(0.12, 0.3) / 2
         a = size / 2
@@ -162,7 +178,12 @@ def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomSh
         prims = [Primitive("capsule", (r_rod, max(half - r_rod, r_rod)))]
         ends = (1.0, -1.0) if rng.random() < 0.5 else (1.0,)
         prims += [Primitive("box", (a_end, a_end, h_end), (0.0, 0.0, s * half)) for s in ends]
-    shape = RandomShape(name=name, family=family, prims=tuple(prims), mass_kg=0.0)
+    visuals: tuple[VisualMesh, ...] = ()
+    if holeable is not None and rng.random() < HOLED_FRACTION:
+        outline_at, apothem, height = holeable
+        visuals = (ring_mesh(outline_at, apothem * rng.uniform(0.3, 0.7), height),)
+        family = f"{family}_holed"
+    shape = RandomShape(name=name, family=family, prims=tuple(prims), mass_kg=0.0, visuals=visuals)
     e = shape.extents_m
     mass = float(np.prod(e)) * 0.5 * rng.uniform(2700.0, 8000.0)
     return dataclasses.replace(shape, mass_kg=max(mass, 2e-4))

@@ -111,20 +111,18 @@ def test_synthetic_scenes_and_manifest(tiny_set: Path) -> None:
     assert {p.name: p.stat().st_mtime_ns for p in tiny_set.glob("scene_*_rgb.png")} == before
 
 
-def test_silhouettes_show_a_washer_with_its_hole() -> None:
-    """A part's silhouette (what counts as all of it) is its visual ring, not the solid collision
-    cylinder the renderer keeps hidden."""
+def _alone_px(spec) -> tuple[int, int]:
+    """(silhouette_px, pixels of the full render) of one part lying flat 0.3 m under a camera."""
     import mujoco
 
     from sim_backend.mjcf_parts import part_assets, part_body
     from sim_backend.synth_density import OffscreenRenderer, silhouette_px
 
-    washer = load_library(REPO / "config" / "parts")["m6_washer"]
     xml = f"""<mujoco><visual><global offwidth="640" offheight="480"/></visual>
       <default><default class="part"/></default>
-      <asset>{part_assets(washer)}</asset>
+      <asset>{part_assets(spec)}</asset>
       <worldbody><camera name="cam" pos="0 0 0.3" fovy="40"/>
-        {part_body(washer, "p0", (0.0, 0.0, 0.0))}</worldbody></mujoco>"""
+        {part_body(spec, "p0", (0.0, 0.0, 0.0))}</worldbody></mujoco>"""
     model = mujoco.MjModel.from_xml_string(xml)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -132,13 +130,43 @@ def test_silhouettes_show_a_washer_with_its_hole() -> None:
     renderer.bind(model)
     body = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "p0")])
     (px,) = silhouette_px(renderer, model, data, "cam", body, np.array([[320.0, 240.0]]), np.array([40.0]))
-    f_px = 240 / math.tan(math.radians(20))
+    _, _, geom_id = renderer.render(data, "cam")
+    return int(px), int((geom_id >= 0).sum())
+
+
+F_PX_AT_FOVY_40 = 240 / math.tan(math.radians(20))
+
+
+def test_silhouettes_show_a_washer_with_its_hole() -> None:
+    """A part's silhouette (what counts as all of it) is its visual ring, not the solid collision
+    cylinder the renderer keeps hidden."""
+    washer = load_library(REPO / "config" / "parts")["m6_washer"]
+    px, rendered_px = _alone_px(washer)
     d = washer.dimensions_mm
-    disc_px = math.pi / 4 * (d.outer_diameter * 1e-3 * f_px / 0.3) ** 2
+    disc_px = math.pi / 4 * (d.outer_diameter * 1e-3 * F_PX_AT_FOVY_40 / 0.3) ** 2
     ring = 1 - (d.inner_diameter / d.outer_diameter) ** 2  # 0.72 of the disc
     assert px == pytest.approx(ring * disc_px, rel=0.1)
-    _, _, geom_id = renderer.render(data, "cam")
-    assert (geom_id >= 0).sum() == pytest.approx(px, rel=0.02)  # the full render draws the same ring
+    assert rendered_px == pytest.approx(px, rel=0.02)  # the full render draws the same ring
+
+
+def test_random_shapes_include_holed_plates_drawn_as_rings() -> None:
+    """Some random plates have a bore; the camera sees through it, the collider stays solid."""
+    import dataclasses
+
+    from sim_backend.synth_density import random_shape
+
+    shapes = [random_shape(np.random.default_rng(seed)) for seed in range(200)]
+    families = {s.family for s in shapes}
+    assert {"plate_holed", "hex_holed", "cylinder_holed", "plate", "hex"} <= families
+    plate = next(s for s in shapes if s.family == "plate_holed")
+    (ring,) = plate.visual_meshes()
+    n = len(ring.vertices_m) // 4  # outer top, outer bottom, inner top, inner bottom
+    hole_r_m = math.hypot(*ring.vertices_m[2 * n][:2])
+    hole_px = math.pi * (hole_r_m * F_PX_AT_FOVY_40 / 0.3) ** 2
+    holed_px, rendered_px = _alone_px(plate)
+    solid_px, _ = _alone_px(dataclasses.replace(plate, visuals=()))
+    assert holed_px == pytest.approx(solid_px - hole_px, rel=0.1)
+    assert rendered_px == pytest.approx(holed_px, rel=0.02)
 
 
 def test_loaded_scene_keeps_the_count(tiny_set: Path) -> None:
