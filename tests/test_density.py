@@ -153,6 +153,7 @@ def test_random_shapes_include_holed_plates_drawn_as_rings() -> None:
     """Some random plates have a bore; the camera sees through it, the collider stays solid."""
     import dataclasses
 
+    from sim_backend.mjcf_parts import COLLISION_ONLY_GROUP, part_body
     from sim_backend.synth_density import random_shape
 
     shapes = [random_shape(np.random.default_rng(seed)) for seed in range(200)]
@@ -167,6 +168,9 @@ def test_random_shapes_include_holed_plates_drawn_as_rings() -> None:
     solid_px, _ = _alone_px(dataclasses.replace(plate, visuals=()))
     assert holed_px == pytest.approx(solid_px - hole_px, rel=0.1)
     assert rendered_px == pytest.approx(holed_px, rel=0.02)
+    body = part_body(plate, "p0", (0.0, 0.0, 0.0))  # the solid collider, hidden from the cameras
+    assert 'type="cylinder"' in body or 'type="mesh" mesh="random_shape_mesh0"' in body
+    assert f'group="{COLLISION_ONLY_GROUP}"' in body
 
 
 def test_loaded_scene_keeps_the_count(tiny_set: Path) -> None:
