@@ -55,7 +55,7 @@ def ring_mesh(
     """
     n = RING_SEGMENTS
     verts = []
-    for radius_at in (outer_radius_at, lambda _a: inner_radius_m):
+    for radius_at in (outer_radius_at, round_outline_radius(inner_radius_m)):
         for z in (height_m / 2, -height_m / 2):
             for k in range(n):
                 a = 2 * math.pi * k / n
@@ -70,6 +70,11 @@ def ring_mesh(
         faces += [(ob + k, ob + j, ot + j), (ob + k, ot + j, ot + k)]  # outer wall, facing out
         faces += [(ib + k, it + j, ib + j), (ib + k, it + k, it + j)]  # hole wall, facing in
     return VisualMesh(tuple(verts), tuple(faces))
+
+
+def round_outline_radius(radius_m: float) -> Callable[[float], float]:
+    """A circle's outline radius at any angle (the round counterpart of `hex_outline_radius`)."""
+    return lambda _angle: radius_m
 
 
 def hex_outline_radius(across_flats_m: float) -> Callable[[float], float]:
@@ -145,8 +150,8 @@ class Washer(_Shape):
         return [Primitive("cylinder", (self.outer_diameter / 2 * MM, self.thickness / 2 * MM))]
 
     def visual_meshes(self) -> list[VisualMesh]:
-        r_out = self.outer_diameter / 2 * MM
-        return [ring_mesh(lambda _a: r_out, self.inner_diameter / 2 * MM, self.thickness * MM)]
+        outline = round_outline_radius(self.outer_diameter / 2 * MM)
+        return [ring_mesh(outline, self.inner_diameter / 2 * MM, self.thickness * MM)]
 
     def volume_m3(self) -> float:
         return math.pi / 4 * (self.outer_diameter**2 - self.inner_diameter**2) * self.thickness * MM**3
@@ -186,8 +191,8 @@ class Spacer(_Shape):
         return [Primitive("cylinder", (self.outer_diameter / 2 * MM, self.length / 2 * MM))]
 
     def visual_meshes(self) -> list[VisualMesh]:
-        r_out = self.outer_diameter / 2 * MM
-        return [ring_mesh(lambda _a: r_out, self.inner_diameter / 2 * MM, self.length * MM)]
+        outline = round_outline_radius(self.outer_diameter / 2 * MM)
+        return [ring_mesh(outline, self.inner_diameter / 2 * MM, self.length * MM)]
 
     def volume_m3(self) -> float:
         return math.pi / 4 * (self.outer_diameter**2 - self.inner_diameter**2) * self.length * MM**3

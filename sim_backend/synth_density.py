@@ -45,7 +45,16 @@ import mujoco
 import numpy as np
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from cell.parts import MM, PartSpec, Primitive, VisualMesh, hex_outline_radius, hex_prism, ring_mesh
+from cell.parts import (
+    MM,
+    PartSpec,
+    Primitive,
+    VisualMesh,
+    hex_outline_radius,
+    hex_prism,
+    ring_mesh,
+    round_outline_radius,
+)
 from perception.density import SIGMA_PER_SIZE, splat_gaussians
 from sim_backend.mjcf_parts import COLLISION_ONLY_GROUP, part_assets, part_body, physical_part_dynamics
 
@@ -130,7 +139,7 @@ def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomSh
         outline = rng.integers(3)
         if outline == 0:
             prims = [Primitive("cylinder", (size / 2, half_t))]
-            holeable = (lambda _a, r=size / 2: r, size / 2, 2 * half_t)
+            holeable = (round_outline_radius(size / 2), size / 2, 2 * half_t)
         elif outline == 1:
             prims = [Primitive("box", (size / 2, size / 2 * rng.uniform(0.5, 1.0), half_t))]
         else:
@@ -146,7 +155,7 @@ def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomSh
         else:  # disc or short tube
             half_h = size / 2 * rng.uniform(0.25, 0.9)
             prims = [Primitive("cylinder", (size / 2, half_h))]
-            holeable = (lambda _a, r=size / 2: r, size / 2, 2 * half_h)
+            holeable = (round_outline_radius(size / 2), size / 2, 2 * half_h)
     elif family == "capsule":
         r = size / 2 * rng.uniform(0.15, 0.45)
         prims = [Primitive("capsule", (r, size / 2 - r))]
