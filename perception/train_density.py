@@ -368,7 +368,8 @@ def train(
             return settings.lr * (step + 1) / warmup
         elapsed = (time.perf_counter() - t_train) / 60 / max(1e-6, settings.max_minutes - load_min)
         t = min(1.0, max((step - warmup) / max(1, total - warmup), elapsed))
-        return 1e-4 + (settings.lr - 1e-4) * 0.5 * (1 + math.cos(math.pi * t))
+        floor = min(1e-4, settings.lr)
+        return floor + (settings.lr - floor) * 0.5 * (1 + math.cos(math.pi * t))
 
     history: list[dict[str, float]] = []
     losses: list[float] = []

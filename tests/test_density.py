@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -212,6 +213,26 @@ def test_tiny_training_lowers_the_loss_and_round_trips(
     assert (tmp_path / "fig.png").stat().st_size > 1000
     for s in result["per_part"].values():
         assert s["scenes"] >= 1 and s["count_mae"] >= 0
+
+
+def test_fine_tuning_starts_from_the_checkpoint(tiny_set: Path, tmp_path: Path) -> None:
+    settings = TrainSettings(epochs=1, crops_per_scene=8, batch=4, crop_px=48, lr=3e-3, base=4, seed=1)
+    train(tiny_set, tmp_path / "start.pt", settings)
+    gentle = dataclasses.replace(settings, lr=1e-5, seed=2)  # `cell train density --lr 1e-5`
+    meta = train(tiny_set, tmp_path / "tuned.pt", gentle, init=tmp_path / "start.pt")
+    train(tiny_set, tmp_path / "scratch.pt", gentle)
+    assert meta["settings"]["lr"] == 1e-5
+
+    def conv_weights(name: str) -> torch.Tensor:
+        state = load_checkpoint(tmp_path / name).net.state_dict()
+        return torch.cat([v.flatten() for v in state.values() if v.ndim == 4])
+
+    start = conv_weights("start.pt")
+    moved = (conv_weights("tuned.pt") - start).norm() / start.norm()
+    apart = (conv_weights("scratch.pt") - start).norm() / start.norm()
+    assert moved < 0.02 < apart, (float(moved), float(apart))
+    with pytest.raises(PerceptionError, match="--base"):
+        train(tiny_set, tmp_path / "wider.pt", dataclasses.replace(settings, base=6), init=tmp_path / "start.pt")
 
 
 def test_checkpoint_errors_name_the_command(tmp_path: Path) -> None:
