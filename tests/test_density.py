@@ -232,7 +232,8 @@ def test_fine_tuning_starts_from_the_checkpoint(tiny_set: Path, tmp_path: Path) 
     apart = (conv_weights("scratch.pt") - start).norm() / start.norm()
     assert moved < 0.02 < apart, (float(moved), float(apart))
     with pytest.raises(PerceptionError, match="--base"):
-        train(tiny_set, tmp_path / "wider.pt", dataclasses.replace(settings, base=6), init=tmp_path / "start.pt")
+        wider = dataclasses.replace(settings, base=6)
+        train(tiny_set, tmp_path / "wider.pt", wider, init=tmp_path / "start.pt")
 
 
 def test_checkpoint_errors_name_the_command(tmp_path: Path) -> None:

@@ -123,7 +123,9 @@ def train_density(
     lr: Annotated[
         float,
         typer.Option(
-            min=1e-5, max=1e-1, help="peak learning rate (AdamW, after warm-up); lower it to fine-tune with --init"
+            min=1e-5,
+            max=1e-1,
+            help="peak learning rate (AdamW, after warm-up); lower it to fine-tune with --init",
         ),
     ] = 2e-3,
     shape_inputs: Annotated[
