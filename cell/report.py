@@ -500,7 +500,7 @@ def targets_table(results: Sequence[CompareResult]) -> Table:
                 [
                     f"two-stage picks per hour ({speed})",
                     f"≥ {TARGET_PICKS_PER_HOUR:.0f}",
-                    f"{two['picks_per_hour']:.0f}",
+                    f"{two['picks_per_hour']:.1f}",  # 239.5 is not met: whole numbers would show 240
                     _met(ok),
                 ]
             )
@@ -616,7 +616,7 @@ def shortfalls(res: CompareResult) -> list[str]:
         if slow:
             what.append(f"the mean cycle is {two['mean_cycle_s']:.1f} s against ≤ {target:.0f} s")
         if few:
-            what.append(f"{two['picks_per_hour']:.0f} picks/h against ≥ {TARGET_PICKS_PER_HOUR:.0f}")
+            what.append(f"{two['picks_per_hour']:.1f} picks/h against ≥ {TARGET_PICKS_PER_HOUR:.0f}")
         lines.append(
             f"**Time ({speed})**: {' and '.join(what)}. The stages that take it: {spent}; "
             f"{two['mean_rough_grabs']:.2f} rough grabs and {two['mean_singulations']:.2f} singulations "

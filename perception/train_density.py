@@ -339,6 +339,7 @@ def train(
     t_train = time.perf_counter()
     load_min = (t_train - t_start) / 60
     net = DensityUNet(base=settings.base, shape_inputs=SHAPE_FEATURES if settings.shape_inputs else 0)
+    init_meta: dict[str, Any] | None = None
     if init is not None:
         start = load_checkpoint(init)
         if (start.net.base, start.target_part_px, start.net.shape_inputs) != (
@@ -353,6 +354,12 @@ def train(
                 " (pass the same --base/--target-px/--shape-inputs)"
             )
         net.load_state_dict(start.net.state_dict())
+        init_meta = {  # what a fine-tuned checkpoint started from: the reproduce command is two steps
+            "path": str(init),
+            "command": start.meta.get("command"),
+            "steps": start.meta.get("steps"),
+            "data_manifest_sha256_16": start.meta.get("data_manifest_sha256_16"),
+        }
     net = net.to(device)
     ema = copy.deepcopy(net).eval()
     for p in ema.parameters():
@@ -447,6 +454,7 @@ def train(
         "loss_last_quarter": float(np.mean(losses[-max(1, len(losses) // 4) :])),
         "validation": history,
         "device": device,
+        "init": init_meta,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         **(extra_meta or {}),
     }

@@ -222,6 +222,7 @@ def test_fine_tuning_starts_from_the_checkpoint(tiny_set: Path, tmp_path: Path) 
     meta = train(tiny_set, tmp_path / "tuned.pt", gentle, init=tmp_path / "start.pt")
     train(tiny_set, tmp_path / "scratch.pt", gentle)
     assert meta["settings"]["lr"] == 1e-5
+    assert meta["init"]["steps"] == load_checkpoint(tmp_path / "start.pt").meta["steps"]
 
     def conv_weights(name: str) -> torch.Tensor:
         state = load_checkpoint(tmp_path / name).net.state_dict()
