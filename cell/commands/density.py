@@ -121,13 +121,14 @@ def train_density(
         typer.Option(min=0.0, help="weight of the per-crop relative count term in the loss [default: 1]"),
     ] = None,
     lr: Annotated[
-        float,
+        float | None,
         typer.Option(
             min=1e-5,
             max=1e-1,
-            help="peak learning rate (AdamW, after warm-up); lower it to fine-tune with --init",
+            help="peak learning rate (AdamW, after warm-up); lower it to fine-tune with --init"
+            " [default: 2e-3]",
         ),
-    ] = 2e-3,
+    ] = None,
     shape_inputs: Annotated[
         bool, typer.Option(help="tell the network the part's aspect ratios (constant input planes)")
     ] = True,
@@ -155,7 +156,7 @@ def train_density(
         max_minutes=max_minutes,
         threads=threads,
         count_weight=COUNT_WEIGHT if count_weight is None else count_weight,
-        lr=lr,
+        lr=TrainSettings.lr if lr is None else lr,
         shape_inputs=shape_inputs,
     )
     with _progress() as bar:
