@@ -232,8 +232,8 @@ def test_fine_tuning_starts_from_the_checkpoint(tiny_set: Path, tmp_path: Path) 
     moved = (conv_weights("tuned.pt") - start).norm() / start.norm()
     apart = (conv_weights("scratch.pt") - start).norm() / start.norm()
     assert moved < 0.02 < apart, (float(moved), float(apart))
+    wider = dataclasses.replace(settings, base=6)
     with pytest.raises(PerceptionError, match="--base"):
-        wider = dataclasses.replace(settings, base=6)
         train(tiny_set, tmp_path / "wider.pt", wider, init=tmp_path / "start.pt")
 
 
