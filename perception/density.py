@@ -16,6 +16,7 @@ with σ = `SIGMA_PER_SIZE` × part size = 0.25 × size; the counts are identical
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import time
@@ -60,8 +61,18 @@ def _block(c_in: int, c_out: int) -> nn.Sequential:
     )
 
 
+BLOCKS = ("enc1", "enc2", "enc3", "bottom", "dec3", "dec2", "dec1")
+"""The U-Net's blocks in order; `DensityUNet.widths` gives each one's output channels."""
+
+
+def default_widths(base: int) -> tuple[int, ...]:
+    """Block widths (`BLOCKS` order) of a U-Net of width `base`: base, 2, 4, 4, 2, 1, 1 × base."""
+    return tuple(m * base for m in (1, 2, 4, 4, 2, 1, 1))
+
+
 class DensityUNet(nn.Module):
-    """U-Net with three downsamplings (widths base, 2·base, 4·base, 4·base) and BatchNorm.
+    """U-Net with three downsamplings and BatchNorm; block widths `widths` (`BLOCKS` order),
+    by default base, 2·base, 4·base, 4·base on the way down and 2·base, base, base up.
 
     BatchNorm at inference is a fixed affine map, so a network trained on crops runs unchanged on
     the whole bin in one pass. (The first models used GroupNorm, whose per-image statistics differ
@@ -69,19 +80,41 @@ class DensityUNet(nn.Module):
     by 15 %, so they ran in overlapping tiles, which cost 3× the time and left seams.)
     """
 
-    def __init__(self, base: int = 8, head_gain: float = HEAD_GAIN, shape_inputs: int = 0) -> None:
+    def __init__(
+        self,
+        base: int = 8,
+        head_gain: float = HEAD_GAIN,
+        shape_inputs: int = 0,
+        widths: Sequence[int] | None = None,
+    ) -> None:
         super().__init__()
-        b = base
-        self.base, self.head_gain, self.shape_inputs = base, head_gain, shape_inputs
-        self.enc1 = _block(3 + shape_inputs, b)
-        self.enc2 = _block(b, 2 * b)
-        self.enc3 = _block(2 * b, 4 * b)
-        self.bottom = _block(4 * b, 4 * b)
-        self.dec3 = _block(8 * b, 2 * b)
-        self.dec2 = _block(4 * b, b)
-        self.dec1 = _block(2 * b, b)
-        self.head = nn.Conv2d(b, 1, 1)
+        w = tuple(int(c) for c in (default_widths(base) if widths is None else widths))
+        if len(w) != len(BLOCKS) or min(w) < 1:
+            raise ValueError(f"widths: {len(BLOCKS)} positive channel counts ({', '.join(BLOCKS)}), got {w}")
+        self.base, self.head_gain, self.shape_inputs, self.widths = w[0], head_gain, shape_inputs, w
+        self.enc1 = _block(3 + shape_inputs, w[0])
+        self.enc2 = _block(w[0], w[1])
+        self.enc3 = _block(w[1], w[2])
+        self.bottom = _block(w[2], w[3])
+        self.dec3 = _block(w[3] + w[2], w[4])
+        self.dec2 = _block(w[4] + w[1], w[5])
+        self.dec1 = _block(w[5] + w[0], w[6])
+        self.head = nn.Conv2d(w[6], 1, 1)
         self.pool = nn.MaxPool2d(2)
+
+    def input_segments(self, block: str) -> tuple[int, ...]:
+        """Widths of the tensors concatenated into `block`'s first convolution, in order."""
+        w = dict(zip(BLOCKS, self.widths, strict=True))
+        return {
+            "enc1": (3 + self.shape_inputs,),
+            "enc2": (w["enc1"],),
+            "enc3": (w["enc2"],),
+            "bottom": (w["enc3"],),
+            "dec3": (w["bottom"], w["enc3"]),
+            "dec2": (w["dec3"], w["enc2"]),
+            "dec1": (w["dec2"], w["enc1"]),
+            "head": (w["dec1"],),
+        }[block]
 
     @staticmethod
     def _up(x: torch.Tensor) -> torch.Tensor:
@@ -105,6 +138,79 @@ class DensityUNet(nn.Module):
         d2 = self.dec2(torch.cat([self._up(d3), e2], 1))
         d1 = self.dec1(torch.cat([self._up(d2), e1], 1))
         return self.head(d1) * self.head_gain
+
+
+def _old_to_new(old_segments: Sequence[int], new_segments: Sequence[int]) -> list[int]:
+    """Index in the new concatenated input of each old input channel (segments in order)."""
+    index, start = [], 0
+    for o, n in zip(old_segments, new_segments, strict=True):
+        index += range(start, start + o)
+        start += n
+    return index
+
+
+@torch.no_grad()
+def grow_into(new: DensityUNet, old: DensityUNet) -> None:
+    """Copy `old`'s weights into the wider `new` so that `new` computes exactly what `old` does.
+
+    Each old channel keeps its weights; the added channels keep `new`'s random initialisation for
+    what they read, and every weight that reads an added channel is set to zero, so they change
+    nothing until training moves those weights (their gradients are not zero: the added channels'
+    activations are not). Used by `cell train density --init` with wider `--widths`.
+
+    Raises:
+        ValueError: `new` is narrower than `old` anywhere, or their inputs differ.
+    """
+    if new.shape_inputs != old.shape_inputs or any(
+        n < o for n, o in zip(new.widths, old.widths, strict=True)
+    ):
+        raise ValueError(
+            f"cannot grow widths {old.widths} ({old.shape_inputs} shape inputs) into {new.widths}"
+            f" ({new.shape_inputs}): every width must stay or grow, the inputs must match"
+        )
+    new.head_gain = old.head_gain
+    for block in (*BLOCKS, "head"):
+        nb, ob = getattr(new, block), getattr(old, block)
+        convs_n = [m for m in nb.modules() if isinstance(m, nn.Conv2d)]
+        convs_o = [m for m in ob.modules() if isinstance(m, nn.Conv2d)]
+        bns_n = [m for m in nb.modules() if isinstance(m, nn.BatchNorm2d)]
+        bns_o = [m for m in ob.modules() if isinstance(m, nn.BatchNorm2d)]
+        in_index = _old_to_new(old.input_segments(block), new.input_segments(block))
+        for cn, co in zip(convs_n, convs_o, strict=True):
+            out_old = co.out_channels
+            cn.weight[:out_old] = 0.0  # old outputs read nothing from added inputs
+            cn.weight[:out_old, in_index] = co.weight
+            if co.bias is not None:
+                cn.bias[:out_old] = co.bias
+            in_index = list(range(out_old))  # the block's second conv reads the first's output
+        for bn_n, bn_o in zip(bns_n, bns_o, strict=True):
+            c = bn_o.num_features
+            for name in ("weight", "bias", "running_mean", "running_var"):
+                getattr(bn_n, name)[:c] = getattr(bn_o, name)
+            bn_n.num_batches_tracked.copy_(bn_o.num_batches_tracked)
+
+
+def fold_batchnorm(net: nn.Module) -> nn.Module:
+    """A copy of `net` for inference with each BatchNorm folded into the convolution before it.
+
+    At inference BatchNorm is a fixed affine map per channel, so it can live in the convolution's
+    weights and bias: the same output (to float rounding) with one pass less over every feature
+    map, which is most of the cost for a network this narrow (a 640×480 frame: ~34 → ~20 ms).
+    """
+    folded = copy.deepcopy(net).eval()
+    for seq in [m for m in folded.modules() if isinstance(m, nn.Sequential)]:
+        for i in range(len(seq) - 1):
+            conv, bn = seq[i], seq[i + 1]
+            if not (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)):
+                continue
+            scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+            fused = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, padding=conv.padding)
+            with torch.no_grad():
+                fused.weight.copy_(conv.weight * scale[:, None, None, None])
+                bias = conv.bias if conv.bias is not None else torch.zeros_like(scale)
+                fused.bias.copy_((bias - bn.running_mean) * scale + bn.bias)
+            seq[i], seq[i + 1] = fused, nn.Identity()
+    return folded
 
 
 SHAPE_FEATURES = 2
@@ -251,7 +357,8 @@ class DensityModel:
     """A trained density network and its metadata, ready for inference on one device."""
 
     def __init__(self, net: DensityUNet, meta: dict[str, Any], device: str = "cpu") -> None:
-        self.net = net.to(device).eval().to(memory_format=torch.channels_last)
+        self.net = net.to(device).eval()
+        self._infer = fold_batchnorm(self.net).to(memory_format=torch.channels_last)
         self.meta = meta
         self.device = device
 
@@ -283,7 +390,7 @@ class DensityModel:
                 raise PerceptionError("this density model needs the part's extents (shape features)")
             f = torch.from_numpy(np.repeat(np.asarray(shape, np.float32)[None], n, 0)).to(self.device)
         with torch.inference_mode():
-            out = self.net(x, f)[:, 0, :h, :w].float().cpu().numpy()
+            out = self._infer(x, f)[:, 0, :h, :w].float().cpu().numpy()
         return out * (self.count_calibration / DENSITY_SCALE)
 
     def predict(
@@ -327,6 +434,7 @@ def save_checkpoint(path: Path, net: DensityUNet, meta: dict[str, Any]) -> None:
         "format": CHECKPOINT_FORMAT,
         "arch": {
             "base": net.base,
+            "widths": list(net.widths),
             "head_gain": net.head_gain,
             "shape_inputs": net.shape_inputs,
         },
@@ -370,7 +478,13 @@ def load_checkpoint(path: Path | str, device: str = "cpu") -> DensityModel:
     try:
         arch = payload["arch"]
         gain = float(arch.get("head_gain", HEAD_GAIN))
-        net = DensityUNet(base=int(arch["base"]), head_gain=gain, shape_inputs=int(arch["shape_inputs"]))
+        widths = arch.get("widths")  # checkpoints before widths were configurable: from base
+        net = DensityUNet(
+            base=int(arch["base"]),
+            head_gain=gain,
+            shape_inputs=int(arch["shape_inputs"]),
+            widths=None if widths is None else [int(c) for c in widths],
+        )
         net.load_state_dict(
             {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
         )

@@ -39,6 +39,7 @@ from perception.density import (
     DensityUNet,
     container_mask,
     container_roi,
+    grow_into,
     load_checkpoint,
     normalise_rgb,
     part_px_at_floor,
@@ -287,6 +288,8 @@ class TrainSettings:
     weight_decay: float = 1e-4
     ema_decay: float = 0.995
     base: int = 8
+    widths: tuple[int, ...] | None = None
+    """Block widths (`perception.density.BLOCKS` order); None: `default_widths(base)`."""
     val_fraction: float = 0.1
     seed: int = 0
     max_minutes: float = 25.0
@@ -338,27 +341,34 @@ def train(
 
     t_train = time.perf_counter()
     load_min = (t_train - t_start) / 60
-    net = DensityUNet(base=settings.base, shape_inputs=SHAPE_FEATURES if settings.shape_inputs else 0)
+    net = DensityUNet(
+        base=settings.base,
+        shape_inputs=SHAPE_FEATURES if settings.shape_inputs else 0,
+        widths=settings.widths,
+    )
     init_meta: dict[str, Any] | None = None
     if init is not None:
         start = load_checkpoint(init)
-        if (start.net.base, start.target_part_px, start.net.shape_inputs) != (
-            settings.base,
-            settings.target_part_px,
-            net.shape_inputs,
-        ):
+        if start.target_part_px != settings.target_part_px:
             raise PerceptionError(
-                f"--init {init}: base {start.net.base}, {start.target_part_px} px per part,"
-                f" {start.net.shape_inputs} shape inputs; this training uses base {settings.base},"
-                f" {settings.target_part_px} px, {net.shape_inputs} shape inputs"
-                " (pass the same --base/--target-px/--shape-inputs)"
+                f"--init {init}: trained at {start.target_part_px} px per part, this training uses"
+                f" {settings.target_part_px} (pass the same --target-px)"
             )
-        net.load_state_dict(start.net.state_dict())
+        try:  # the same widths: a copy; wider: the added channels start silent
+            grow_into(net, start.net)
+        except ValueError as exc:
+            raise PerceptionError(
+                f"--init {init}: {exc} (pass the same --shape-inputs, and --base/--widths no narrower"
+                " than the checkpoint's)"
+            ) from None
+        if start.net.widths != net.widths:
+            log.info("grew the network from widths %s to %s", start.net.widths, net.widths)
         init_meta = {  # what a fine-tuned checkpoint started from: the reproduce command is two steps
             "path": str(init),
             "command": start.meta.get("command"),
             "steps": start.meta.get("steps"),
             "data_manifest_sha256_16": start.meta.get("data_manifest_sha256_16"),
+            "widths": list(start.net.widths),
         }
     net = net.to(device)
     ema = copy.deepcopy(net).eval()

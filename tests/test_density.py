@@ -23,7 +23,10 @@ from perception.density import (
     DensityResult,
     DensityUNet,
     bench_density_ms,
+    fold_batchnorm,
+    grow_into,
     load_checkpoint,
+    normalise_rgb,
     save_checkpoint,
     shape_features,
     size_scale,
@@ -232,9 +235,70 @@ def test_fine_tuning_starts_from_the_checkpoint(tiny_set: Path, tmp_path: Path) 
     moved = (conv_weights("tuned.pt") - start).norm() / start.norm()
     apart = (conv_weights("scratch.pt") - start).norm() / start.norm()
     assert moved < 0.02 < apart, (float(moved), float(apart))
-    wider = dataclasses.replace(settings, base=6)
-    with pytest.raises(PerceptionError, match="--base"):
-        train(tiny_set, tmp_path / "wider.pt", wider, init=tmp_path / "start.pt")
+    narrower = dataclasses.replace(settings, base=3)
+    with pytest.raises(PerceptionError, match="--widths no narrower"):
+        train(tiny_set, tmp_path / "narrower.pt", narrower, init=tmp_path / "start.pt")
+
+
+def test_fine_tuning_a_wider_network_starts_from_what_the_checkpoint_computes(
+    tiny_set: Path, tmp_path: Path
+) -> None:
+    """`cell train density --init CKPT --widths ...`: the checkpoint's weights grown into more
+    channels; at a negligible learning rate the grown network predicts what the checkpoint did."""
+    settings = TrainSettings(epochs=1, crops_per_scene=8, batch=4, crop_px=48, lr=3e-3, base=4, seed=1)
+    train(tiny_set, tmp_path / "start.pt", settings)
+    widths = (4, 10, 16, 20, 9, 5, 6)
+    grown = dataclasses.replace(settings, widths=widths, lr=1e-5, seed=2)
+    meta = train(tiny_set, tmp_path / "grown.pt", grown, init=tmp_path / "start.pt")
+    start, tuned = load_checkpoint(tmp_path / "start.pt"), load_checkpoint(tmp_path / "grown.pt")
+    assert tuned.net.widths == widths and meta["init"]["widths"] == [4, 8, 16, 16, 8, 4, 4]
+    x = load_scene(tiny_set, read_manifest(tiny_set)[0]["records"][0]).image[:96, :96]
+    before, after = start.predict_net(x, np.array([0.9, 0.4])), tuned.predict_net(x, np.array([0.9, 0.4]))
+    assert np.abs(after - before).sum() < 0.05 * np.abs(before).sum()
+
+
+def _random_net(widths: tuple[int, ...] | None = None, base: int = 4) -> DensityUNet:
+    """A network with random weights and random BatchNorm statistics (a fresh one has 0 and 1)."""
+    torch.manual_seed(0)
+    net = DensityUNet(base=base, shape_inputs=2, widths=widths)
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    return net.eval()
+
+
+def test_grown_network_computes_what_the_narrow_one_did_and_can_learn() -> None:
+    old = _random_net()
+    new = DensityUNet(base=4, shape_inputs=2, widths=(4, 10, 16, 20, 9, 5, 6))
+    grow_into(new, old)
+    x, f = torch.randn(2, 3, 32, 40), torch.tensor([[0.9, 0.4], [0.3, 0.3]])
+    with torch.no_grad():
+        torch.testing.assert_close(new.eval()(x, f), old(x, f), rtol=0, atol=1e-6)
+        torch.testing.assert_close(new.train()(x, f), old.train()(x, f), rtol=0, atol=1e-5)
+    new(x, f).square().mean().backward()  # the added channels' outgoing weights get gradients
+    assert new.head.weight.grad[0, 4:].abs().sum() > 0 and new.dec3[0].weight.grad[:, 16:20].abs().sum() > 0
+    with pytest.raises(ValueError, match="cannot grow"):
+        grow_into(DensityUNet(base=4, shape_inputs=2, widths=(4, 8, 16, 12, 8, 4, 4)), old)
+
+
+def test_inference_folds_batchnorm_into_the_convolutions() -> None:
+    net = _random_net()
+    folded = fold_batchnorm(net)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    x, f = torch.randn(1, 3, 48, 56), torch.tensor([[0.9, 0.4]])
+    with torch.no_grad():
+        torch.testing.assert_close(folded(x, f), net(x, f), rtol=1e-4, atol=1e-5)
+    model = DensityModel(net, {})
+    img = np.random.default_rng(0).integers(0, 255, (48, 56, 3), dtype=np.uint8)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(normalise_rgb(img)[None]), f)
+    np.testing.assert_allclose(
+        model.predict_net(img, np.array([0.9, 0.4])), ref[0, 0].numpy() / DENSITY_SCALE, rtol=1e-3, atol=1e-6
+    )
 
 
 def test_checkpoint_errors_name_the_command(tmp_path: Path) -> None:
@@ -251,7 +315,7 @@ def test_checkpoint_errors_name_the_command(tmp_path: Path) -> None:
     mismatched = tmp_path / "mismatched.pt"
     save_checkpoint(mismatched, DensityUNet(base=4), {"parts": []})
     payload = torch.load(mismatched, weights_only=True)
-    payload["arch"]["base"] = 8
+    payload["arch"]["widths"] = [8, 16, 32, 32, 16, 8, 8]
     torch.save(payload, mismatched)
     with pytest.raises(CheckpointError, match="do not match"):
         load_checkpoint(mismatched)

@@ -108,6 +108,13 @@ def train_density(
     threads: Annotated[int, typer.Option(min=1, help="torch CPU threads (1: fastest when busy)")] = 1,
     max_minutes: Annotated[float, typer.Option(help="stop (and save) after this wall time")] = 25.0,
     base: Annotated[int, typer.Option(min=2, help="U-Net base width (channels 1-2-4-4 × base)")] = 8,
+    widths: Annotated[
+        str | None,
+        typer.Option(
+            help="channels of the 7 blocks (enc1,enc2,enc3,bottom,dec3,dec2,dec1), e.g."
+            " 8,16,48,64,24,8,8; with --init a narrower checkpoint is grown to them [default: from --base]"
+        ),
+    ] = None,
     crop_px: Annotated[int, typer.Option(min=32, help="training crop side, network pixels")] = 96,
     target_px: Annotated[
         float | None,
@@ -150,6 +157,7 @@ def train_density(
         epochs=epochs,
         crops_per_scene=crops_per_scene,
         base=base,
+        widths=None if widths is None else _parse_widths(widths),
         crop_px=crop_px,
         target_part_px=TARGET_PART_PX if target_px is None else target_px,
         seed=seed,
@@ -184,6 +192,21 @@ def train_density(
             extra_meta=extra,
         )
     console.print(f"saved {out} after {meta['steps']} steps in {meta['train_wall_s'] / 60:.1f} min")
+
+
+def _parse_widths(text: str) -> tuple[int, ...]:
+    from perception.density import BLOCKS
+
+    try:
+        widths = tuple(int(c) for c in text.split(","))
+    except ValueError:
+        widths = ()
+    if len(widths) != len(BLOCKS) or min(widths) < 1:
+        raise ConfigError(
+            f"--widths: '{text}'; give {len(BLOCKS)} positive channel counts, one per block"
+            f" ({','.join(BLOCKS)}), e.g. 8,16,48,64,24,8,8"
+        )
+    return widths
 
 
 @eval_app.command("density")
