@@ -23,7 +23,7 @@ from cell.experiments.compare import (
     summarise,
     trial_specs,
 )
-from cell.report import find_inputs, load_compare
+from cell.report import CompareResult, find_inputs, load_compare, targets_table
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -303,6 +303,22 @@ def test_report_markdown_tables_and_figures(report_dir: Path):
     assert len(names) == 6
     for name in names:
         assert (report_dir / "figures" / name).read_bytes().startswith(PNG_MAGIC)
+
+
+def test_targets_table_judges_each_target_at_its_speed():
+    def result(speed: float, rate: float, cycle_s: float, per_hour: float) -> CompareResult:
+        two = {"success_rate": rate, "mean_cycle_s": cycle_s, "picks_per_hour": per_hour}
+        return CompareResult(Path("x"), {"protocol": {"speed": speed}, "two-stage": two}, [])
+
+    rows = targets_table([result(0.3, 0.975, 24.4, 144.0), result(1.0, 0.96, 14.7, 239.5)]).rows
+    assert rows == [
+        ["two-stage success (30% speed)", "≥ 97.0 %", "97.5 %", "met"],
+        ["two-stage cycle (30% speed)", "≤ 40 s", "24.4 s", "met"],
+        ["two-stage success (100% speed)", "≥ 97.0 %", "96.0 %", "**not met**"],
+        ["two-stage cycle (100% speed)", "≤ 15 s", "14.7 s", "met"],
+        # 239.5 picks/h misses 240: the table must not round it up to a "240" that reads as met
+        ["two-stage picks per hour (100% speed)", "≥ 240", "239.5", "**not met**"],
+    ]
 
 
 def test_report_html_is_self_contained(report_dir: Path):
