@@ -44,3 +44,9 @@ def main() -> None:
     except CellError as exc:
         console.print(f"[bold red]error:[/] {exc}")
         raise SystemExit(2) from None
+
+
+if __name__ == "__main__":  # `python3 -m cell.cli`: run the imported module, where commands register
+    from cell.cli import main as _main
+
+    _main()

@@ -18,7 +18,7 @@ from cell.config import _deep_merge, read_yaml
 from cell.runner import read_cycle_log
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
-CELL = [sys.executable, "-c", "from cell.cli import main; main()"]
+CELL = [sys.executable, "-m", "cell"]  # cell/__main__.py, as the console script runs it
 CYCLES = 3
 
 
