@@ -264,16 +264,24 @@ def fit_count_calibration(rows: list[dict[str, Any]]) -> float:
     return float(np.clip(gt / pred, 0.5, 2.0))
 
 
-def summarise(rows: list[dict[str, Any]]) -> dict[str, float]:
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Count and density figures over scenes, with a 95 % bootstrap interval on the relative count
+    error (the scenes resampled, a fixed seed): on 30–60 scenes it spans several points."""
     gt = np.array([r["count_gt"] for r in rows], float)
     pred = np.array([r["count_pred"] for r in rows], float)
     err = pred - gt
+    rel = np.abs(err) / np.maximum(gt, 1.0)
+    resampled = np.random.default_rng(0).choice(rel, (BOOTSTRAP_RESAMPLES, len(rel))).mean(axis=1)
     return {
         "scenes": len(rows),
         "density_mse": float(np.mean([r["mse"] for r in rows])),
         "count_mae": float(np.mean(np.abs(err))),
         "count_bias": float(np.mean(err)),
-        "relative_count_error": float(np.mean(np.abs(err) / np.maximum(gt, 1.0))),
+        "relative_count_error": float(np.mean(rel)),
+        "relative_count_error_ci95": [float(v) for v in np.percentile(resampled, [2.5, 97.5])],
         "mean_count_gt": float(np.mean(gt)),
     }
 
@@ -475,7 +483,8 @@ def train(
 def evaluate(
     model: DensityModel, data_dir: Path, *, held_out: tuple[str, ...] = (), figure_path: Path | None = None
 ) -> dict[str, Any]:
-    """Table I on held-out scenes: per part type density MSE, count MAE and relative count error.
+    """Table I on held-out scenes: per part type density MSE, count MAE and relative count error,
+    and the per-scene rows they summarise (`scenes`).
 
     Each scene goes through `DensityModel.predict` exactly as at run time (full frame, bin ROI,
     size-normalised by the scene's part size).
@@ -527,6 +536,7 @@ def evaluate(
         "seen": summarise(seen_rows) if seen_rows else None,
         "unseen": summarise(unseen) if unseen else None,
         "unseen_parts": sorted({r["part"] for r in unseen}),
+        "scenes": rows,  # per scene (stem, part, GT and predicted count, MSE): for error analysis
     }
     if figure_path is not None:
         write_overlay(examples, figure_path)

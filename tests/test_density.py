@@ -216,6 +216,13 @@ def test_tiny_training_lowers_the_loss_and_round_trips(
     assert (tmp_path / "fig.png").stat().st_size > 1000
     for s in result["per_part"].values():
         assert s["scenes"] >= 1 and s["count_mae"] >= 0
+    lo, hi = result["seen"]["relative_count_error_ci95"]
+    assert lo <= result["seen"]["relative_count_error"] <= hi
+    rows = result["scenes"]  # the per-scene rows behind the table
+    assert [r["stem"] for r in rows] == [r["stem"] for r in read_manifest(tiny_set)[0]["records"]]
+    for part, s in result["per_part"].items():
+        mine = [r for r in rows if r["part"] == part]
+        assert s["count_mae"] == pytest.approx(np.mean([abs(r["count_pred"] - r["count_gt"]) for r in mine]))
 
 
 def test_fine_tuning_starts_from_the_checkpoint(tiny_set: Path, tmp_path: Path) -> None:

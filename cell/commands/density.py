@@ -237,6 +237,13 @@ def eval_density(
             f"{part:14s} {tag:6s} n={s['scenes']:2d}  MSE {s['density_mse']:.4f}  MAE {s['count_mae']:6.1f}"
             f"  rel {100 * s['relative_count_error']:5.1f} %  bias {s['count_bias']:+6.1f}"
         )
+    for group in ("seen", "unseen"):
+        if (s := result[group]) is not None:
+            lo, hi = s["relative_count_error_ci95"]
+            console.print(
+                f"{'all ' + group:21s} n={s['scenes']:2d}  rel {100 * s['relative_count_error']:5.1f} %"
+                f"  (95 % bootstrap interval {100 * lo:.1f}–{100 * hi:.1f} %)"
+            )
     console.print(f"figure: {figure}; density_ms {result['bench']['density_ms']:.1f}")
 
 
