@@ -195,7 +195,7 @@ def fold_batchnorm(net: nn.Module) -> nn.Module:
 
     At inference BatchNorm is a fixed affine map per channel, so it can live in the convolution's
     weights and bias: the same output (to float rounding) with one pass less over every feature
-    map, which is most of the cost for a network this narrow (a 640×480 frame: ~34 → ~20 ms).
+    map (`bench_density_ms`, alternating rounds in one process: 21.5 against 23.5 ms, ~9 %).
     """
     folded = copy.deepcopy(net).eval()
     for seq in [m for m in folded.modules() if isinstance(m, nn.Sequential)]:
@@ -357,8 +357,8 @@ class DensityModel:
     """A trained density network and its metadata, ready for inference on one device."""
 
     def __init__(self, net: DensityUNet, meta: dict[str, Any], device: str = "cpu") -> None:
-        self.net = net.to(device).eval()
-        self._infer = fold_batchnorm(self.net).to(memory_format=torch.channels_last)
+        self.net = net.to(device).eval()  # as trained: what a fine-tune starts from
+        self._infer = fold_batchnorm(self.net).to(memory_format=torch.channels_last)  # what runs
         self.meta = meta
         self.device = device
 
