@@ -65,6 +65,24 @@ BLOCKS = ("enc1", "enc2", "enc3", "bottom", "dec3", "dec2", "dec1")
 """The U-Net's blocks in order; `DensityUNet.widths` gives each one's output channels."""
 
 
+def check_widths(widths: Sequence[int | str]) -> tuple[int, ...]:
+    """`widths` as a tuple of ints, one positive channel count per block of `BLOCKS`.
+
+    Raises:
+        ValueError: the wrong number of widths, one below 1 or not a number (names the format).
+    """
+    try:
+        w = tuple(int(c) for c in widths)
+    except (TypeError, ValueError):
+        w = ()
+    if len(w) != len(BLOCKS) or min(w, default=0) < 1:
+        raise ValueError(
+            f"give {len(BLOCKS)} positive channel counts, one per block"
+            f" ({','.join(BLOCKS)}), e.g. 8,16,48,64,24,8,8"
+        )
+    return w
+
+
 def default_widths(base: int) -> tuple[int, ...]:
     """Block widths (`BLOCKS` order) of a U-Net of width `base`: base, 2, 4, 4, 2, 1, 1 × base."""
     return tuple(m * base for m in (1, 2, 4, 4, 2, 1, 1))
@@ -88,9 +106,7 @@ class DensityUNet(nn.Module):
         widths: Sequence[int] | None = None,
     ) -> None:
         super().__init__()
-        w = tuple(int(c) for c in (default_widths(base) if widths is None else widths))
-        if len(w) != len(BLOCKS) or min(w) < 1:
-            raise ValueError(f"widths: {len(BLOCKS)} positive channel counts ({', '.join(BLOCKS)}), got {w}")
+        w = check_widths(default_widths(base) if widths is None else widths)
         self.base, self.head_gain, self.shape_inputs, self.widths = w[0], head_gain, shape_inputs, w
         self.enc1 = _block(3 + shape_inputs, w[0])
         self.enc2 = _block(w[0], w[1])

@@ -195,18 +195,12 @@ def train_density(
 
 
 def _parse_widths(text: str) -> tuple[int, ...]:
-    from perception.density import BLOCKS
+    from perception.density import check_widths
 
     try:
-        widths = tuple(int(c) for c in text.split(","))
-    except ValueError:
-        widths = ()
-    if len(widths) != len(BLOCKS) or min(widths) < 1:
-        raise ConfigError(
-            f"--widths: '{text}'; give {len(BLOCKS)} positive channel counts, one per block"
-            f" ({','.join(BLOCKS)}), e.g. 8,16,48,64,24,8,8"
-        )
-    return widths
+        return check_widths(text.split(","))
+    except ValueError as exc:
+        raise ConfigError(f"--widths '{text}': {exc}") from None
 
 
 @eval_app.command("density")
