@@ -300,6 +300,8 @@ def test_inference_folds_batchnorm_into_the_convolutions() -> None:
     with torch.no_grad():
         torch.testing.assert_close(folded(x, f), net(x, f), rtol=1e-4, atol=1e-5)
     model = DensityModel(net, {})
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model._infer.modules())  # runs folded
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.net.modules())  # keeps the trained net
     img = np.random.default_rng(0).integers(0, 255, (48, 56, 3), dtype=np.uint8)
     with torch.no_grad():
         ref = net(torch.from_numpy(normalise_rgb(img)[None]), f)
