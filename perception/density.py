@@ -104,11 +104,14 @@ class DensityUNet(nn.Module):
         head_gain: float = HEAD_GAIN,
         shape_inputs: int = 0,
         widths: Sequence[int] | None = None,
+        depth_input: bool = False,
     ) -> None:
         super().__init__()
         w = check_widths(default_widths(base) if widths is None else widths)
         self.base, self.head_gain, self.shape_inputs, self.widths = w[0], head_gain, shape_inputs, w
-        self.enc1 = _block(3 + shape_inputs, w[0])
+        self.depth_input = bool(depth_input)
+        self.image_channels = 3 + int(self.depth_input)
+        self.enc1 = _block(self.image_channels + shape_inputs, w[0])
         self.enc2 = _block(w[0], w[1])
         self.enc3 = _block(w[1], w[2])
         self.bottom = _block(w[2], w[3])
@@ -122,7 +125,7 @@ class DensityUNet(nn.Module):
         """Widths of the tensors concatenated into `block`'s first convolution, in order."""
         w = dict(zip(BLOCKS, self.widths, strict=True))
         return {
-            "enc1": (3 + self.shape_inputs,),
+            "enc1": (self.image_channels + self.shape_inputs,),
             "enc2": (w["enc1"],),
             "enc3": (w["enc2"],),
             "bottom": (w["enc3"],),
@@ -137,10 +140,13 @@ class DensityUNet(nn.Module):
         return nn.functional.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
 
     def forward(self, x: torch.Tensor, shape: torch.Tensor | None = None) -> torch.Tensor:
-        """x: N×3×H×W normalised RGB, H and W multiples of 8 → N×1×H×W scaled density.
+        """x: N×3×H×W normalised RGB (N×4×H×W with `depth_input`: RGB, then `height_feature`),
+        H and W multiples of 8 → N×1×H×W scaled density.
 
         shape: N×`shape_inputs` part-shape features (`shape_features`), fed as constant planes.
         """
+        if x.shape[1] != self.image_channels:
+            raise ValueError(f"this network needs {self.image_channels} image channels, got {x.shape[1]}")
         if self.shape_inputs:
             if shape is None or shape.shape != (x.shape[0], self.shape_inputs):
                 raise ValueError(f"this network needs N×{self.shape_inputs} shape features")
@@ -172,17 +178,22 @@ def grow_into(new: DensityUNet, old: DensityUNet) -> None:
     Each old channel keeps its weights; the added channels keep `new`'s random initialisation for
     what they read, and every weight that reads an added channel is set to zero, so they change
     nothing until training moves those weights (their gradients are not zero: the added channels'
-    activations are not). Used by `cell train density --init` with wider `--widths`.
+    activations are not). Used by `cell train density --init` with wider `--widths`, and to add the
+    depth input (`--depth`) to an RGB network: the height channel starts read by zero weights too.
 
     Raises:
-        ValueError: `new` is narrower than `old` anywhere, or their inputs differ.
+        ValueError: `new` is narrower than `old` anywhere, drops `old`'s depth input, or their shape
+            inputs differ.
     """
-    if new.shape_inputs != old.shape_inputs or any(
-        n < o for n, o in zip(new.widths, old.widths, strict=True)
+    if (
+        new.shape_inputs != old.shape_inputs
+        or (old.depth_input and not new.depth_input)
+        or any(n < o for n, o in zip(new.widths, old.widths, strict=True))
     ):
         raise ValueError(
-            f"cannot grow widths {old.widths} ({old.shape_inputs} shape inputs) into {new.widths}"
-            f" ({new.shape_inputs}): every width must stay or grow, the inputs must match"
+            f"cannot grow widths {old.widths} ({old.shape_inputs} shape inputs, depth"
+            f" {old.depth_input}) into {new.widths} ({new.shape_inputs}, depth {new.depth_input}):"
+            " every width must stay or grow, the shape inputs must match, a depth input must stay"
         )
     new.head_gain = old.head_gain
     for block in (*BLOCKS, "head"):
@@ -191,7 +202,13 @@ def grow_into(new: DensityUNet, old: DensityUNet) -> None:
         convs_o = [m for m in ob.modules() if isinstance(m, nn.Conv2d)]
         bns_n = [m for m in nb.modules() if isinstance(m, nn.BatchNorm2d)]
         bns_o = [m for m in ob.modules() if isinstance(m, nn.BatchNorm2d)]
-        in_index = _old_to_new(old.input_segments(block), new.input_segments(block))
+        if block == "enc1":  # RGB, [height], shape planes: the old channels in the new layout
+            in_index = [
+                *range(old.image_channels),
+                *range(new.image_channels, new.image_channels + new.shape_inputs),
+            ]
+        else:
+            in_index = _old_to_new(old.input_segments(block), new.input_segments(block))
         for cn, co in zip(convs_n, convs_o, strict=True):
             out_old = co.out_channels
             cn.weight[:out_old] = 0.0  # old outputs read nothing from added inputs
@@ -243,6 +260,25 @@ def shape_features(extents_m: Sequence[float]) -> np.ndarray:
     if len(e) != 3 or e[0] <= 0:
         raise PerceptionError(f"part extents {list(extents_m)}: need three positive lengths")
     return ((np.array([e[1] / e[0], e[2] / e[0]]) - 0.5) / 0.25).astype(np.float32)
+
+
+HEIGHT_CLIP_SIZES = (-1.0, 4.0)
+
+
+def height_feature(height_m: np.ndarray, part_size_m: float) -> np.ndarray:
+    """The depth input: height above the container floor in part sizes, clipped to -1…4.
+
+    In the part's own unit, as the image is: a part lying alone reads about its smallest / largest
+    extent (a washer 0.13, a nut 0.43), a pile its thickness in parts. Invalid depth reads 0 (the
+    floor: `ContainerView.height_above_floor_m`).
+    """
+    return np.clip(np.asarray(height_m, np.float32) / part_size_m, *HEIGHT_CLIP_SIZES).astype(np.float32)
+
+
+def network_input(rgb_u8: np.ndarray, height: np.ndarray | None = None) -> np.ndarray:
+    """float32 C×H×W: normalised RGB, then the `height_feature` plane where there is one."""
+    x = normalise_rgb(rgb_u8)
+    return x if height is None else np.concatenate([x, np.asarray(height, np.float32)[None]], 0)
 
 
 def normalise_rgb(rgb_u8: np.ndarray) -> np.ndarray:
@@ -388,15 +424,34 @@ class DensityModel:
         (`perception.train_density.fit_count_calibration`); 1 for checkpoints without one."""
         return float(self.meta.get("count_calibration", 1.0))
 
-    def predict_net(self, rgb_net_u8: np.ndarray, shape: np.ndarray | None = None) -> np.ndarray:
-        """Counts per pixel for an image already at the network's (size-normalised) scale."""
-        return self._forward(rgb_net_u8[None], shape)[0]
+    @property
+    def depth_input(self) -> bool:
+        """Does the network read depth (`height_feature`) beside the RGB image."""
+        return self.net.depth_input
 
-    def _forward(self, batch_u8: np.ndarray, shape: np.ndarray | None = None) -> np.ndarray:
-        """N×H×W×3 uint8 → N×H×W counts per pixel (H, W padded to multiples of 8 internally)."""
+    def predict_net(
+        self, rgb_net_u8: np.ndarray, shape: np.ndarray | None = None, height: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Counts per pixel for an image already at the network's (size-normalised) scale.
+
+        `height`: the `height_feature` plane at the same scale (needed by a depth model, ignored by
+        an RGB one).
+        """
+        return self._forward(rgb_net_u8[None], shape, None if height is None else height[None])[0]
+
+    def _forward(
+        self, batch_u8: np.ndarray, shape: np.ndarray | None = None, heights: np.ndarray | None = None
+    ) -> np.ndarray:
+        """N×H×W×3 uint8 (and N×H×W height features) → N×H×W counts per pixel (H, W padded to
+        multiples of 8 internally)."""
         n, h, w = batch_u8.shape[:3]
         ph, pw = (-h) % 8, (-w) % 8
-        x = torch.from_numpy(np.stack([normalise_rgb(b) for b in batch_u8])).to(self.device)
+        if self.depth_input and heights is None:
+            raise PerceptionError("this density model reads depth: pass the frame's depth (depth_m)")
+        hs = heights if self.depth_input else [None] * n
+        x = torch.from_numpy(np.stack([network_input(b, hb) for b, hb in zip(batch_u8, hs, strict=True)])).to(
+            self.device
+        )
         if ph or pw:
             x = nn.functional.pad(x, (0, pw, 0, ph), mode="replicate")
         x = x.contiguous(memory_format=torch.channels_last)
@@ -415,11 +470,13 @@ class DensityModel:
         view: ContainerView,
         part_size_m: float,
         part_extents_m: Sequence[float] | None = None,
+        depth_m: np.ndarray | None = None,
     ) -> DensityResult:
         """Density over the container's region of a full frame, for parts `part_size_m` long.
 
         `part_extents_m` (the part's three bounding-box lengths) is needed by a model trained with
-        shape inputs (`DensityUNet.shape_inputs`).
+        shape inputs (`DensityUNet.shape_inputs`), `depth_m` (the aligned depth frame, metres, 0 =
+        invalid) by one trained with depth (`depth_input`).
         """
         if (
             rgb.ndim != 3
@@ -435,7 +492,18 @@ class DensityModel:
         u0, v0, u1, v1 = container_roi(view, margin)
         net_img = resize_to_scale(np.ascontiguousarray(rgb[v0:v1, u0:u1]), scale)
         shape = None if part_extents_m is None else shape_features(part_extents_m)
-        density = self.predict_net(net_img, shape)
+        height = None
+        if self.depth_input:
+            if depth_m is None or depth_m.shape != rgb.shape[:2]:
+                raise PerceptionError(
+                    f"this density model reads depth: pass the aligned depth frame ({rgb.shape[:2]}),"
+                    f" got {None if depth_m is None else depth_m.shape}"
+                )
+            heights_m = view.height_above_floor_m(np.asarray(depth_m, np.float32))[v0:v1, u0:u1]
+            height = height_feature(
+                cv2.resize(heights_m, net_img.shape[1::-1], interpolation=cv2.INTER_AREA), part_size_m
+            )
+        density = self.predict_net(net_img, shape, height)
         density *= container_mask(view, (u0, v0, u1, v1), density.shape)
         return DensityResult(density=density, count=float(density.sum()), roi=(u0, v0, u1, v1), scale=scale)
 
@@ -453,6 +521,7 @@ def save_checkpoint(path: Path, net: DensityUNet, meta: dict[str, Any]) -> None:
             "widths": list(net.widths),
             "head_gain": net.head_gain,
             "shape_inputs": net.shape_inputs,
+            "depth_input": net.depth_input,
         },
         "state_dict": state,
         "meta": {
@@ -500,6 +569,7 @@ def load_checkpoint(path: Path | str, device: str = "cpu") -> DensityModel:
             head_gain=gain,
             shape_inputs=int(arch["shape_inputs"]),
             widths=None if widths is None else [int(c) for c in widths],
+            depth_input=bool(arch.get("depth_input", False)),
         )
         net.load_state_dict(
             {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
@@ -534,7 +604,8 @@ def bench_density_ms(
     threads: int = 1,
     view: ContainerView | None = None,
 ) -> dict[str, float]:
-    """Wall time of `DensityModel.predict` on a 640×480 frame: crop, rescale, network, read-back.
+    """Wall time of `DensityModel.predict` on a 640×480 frame: crop, rescale, network, read-back
+    (and, for a depth model, the depth frame's heights).
 
     The default part is the library's smallest (`config/parts`: the M3 nut, 6.35 mm), whose rescale
     makes the network's input largest: the worst case. One thread by default: on a busy 2-core machine
@@ -555,13 +626,14 @@ def bench_density_ms(
         part_extents_m = min(library.values(), key=lambda p: p.size_m).extents_m
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 255, (view.intrinsics.height, view.intrinsics.width, 3), dtype=np.uint8)
+    depth_m = view.floor_depth_m() - rng.uniform(0.0, 0.02, frame.shape[:2]).astype(np.float32)
     size_m = max(part_extents_m)
     for _ in range(3):
-        res = model.predict(frame, view, size_m, part_extents_m)
+        res = model.predict(frame, view, size_m, part_extents_m, depth_m)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        res = model.predict(frame, view, size_m, part_extents_m)
+        res = model.predict(frame, view, size_m, part_extents_m, depth_m)
         times.append((time.perf_counter() - t0) * 1000.0)
     return {
         "density_ms": float(np.median(times)),

@@ -268,7 +268,7 @@ class DensityRoughEstimator:
         part_extents_m: Sequence[float] | None = None,
     ) -> list[RoughGrasp]:
         """Candidates best first; an empty list means the bin looks empty."""
-        res = self.model.predict(frame.color, view, part_size_m, part_extents_m)
+        res = self.model.predict(frame.color, view, part_size_m, part_extents_m, frame.depth_m)
         self.last_result = res
         return plan_from_density(
             res,

@@ -3,7 +3,8 @@
 Each scene's bin region is cropped once at full resolution. Every step cuts crops from it with a
 random affine (any rotation, scale 0.8–1.25, flips), downscales them until the part is
 `TARGET_PART_PX` long exactly as a run-time frame is downscaled, then adds colour jitter, gamma,
-blur and Gaussian noise (paper §III-B); the GT density is re-splatted from the transformed dots
+blur and Gaussian noise (paper §III-B); a depth model's height plane is warped with the same
+affine and gets depth-camera noise (`_jitter_height`); the GT density is re-splatted from the transformed dots
 with σ scaled alike, so the count is exact under every augmentation.
 
 Loss: eq. 2's per-pixel MSE on `DENSITY_SCALE` × density, plus `COUNT_WEIGHT` × the squared
@@ -40,8 +41,9 @@ from perception.density import (
     container_mask,
     container_roi,
     grow_into,
+    height_feature,
     load_checkpoint,
-    normalise_rgb,
+    network_input,
     part_px_at_floor,
     resize_to_scale,
     save_checkpoint,
@@ -78,6 +80,11 @@ class Scene:
     weights: np.ndarray
     mask: np.ndarray
     shape: np.ndarray
+    size_m: float
+    source_height_m: np.ndarray | None = None
+    """Height above the bin floor (metres) over `source`; None unless loaded with depth."""
+    height: np.ndarray | None = None
+    """`height_feature` at the network's scale, the plane `image` goes with."""
 
     @property
     def count(self) -> float:
@@ -110,8 +117,11 @@ def load_scene(
     record: dict[str, Any],
     margin_px: int = TRAIN_MARGIN_PX,
     target_part_px: float = TARGET_PART_PX,
+    depth: bool = False,
+    depth_unit_m: float = 1e-4,
 ) -> Scene:
-    """Crop a scene around its bin (plus `margin_px` network pixels), at full and at network scale."""
+    """Crop a scene around its bin (plus `margin_px` network pixels), at full and at network scale;
+    with `depth`, its heights above the bin floor too (from `_depth.png`, `depth_unit_m` a count)."""
     rgb = cv2.cvtColor(cv2.imread(str(data_dir / f"{record['stem']}_rgb.png")), cv2.COLOR_BGR2RGB)
     dots, weights = read_counted_dots(data_dir, record)
     view = scene_view(record)
@@ -125,6 +135,16 @@ def load_scene(
     bu0, bv0, bu1, bv1 = container_roi(view, 0)
     box = (float(bu0 - u0), float(bv0 - v0), float(bu1 - u0), float(bv1 - v0))
     mask = container_mask(view, (u0, v0, u1, v1), image.shape[:2])
+    source_height = height = None
+    if depth:
+        raw = cv2.imread(str(data_dir / f"{record['stem']}_depth.png"), cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            raise PerceptionError(f"{data_dir}/{record['stem']}_depth.png: missing or unreadable")
+        heights_m = view.height_above_floor_m(raw.astype(np.float32) * depth_unit_m)
+        source_height = np.ascontiguousarray(heights_m[v0:v1, u0:u1])
+        height = height_feature(
+            cv2.resize(source_height, image.shape[1::-1], interpolation=cv2.INTER_AREA), record["size_m"]
+        )
     return Scene(
         record["stem"],
         record["part"],
@@ -137,6 +157,9 @@ def load_scene(
         weights,
         mask,
         shape_features(record["extents_m"]),
+        float(record["size_m"]),
+        source_height,
+        height,
     )
 
 
@@ -177,10 +200,28 @@ def _jitter_colour(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(x * 255.0, 0, 255).astype(np.uint8)
 
 
+def _jitter_height(height_m: np.ndarray, rng: np.random.Generator, mm_per_px: float) -> np.ndarray:
+    """Depth-camera faults on a height map (metres) at the network's scale, `mm_per_px` mm a pixel:
+    a smoothed surface (a stereo camera's depth is coarser than its colour), per-pixel noise up to
+    1.5 mm, and dropouts (invalid depth reads as the floor, 0) in blobs on up to 15 % of the pixels,
+    as on shiny edges."""
+    h = height_m
+    if rng.random() < 0.7:
+        h = cv2.GaussianBlur(h, (0, 0), rng.uniform(0.3, 1.5) / max(mm_per_px, 1e-3))
+    h = h + rng.normal(0.0, rng.uniform(0.0, 1.5e-3), h.shape).astype(np.float32)
+    if rng.random() < 0.5:
+        blobs = cv2.resize(
+            rng.random((h.shape[0] // 4 + 1, h.shape[1] // 4 + 1)).astype(np.float32), h.shape[1::-1]
+        )
+        h = np.where(blobs < rng.uniform(0.0, 0.15), 0.0, h)
+    return h.astype(np.float32)
+
+
 def sample_crop(
     scene: Scene, crop_px: int, rng: np.random.Generator, target_part_px: float = TARGET_PART_PX
-) -> tuple[np.ndarray, np.ndarray]:
-    """One augmented crop: (uint8 crop×crop×3, float32 crop×crop scaled density).
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """One augmented crop: (uint8 crop×crop×3, float32 crop×crop scaled density, and for a scene
+    loaded with depth float32 crop×crop `height_feature`, else None).
 
     The rotation, zoom and mirror are applied at full resolution; the result is then downscaled to
     the network's scale as at run time (`resize_to_scale`).
@@ -214,7 +255,15 @@ def sample_crop(
     dots = (dots + 0.5) * k - 0.5
     sigma_px = NET_SIGMA_PER_SIZE * target_part_px * zoom * k / scene.scale
     density = splat_gaussians(dots, (crop_px, crop_px), sigma_px, scene.weights)
-    return _jitter_colour(img, rng), density * DENSITY_SCALE
+    height = None
+    if scene.source_height_m is not None:
+        full_h = cv2.warpAffine(
+            scene.source_height_m, m, (full_px, full_px), flags=cv2.INTER_LINEAR, borderValue=0.0
+        )
+        h_net = cv2.resize(full_h, (crop_px, crop_px), interpolation=cv2.INTER_AREA)
+        mm_per_px = 1000.0 * scene.size_m / (target_part_px * zoom)
+        height = height_feature(_jitter_height(h_net, rng, mm_per_px), scene.size_m)
+    return _jitter_colour(img, rng), density * DENSITY_SCALE, height
 
 
 def density_loss(
@@ -232,7 +281,7 @@ def evaluate_scenes(model: DensityModel, scenes: list[Scene]) -> list[dict[str, 
     """Per scene: GT and predicted count, density MSE (× `DENSITY_SCALE`, network resolution)."""
     out = []
     for s in scenes:
-        pred = model.predict_net(s.image, s.shape) * s.mask
+        pred = model.predict_net(s.image, s.shape, s.height) * s.mask
         inside = _inside(s.dots, s.mask)
         gt = splat_gaussians(
             s.dots[inside], s.image.shape[:2], NET_SIGMA_PER_SIZE * model.target_part_px, s.weights[inside]
@@ -305,6 +354,8 @@ class TrainSettings:
     target_part_px: float = TARGET_PART_PX
     count_weight: float = COUNT_WEIGHT
     shape_inputs: bool = True
+    depth_input: bool = False
+    """Read the depth frame too (`height_feature`, a fourth image channel)."""
 
 
 def train(
@@ -338,7 +389,13 @@ def train(
     if len(records) < 2:
         raise PerceptionError(f"{data_dir}: {len(records)} scene(s); training needs at least 2")
     n_val = max(1, int(round(len(records) * settings.val_fraction)))
-    scenes = [load_scene(data_dir, r, target_part_px=settings.target_part_px) for r in records]
+    unit = float(manifest.get("depth_unit_m", 1e-4))
+    scenes = [
+        load_scene(
+            data_dir, r, target_part_px=settings.target_part_px, depth=settings.depth_input, depth_unit_m=unit
+        )
+        for r in records
+    ]
     train_scenes, val_scenes = scenes[:-n_val], scenes[-n_val:]
     log.info(
         "loaded %d training and %d validation scenes in %.1f s",
@@ -353,6 +410,7 @@ def train(
         base=settings.base,
         shape_inputs=SHAPE_FEATURES if settings.shape_inputs else 0,
         widths=settings.widths,
+        depth_input=settings.depth_input,
     )
     init_meta: dict[str, Any] | None = None
     if init is not None:
@@ -366,17 +424,20 @@ def train(
             grow_into(net, start.net)
         except ValueError as exc:
             raise PerceptionError(
-                f"--init {init}: {exc} (pass the same --shape-inputs, and --base/--widths no narrower"
-                " than the checkpoint's)"
+                f"--init {init}: {exc} (pass the same --shape-inputs, --depth if the checkpoint reads"
+                " depth, and --base/--widths no narrower than the checkpoint's)"
             ) from None
         if start.net.widths != net.widths:
             log.info("grew the network from widths %s to %s", start.net.widths, net.widths)
+        if start.net.depth_input != net.depth_input:
+            log.info("added the depth input to %s (its weights start at zero)", init)
         init_meta = {  # what a fine-tuned checkpoint started from: the reproduce command is two steps
             "path": str(init),
             "command": start.meta.get("command"),
             "steps": start.meta.get("steps"),
             "data_manifest_sha256_16": start.meta.get("data_manifest_sha256_16"),
             "widths": list(start.net.widths),
+            "depth_input": start.net.depth_input,
         }
     net = net.to(device)
     ema = copy.deepcopy(net).eval()
@@ -408,7 +469,7 @@ def train(
             crops = [
                 sample_crop(train_scenes[i], settings.crop_px, rng, settings.target_part_px) for i in idx
             ]
-            x = torch.from_numpy(np.stack([normalise_rgb(c[0]) for c in crops])).to(device)
+            x = torch.from_numpy(np.stack([network_input(c[0], c[2]) for c in crops])).to(device)
             y = torch.from_numpy(np.stack([c[1] for c in crops])[:, None]).to(device)
             f = torch.from_numpy(np.stack([train_scenes[i].shape for i in idx])).to(device)
             for g in opt.param_groups:
@@ -497,7 +558,11 @@ def evaluate(
         rgb = cv2.cvtColor(cv2.imread(str(data_dir / f"{rec['stem']}_rgb.png")), cv2.COLOR_BGR2RGB)
         dots, weights = read_counted_dots(data_dir, rec)
         view = scene_view(rec)
-        res = model.predict(rgb, view, rec["size_m"], rec["extents_m"])
+        depth_m = None
+        if model.depth_input:
+            raw = cv2.imread(str(data_dir / f"{rec['stem']}_depth.png"), cv2.IMREAD_UNCHANGED)
+            depth_m = raw.astype(np.float32) * float(manifest.get("depth_unit_m", 1e-4))
+        res = model.predict(rgb, view, rec["size_m"], rec["extents_m"], depth_m)
         u0, v0, u1, v1 = res.roi
         h, w = res.density.shape
         sx, sy = w / (u1 - u0), h / (v1 - v0)

@@ -189,13 +189,21 @@ def test_loaded_scene_keeps_the_count(tiny_set: Path) -> None:
     assert scene.count == pytest.approx(rec["count_visible"])
 
 
-@pytest.mark.parametrize("shape_inputs", [False, True])
+@pytest.mark.parametrize(("shape_inputs", "depth"), [(False, False), (True, False), (True, True)])
 def test_tiny_training_lowers_the_loss_and_round_trips(
-    tiny_set: Path, tmp_path: Path, shape_inputs: bool
+    tiny_set: Path, tmp_path: Path, shape_inputs: bool, depth: bool
 ) -> None:
     out = tmp_path / "d.pt"
     settings = TrainSettings(
-        epochs=2, crops_per_scene=12, batch=4, crop_px=48, lr=3e-3, base=4, seed=1, shape_inputs=shape_inputs
+        epochs=2,
+        crops_per_scene=12,
+        batch=4,
+        crop_px=48,
+        lr=3e-3,
+        base=4,
+        seed=1,
+        shape_inputs=shape_inputs,
+        depth_input=depth,
     )
     meta = train(tiny_set, out, settings)
     assert meta["steps"] == 2 * (2 * 12 // 4)
@@ -204,13 +212,21 @@ def test_tiny_training_lowers_the_loss_and_round_trips(
 
     model = load_checkpoint(out)
     assert model.net.shape_inputs == (2 if shape_inputs else 0)
+    assert model.depth_input == depth
     assert 0.5 <= model.count_calibration <= 2.0
     assert model.meta["data_manifest_sha256_16"] == read_manifest(tiny_set)[1]
     assert model.meta["density_scale"] == DENSITY_SCALE
     x = np.random.default_rng(0).integers(0, 255, (40, 56, 3), dtype=np.uint8)
     reloaded = load_checkpoint(out)
     shape = np.zeros(2, np.float32) if shape_inputs else None
-    np.testing.assert_allclose(model.predict_net(x, shape), reloaded.predict_net(x, shape), rtol=0, atol=0)
+    height = np.random.default_rng(1).uniform(0, 2, (40, 56)).astype(np.float32) if depth else None
+    np.testing.assert_allclose(
+        model.predict_net(x, shape, height), reloaded.predict_net(x, shape, height), rtol=0, atol=0
+    )
+    if depth:  # the depth plane is read: a different height map, a different density
+        assert not np.allclose(model.predict_net(x, shape, height), model.predict_net(x, shape, 0 * height))
+        with pytest.raises(PerceptionError, match="depth"):
+            model.predict_net(x, shape)
 
     result = evaluate(model, tiny_set, held_out=("m4x12_bolt",), figure_path=tmp_path / "fig.png")
     assert (tmp_path / "fig.png").stat().st_size > 1000
@@ -290,6 +306,44 @@ def test_grown_network_computes_what_the_narrow_one_did_and_can_learn() -> None:
     assert new.head.weight.grad[0, 4:].abs().sum() > 0 and new.dec3[0].weight.grad[:, 16:20].abs().sum() > 0
     with pytest.raises(ValueError, match="cannot grow"):
         grow_into(DensityUNet(base=4, shape_inputs=2, widths=(4, 8, 16, 12, 8, 4, 4)), old)
+
+
+def test_depth_input_grown_onto_an_rgb_network_starts_silent_and_can_learn() -> None:
+    """`cell train density --init RGB_CKPT --depth`: the height channel is read by zero weights, so
+    the grown network computes what the RGB one did whatever the heights, until training moves them."""
+    old = _random_net()
+    new = DensityUNet(base=4, shape_inputs=2, depth_input=True)
+    grow_into(new, old)
+    x, f = torch.randn(2, 3, 32, 40), torch.tensor([[0.9, 0.4], [0.3, 0.3]])
+    height = torch.rand(2, 1, 32, 40) * 3
+    with torch.no_grad():
+        torch.testing.assert_close(new.eval()(torch.cat([x, height], 1), f), old(x, f), rtol=0, atol=1e-6)
+    new(torch.cat([x, height], 1), f).square().mean().backward()
+    assert new.enc1[0].weight.grad[:, 3].abs().sum() > 0  # the height channel's weights will move
+    with pytest.raises(ValueError, match="depth input must stay"):
+        grow_into(DensityUNet(base=4, shape_inputs=2), new)
+    with pytest.raises(ValueError, match="image channels"):
+        new(x, f)
+
+
+def test_depth_frame_becomes_heights_in_part_sizes() -> None:
+    """`DensityModel.predict` on a depth model: the floor reads 0, a plateau 4 mm up reads 4 mm /
+    part size where it is seen, and a frame without depth is refused naming it."""
+    view = _top_view()
+    torch.manual_seed(0)
+    model = DensityModel(DensityUNet(base=4, shape_inputs=2, depth_input=True), {})
+    seen: list[np.ndarray] = []
+    real_forward = model._forward
+    model._forward = lambda b, s, h: (seen.append(h[0]), real_forward(b, s, h))[1]  # type: ignore[method-assign]
+    rgb = np.full((480, 640, 3), 128, np.uint8)
+    depth = view.floor_depth_m()
+    depth[200:280, 280:360] -= 0.004  # a plateau 4 mm above the floor (the camera looks straight down)
+    res = model.predict(rgb, view, 0.008, (0.008, 0.008, 0.004), depth)
+    assert res.density.shape == seen[0].shape
+    assert float(np.median(seen[0])) == pytest.approx(0.0, abs=1e-3)
+    assert float(seen[0].max()) == pytest.approx(0.5, abs=0.02)
+    with pytest.raises(PerceptionError, match="depth"):
+        model.predict(rgb, view, 0.008, (0.008, 0.008, 0.004))
 
 
 def test_inference_folds_batchnorm_into_the_convolutions() -> None:
@@ -457,7 +511,7 @@ def test_scene_view_matches_the_manifest(tiny_set: Path) -> None:
 class _RedChannel(torch.nn.Module):
     """A stand-in network whose output at a pixel is that pixel's (normalised) red value × scale."""
 
-    base, head_gain, shape_inputs = 2, 1.0, 0
+    base, head_gain, shape_inputs, depth_input = 2, 1.0, 0, False
 
     def forward(self, x: torch.Tensor, shape: torch.Tensor | None = None) -> torch.Tensor:
         return x[:, :1] * DENSITY_SCALE
@@ -487,26 +541,34 @@ def test_shape_inputs_are_required_and_used() -> None:
         shape_features((0.01, 0.0))
 
 
-def test_augmented_crops_keep_density_on_the_parts() -> None:
-    """Bright squares at the dots: after rotation, zoom, mirror and downscaling the density still sits
-    on them, and the count inside the crop is kept."""
+def test_augmented_crops_keep_density_on_the_parts(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Bright squares at the dots: after rotation, zoom, mirror and downscaling the density (and a
+    depth scene's height plane) still sits on them, and the count inside the crop is kept.
+
+    The crops stay on the bin (no background crops, a source wide enough that no crop reaches its
+    edge), so the random fill colour beyond the edge cannot pass for a square."""
+    from perception import train_density
     from perception.train_density import Scene, sample_crop
 
+    monkeypatch.setattr(train_density, "BACKGROUND_CROP_FRACTION", 0.0)
     rng = np.random.default_rng(0)
-    src = np.zeros((300, 300, 3), np.uint8)
-    dots = rng.uniform(60, 240, (30, 2))
+    src = np.zeros((500, 500, 3), np.uint8)
+    dots = rng.uniform(160, 340, (30, 2))
     for u, v in dots:
         src[int(v) - 3 : int(v) + 4, int(u) - 3 : int(u) + 4] = 255
     scale = 0.5
+    heights_m = (src[..., 0] > 0).astype(np.float32) * 0.004  # the squares stand 4 mm high
     scene = Scene(
-        "s", "p", src, dots, (100.0, 100.0, 200.0, 200.0), scale, src[::2, ::2], dots * scale,
-        np.ones(30), np.ones((150, 150), bool), np.zeros(2, np.float32),
+        "s", "p", src, dots, (200.0, 200.0, 300.0, 300.0), scale, src[::2, ::2], dots * scale,
+        np.ones(30), np.ones((250, 250), bool), np.zeros(2, np.float32), 0.008, heights_m,
     )  # fmt: skip
     for _ in range(10):
-        img, den = sample_crop(scene, 64, rng, target_part_px=8.0)  # σ 3.2 px, about a 3.5 px square
-        assert den.shape == (64, 64) and img.shape == (64, 64, 3)
+        img, den, height = sample_crop(scene, 64, rng, target_part_px=8.0)  # σ 3.2 px, a 3.5 px square
+        assert den.shape == (64, 64) and img.shape == (64, 64, 3) and height.shape == (64, 64)
         if den.sum() < 0.5 * DENSITY_SCALE:
             continue
         gray = img.astype(np.float32).mean(axis=2)
         weighted = float((gray * den).sum() / den.sum())
         assert weighted > 2.0 * float(gray.mean()), "density off the bright parts: image and dots misaligned"
+        on_parts = float((height * den).sum() / den.sum())  # the height plane moved with the image
+        assert on_parts > 2.0 * float(height.mean()), "heights off the parts: depth and image misaligned"

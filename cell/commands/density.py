@@ -139,6 +139,13 @@ def train_density(
     shape_inputs: Annotated[
         bool, typer.Option(help="tell the network the part's aspect ratios (constant input planes)")
     ] = True,
+    depth: Annotated[
+        bool,
+        typer.Option(
+            help="read the depth frame too (height above the bin floor in part sizes, a fourth image"
+            " channel); with --init an RGB checkpoint gets the channel with zero weights"
+        ),
+    ] = False,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Train the density U-Net; prints validation figures per epoch and saves a checkpoint with metadata."""
@@ -166,6 +173,7 @@ def train_density(
         count_weight=COUNT_WEIGHT if count_weight is None else count_weight,
         lr=TrainSettings.lr if lr is None else lr,
         shape_inputs=shape_inputs,
+        depth_input=depth,
     )
     with _progress() as bar:
         task = bar.add_task("training", total=None)
