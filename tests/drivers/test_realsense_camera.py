@@ -65,14 +65,16 @@ def test_depth_is_aligned_to_the_colour_image(tmp_path: Path) -> None:
 def test_warmup_and_frame_timeout(tmp_path: Path) -> None:
     # Recorded through a syncer, the last frameset or two may not reach the file, so record
     # more than the warm-up and two captures need, then read until the recording runs out.
-    path = record(step_scene(), tmp_path / "long.db3", frames=8)
-    with camera(path, warmup_frames=2, frame_timeout_s=0.5) as cam:
+    path = record(step_scene(), tmp_path / "long.db3", frames=10)
+    with camera(path, warmup_frames=4, frame_timeout_s=0.5) as cam:
         numbers = [cam.capture().frame_number, cam.capture().frame_number]
-        # Frames are numbered from 0; playback may lose the very first one while it starts (a
-        # race in the driver's rewind, see docs/hardware.md), so the warm-up shows as "≥ 2".
+        # Frames are numbered from 0. While playback starts, the driver's rewind races the first
+        # frameset (docs/hardware.md): the warm-up may lose frame 0 or drop one frameset from
+        # before the rewind, so after 4 warm-up frames the first capture is number 3 to 5; on a
+        # loaded machine 3 (one early) was seen. Without the warm-up it would be 0 or 1.
         assert numbers[0] >= 2 and numbers[1] == numbers[0] + 1, "warm-up dropped, the rest in order"
         with pytest.raises(DeviceTimeoutError, match="no frame within"):
-            for _ in range(8):
+            for _ in range(10):
                 numbers.append(cam.capture().frame_number)
         assert numbers == sorted(set(numbers)), "frames come in order, none twice"
         assert cam.status().fault == "frame timeout"
