@@ -137,10 +137,7 @@ def load_scene(
     mask = container_mask(view, (u0, v0, u1, v1), image.shape[:2])
     source_height = height = None
     if depth:
-        raw = cv2.imread(str(data_dir / f"{record['stem']}_depth.png"), cv2.IMREAD_UNCHANGED)
-        if raw is None:
-            raise PerceptionError(f"{data_dir}/{record['stem']}_depth.png: missing or unreadable")
-        heights_m = view.height_above_floor_m(raw.astype(np.float32) * depth_unit_m)
+        heights_m = view.height_above_floor_m(read_depth_m(data_dir, record, depth_unit_m))
         source_height = np.ascontiguousarray(heights_m[v0:v1, u0:u1])
         height = height_feature(
             cv2.resize(source_height, image.shape[1::-1], interpolation=cv2.INTER_AREA), record["size_m"]
@@ -161,6 +158,15 @@ def load_scene(
         source_height,
         height,
     )
+
+
+def read_depth_m(data_dir: Path, record: dict[str, Any], depth_unit_m: float) -> np.ndarray:
+    """A scene's depth frame in metres (0 = invalid) from its `_depth.png` (`depth_unit_m` a count)."""
+    path = data_dir / f"{record['stem']}_depth.png"
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise PerceptionError(f"{path}: missing or unreadable; render the scenes with `{SYNTH_COMMAND}`")
+    return raw.astype(np.float32) * np.float32(depth_unit_m)
 
 
 def read_counted_dots(data_dir: Path, record: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
@@ -560,8 +566,7 @@ def evaluate(
         view = scene_view(rec)
         depth_m = None
         if model.depth_input:
-            raw = cv2.imread(str(data_dir / f"{rec['stem']}_depth.png"), cv2.IMREAD_UNCHANGED)
-            depth_m = raw.astype(np.float32) * float(manifest.get("depth_unit_m", 1e-4))
+            depth_m = read_depth_m(data_dir, rec, float(manifest.get("depth_unit_m", 1e-4)))
         res = model.predict(rgb, view, rec["size_m"], rec["extents_m"], depth_m)
         u0, v0, u1, v1 = res.roi
         h, w = res.density.shape
