@@ -543,7 +543,7 @@ def test_shape_inputs_are_required_and_used() -> None:
 
 def test_augmented_crops_keep_density_on_the_parts(monkeypatch: pytest.MonkeyPatch) -> None:
     """Bright squares at the dots: after rotation, zoom, mirror and downscaling the density (and a
-    depth scene's height plane) still sits on them, and the count inside the crop is kept.
+    depth scene's height plane) still sits on them.
 
     The crops stay on the bin (no background crops, a source wide enough that no crop reaches its
     edge), so the random fill colour beyond the edge cannot pass for a square."""
@@ -562,13 +562,16 @@ def test_augmented_crops_keep_density_on_the_parts(monkeypatch: pytest.MonkeyPat
         "s", "p", src, dots, (200.0, 200.0, 300.0, 300.0), scale, src[::2, ::2], dots * scale,
         np.ones(30), np.ones((250, 250), bool), np.zeros(2, np.float32), 0.008, heights_m,
     )  # fmt: skip
+    checked = 0
     for _ in range(10):
         img, den, height = sample_crop(scene, 64, rng, target_part_px=8.0)  # σ 3.2 px, a 3.5 px square
         assert den.shape == (64, 64) and img.shape == (64, 64, 3) and height.shape == (64, 64)
         if den.sum() < 0.5 * DENSITY_SCALE:
             continue
+        checked += 1
         gray = img.astype(np.float32).mean(axis=2)
         weighted = float((gray * den).sum() / den.sum())
         assert weighted > 2.0 * float(gray.mean()), "density off the bright parts: image and dots misaligned"
         on_parts = float((height * den).sum() / den.sum())  # the height plane moved with the image
         assert on_parts > 2.0 * float(height.mean()), "heights off the parts: depth and image misaligned"
+    assert checked >= 5, f"only {checked} of 10 crops held parts' density: the checks above barely ran"
