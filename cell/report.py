@@ -723,8 +723,9 @@ def build_blocks(inputs: Inputs, *, report_command: str = "") -> list[Block]:
         blocks.append(
             Para(
                 f"**{_speed_label(res.speed)}**: {len(p['parts'])} part types × {p['trials']} trials, "
-                f"piles of {lo}–{hi} parts, seed {p['seed']}, rough estimator `{est}`, "
-                f"{res.summary['cycles']} cycles in "
+                f"piles of {lo}–{hi} parts, seed {p['seed']}, rough estimator `{est}`"
+                + (f" (`{p['density_model']}`)" if p.get("density_model") else "")
+                + f", {res.summary['cycles']} cycles in "
                 f"{res.summary['wall_s']:.0f} s wall (from {res.summary['wall_from']}) — {res.provenance}, "
                 f"results `{res.path}`."
                 + (" **Quick smoke test, not the protocol.**" if p.get("quick") else "")

@@ -4,6 +4,7 @@ synthetic result folder, the CLI registration, and (slow) a `--quick` run end to
 from __future__ import annotations
 
 import base64
+import hashlib
 import json
 import re
 from pathlib import Path
@@ -11,11 +12,13 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cell.errors import CellError
+from cell.config import load_config
+from cell.errors import CellError, CheckpointError
 from cell.experiments.compare import (
     Protocol,
     TrialRecord,
     aggregate,
+    density_model_identity,
     failure_category,
     prepare_out,
     read_records,
@@ -152,6 +155,38 @@ def test_protocol_validation_and_resume_guard(tmp_path: Path):
     assert [r.cycle_s for r in kept] == [40.0]  # the cut-short line is dropped
     with pytest.raises(CellError, match="another protocol"):
         prepare_out(out, _protocol(trials=3))
+
+
+def test_protocol_names_the_density_weights(tmp_path: Path):
+    """A Table II run records which density checkpoint its rough stage loaded (path and hash), and
+    a run is not resumed on other weights."""
+    loaded = load_config(CONFIG)
+    model = loaded.resolve(loaded.config.models["density"])
+    ident = density_model_identity(loaded, "density")
+    assert ident.endswith(" sha256:" + hashlib.sha256(model.read_bytes()).hexdigest()[:16])
+    assert density_model_identity(loaded, "depth") == ""
+
+    copy = tmp_path / "model.pt"
+    copy.write_bytes(model.read_bytes() + b"\0")  # other weights
+    cfg = tmp_path / "other.yaml"
+    cell_yaml = CONFIG.parent / "cell.yaml"
+    cfg.write_text(
+        f"include: {cell_yaml}\nparts_dir: {CONFIG.parent / 'parts'}\nmodels:\n  density: {copy}\n"
+        "devices:\n  arm: {backend: sim}\n  regulator: {backend: sim}\n"
+        "  bin_camera: {backend: sim}\n  tray_camera: {backend: sim}\n"
+    )
+    other = density_model_identity(load_config(cfg), "density")
+    assert other.startswith(str(copy)) and other.split("sha256:")[1] != ident.split("sha256:")[1]
+
+    out = tmp_path / "run"
+    prepare_out(out, _protocol(rough="density", density_model=ident))
+    assert json.loads((out / "protocol.json").read_text())["density_model"] == ident
+    with pytest.raises(CellError, match="another protocol"):
+        prepare_out(out, _protocol(rough="density", density_model=other))
+
+    copy.unlink()
+    with pytest.raises(CheckpointError, match="cell train density"):
+        density_model_identity(load_config(cfg), "density")
 
 
 # -- aggregation -----------------------------------------------------------------------------

@@ -116,6 +116,7 @@ def compare(
         QUICK_BIN_COUNT_RANGE,
         Protocol,
         TrialRecord,
+        density_model_identity,
         run_experiment,
         save_outputs,
         trial_specs,
@@ -135,6 +136,7 @@ def compare(
         rough=rough_name,
         config=str(config),
         quick=quick,
+        density_model=density_model_identity(loaded, rough_name),
         strategies=tuple(x.strip() for x in strategies.split(",") if x.strip()),
     )
     n_trials = len(trial_specs(protocol))

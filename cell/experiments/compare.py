@@ -23,6 +23,7 @@ so a run stopped early still covers every part type.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import logging
 import multiprocessing
@@ -39,7 +40,7 @@ import numpy as np
 import py_trees
 
 from cell.config import LoadedConfig, load_config
-from cell.errors import CellError, ConfigError
+from cell.errors import CellError, CheckpointError, ConfigError
 from cell.factory import Cell, build_cell
 from cell.runner import CellRun, RunOptions
 from trees.builders import STRATEGIES
@@ -94,6 +95,10 @@ class Protocol:
     strategies: tuple[str, ...] = STRATEGIES
     cycle_timeout_s: float = 240.0
     quick: bool = False
+    density_model: str = ""
+    """The density checkpoint the two-stage rough stage loads, as `path sha256:<16 hex>`
+    (`density_model_identity`); '' with the depth heuristic. Part of the protocol, so a run is
+    not resumed on other weights."""
 
     def __post_init__(self) -> None:
         lo, hi = self.bin_count_range
@@ -391,6 +396,20 @@ def read_records(path: Path) -> list[TrialRecord]:
         except (json.JSONDecodeError, TypeError):
             log.warning("%s: dropping a cut-short line", path)
     return records
+
+
+def density_model_identity(loaded: LoadedConfig, rough: str) -> str:
+    """`path sha256:<first 16 hex of the file>` of the config's density checkpoint when the rough
+    stage runs the U-Net (`rough` = 'density'), else ''; a missing file is a CheckpointError."""
+    name = loaded.config.models.get("density")
+    if rough != "density" or name is None:  # none configured: the cell's own error says so
+        return ""
+    path = loaded.resolve(name)
+    if not path.is_file():
+        from perception.density import MAKE_ONE
+
+        raise CheckpointError(f"density model {path}: not found; {MAKE_ONE}")
+    return f"{name} sha256:{hashlib.sha256(path.read_bytes()).hexdigest()[:16]}"
 
 
 def prepare_out(out_dir: Path, protocol: Protocol) -> list[TrialRecord]:
