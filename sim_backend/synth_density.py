@@ -55,6 +55,7 @@ from cell.parts import (
     ring_mesh,
     round_outline_radius,
 )
+from cell.workers import exit_with_parent
 from perception.density import SIGMA_PER_SIZE, splat_gaussians
 from sim_backend.mjcf_parts import COLLISION_ONLY_GROUP, part_assets, part_body, physical_part_dynamics
 
@@ -674,6 +675,7 @@ _worker: SceneWriter | None = None
 
 def _init_worker(out_dir: str, settings: SynthSettings, library: dict[str, PartSpec]) -> None:
     global _worker
+    exit_with_parent()
     _worker = SceneWriter(Path(out_dir), settings, library)
 
 

@@ -43,6 +43,7 @@ from cell.config import LoadedConfig, load_config
 from cell.errors import CellError, CheckpointError, ConfigError
 from cell.factory import Cell, build_cell
 from cell.runner import CellRun, RunOptions
+from cell.workers import exit_with_parent
 from trees.builders import STRATEGIES
 
 if TYPE_CHECKING:
@@ -375,6 +376,7 @@ _BENCH: CompareBench | None = None
 
 def _init_worker(protocol_json: dict[str, Any]) -> None:
     global _BENCH
+    exit_with_parent()
     logging.getLogger("sim_backend").setLevel(logging.ERROR)
     logging.getLogger("trees").setLevel(logging.ERROR)
     _BENCH = CompareBench(Protocol.from_json(protocol_json))

@@ -46,6 +46,7 @@ from cell.errors import CellError, DeviceError, SafetyLimitError
 from cell.factory import Cell, build_cell
 from cell.motions import MotionRunner, RunState, Speeds, Step, grasp_steps, release_steps, singulation_steps
 from cell.parts import PartSpec
+from cell.workers import exit_with_parent
 from perception.singulation import METHODS, MIN_WALL_MARGIN_M, GripperGeom, PushHistory, check_push, plan
 
 log = logging.getLogger(__name__)
@@ -433,6 +434,7 @@ _BENCH: SingulationBench | None = None
 
 def _init_worker(config_path: str) -> None:
     global _BENCH
+    exit_with_parent()
     logging.getLogger("sim_backend").setLevel(logging.ERROR)
     _BENCH = SingulationBench(Path(config_path))
 
