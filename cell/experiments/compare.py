@@ -97,9 +97,9 @@ class Protocol:
     cycle_timeout_s: float = 240.0
     quick: bool = False
     density_model: str = ""
-    """The density checkpoint the two-stage rough stage loads, as `path sha256:<16 hex>`
-    (`density_model_identity`); '' with the depth heuristic. Part of the protocol, so a run is
-    not resumed on other weights."""
+    """The density checkpoint the two-stage rough stage loads, as `<models.density as the config
+    names it> sha256:<16 hex>` (`density_model_identity`); '' with the depth heuristic. Part of
+    the protocol, so a run is not resumed on other weights."""
 
     def __post_init__(self) -> None:
         lo, hi = self.bin_count_range
@@ -401,7 +401,7 @@ def read_records(path: Path) -> list[TrialRecord]:
 
 
 def density_model_identity(loaded: LoadedConfig, rough: str) -> str:
-    """`path sha256:<first 16 hex of the file>` of the config's density checkpoint when the rough
+    """`<path> sha256:<first 16 hex of the file>` of the config's density checkpoint when the rough
     stage runs the U-Net (`rough` = 'density'), else ''; a missing file is a CheckpointError."""
     name = loaded.config.models.get("density")
     if rough != "density" or name is None:  # none configured: the cell's own error says so
