@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 import sim_backend  # noqa: F401  (MUJOCO_GL before mujoco is imported)
-from perception.train_density import scene_view
+from perception.train_density import read_depth_m, scene_view
 
 HELD_OUT = ("m4x12_bolt", "m6_washer")
 # (name, depth noise sd m, blur px, height threshold m)
@@ -49,10 +49,7 @@ def scene_rows(data_dirs: list[Path]) -> list[dict]:
             with np.load(d / f"{rec['stem']}.npz") as z:
                 weight, visible_px, sil = z["weight"], z["visible_px"], z["silhouette_px"]
             view = scene_view(rec)
-            depth = (
-                cv2.imread(str(d / f"{rec['stem']}_depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
-                * unit
-            )
+            depth = read_depth_m(d, rec, unit)
             floor = view.region_mask(0.0)
             px2 = rec["part_px_at_floor"] ** 2
             row = {
@@ -71,30 +68,42 @@ def scene_rows(data_dirs: list[Path]) -> list[dict]:
     return rows
 
 
-def main(data_dirs: list[Path]) -> None:
-    rows = scene_rows(data_dirs)
+def count_errors(rows: list[dict], key: str) -> dict:
+    """Relative count errors of c × rows[key] / silhouette: c (fit on the seen rows), the seen and
+    unseen relative errors per row (signed), and the unseen ones per held-out type. A row holds
+    `set`, `part`, `gt`, `silhouette` and the area `key`, both areas in part sizes squared."""
     by_type = collections.defaultdict(list)
     for r in rows:
         by_type[r["part"]].append(r)
 
-    def silhouette(r: dict) -> float:
+    def silhouette(r: dict) -> float:  # from the type's scenes in the other sets
         others = [x["silhouette"] for x in by_type[r["part"]] if x["set"] != r["set"]]
         return float(np.mean(others or [x["silhouette"] for x in by_type[r["part"]]]))
 
     seen = [r for r in rows if r["part"] not in HELD_OUT]
     unseen = [r for r in rows if r["part"] in HELD_OUT]
+    c = sum(r["gt"] for r in seen) / sum(r[key] / silhouette(r) for r in seen)
+
+    def rel(rs: list[dict]) -> np.ndarray:
+        return np.array([(c * r[key] / silhouette(r) - r["gt"]) / r["gt"] for r in rs])
+
+    return {
+        "c": c,
+        "seen": rel(seen),
+        "unseen": rel(unseen),
+        "per_type": {p: rel(by_type[p]) for p in HELD_OUT},
+    }
+
+
+def main(data_dirs: list[Path]) -> None:
+    rows = scene_rows(data_dirs)
     for key in ("true visible pixels", *(m[0] for m in DEPTH_MODES)):
-        c = sum(r["gt"] for r in seen) / sum(r[key] / silhouette(r) for r in seen)
-
-        def rel(rs: list[dict], key: str = key, c: float = c) -> np.ndarray:
-            return np.array([(c * r[key] / silhouette(r) - r["gt"]) / r["gt"] for r in rs])
-
-        per = {p: 100 * np.abs(rel([r for r in unseen if r["part"] == p])).mean() for p in HELD_OUT}
+        e = count_errors(rows, key)
         sys.stdout.write(
-            f"{key:24s} c {c:.3f}  seen ({len(seen)}) {100 * np.abs(rel(seen)).mean():.1f} %"
-            f"  unseen ({len(unseen)}) {100 * np.abs(rel(unseen)).mean():.1f} %"
-            f" (bias {100 * rel(unseen).mean():+.1f} %; "
-            + ", ".join(f"{p} {v:.1f} %" for p, v in per.items())
+            f"{key:24s} c {e['c']:.3f}  seen ({len(e['seen'])}) {100 * np.abs(e['seen']).mean():.1f} %"
+            f"  unseen ({len(e['unseen'])}) {100 * np.abs(e['unseen']).mean():.1f} %"
+            f" (bias {100 * e['unseen'].mean():+.1f} %; "
+            + ", ".join(f"{p} {100 * np.abs(v).mean():.1f} %" for p, v in e["per_type"].items())
             + ")\n"
         )
 

@@ -19,7 +19,6 @@ Reuses perception.train_density's crops with its depth jitter and height scaling
 
 from __future__ import annotations
 
-import collections
 import copy
 import dataclasses
 import json
@@ -33,6 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from area_count_bound import count_errors  # scripts/, beside this one
 
 import sim_backend  # noqa: F401  (MUJOCO_GL before mujoco is imported)
 from perception import train_density as td
@@ -50,7 +50,6 @@ from perception.density import (
 
 log = logging.getLogger("seg_area_count")
 THRESH_M = 0.0004
-HELD_OUT = ("m4x12_bolt", "m6_washer")
 EVAL_SETS = (
     "density_eval",
     "density_eval_unseen",
@@ -154,7 +153,7 @@ def evaluate(net: DensityUNet, t_px: float) -> list[dict]:
                     "stem": rec["stem"],
                     "part": rec["part"],
                     "gt": gt,
-                    "sil": float(sil[sil > 0].mean()) / rec["part_px_at_floor"] ** 2,
+                    "silhouette": float(sil[sil > 0].mean()) / rec["part_px_at_floor"] ** 2,
                     "hard": float(((p > 0.5) & floor).sum()) / t_px**2,
                     "soft": float((p * floor).sum()) / t_px**2,
                 }
@@ -163,30 +162,16 @@ def evaluate(net: DensityUNet, t_px: float) -> list[dict]:
 
 
 def report(rows: list[dict]) -> None:
-    by_type = collections.defaultdict(list)
-    for r in rows:
-        by_type[r["part"]].append(r)
-
-    def silhouette(r: dict) -> float:  # from the other sets' scenes of the type
-        others = [x["sil"] for x in by_type[r["part"]] if x["set"] != r["set"]]
-        return float(np.mean(others or [x["sil"] for x in by_type[r["part"]]]))
-
-    seen = [r for r in rows if r["part"] not in HELD_OUT]
-    unseen = [r for r in rows if r["part"] in HELD_OUT]
     for key in ("hard", "soft"):
-        c = sum(r["gt"] for r in seen) / sum(r[key] / silhouette(r) for r in seen)
-
-        def rel(rs: list[dict], key: str = key, c: float = c) -> np.ndarray:
-            return np.array([(c * r[key] / silhouette(r) - r["gt"]) / r["gt"] for r in rs])
-
-        e = np.abs(rel(unseen))
-        boot = np.random.default_rng(0).choice(e, (2000, len(e))).mean(1)
-        per = ", ".join(f"{p} {100 * np.abs(rel(by_type[p])).mean():.1f} %" for p in HELD_OUT)
+        e = count_errors(rows, key)
+        un = np.abs(e["unseen"])
+        boot = np.random.default_rng(0).choice(un, (2000, len(un))).mean(1)
+        per = ", ".join(f"{p} {100 * np.abs(v).mean():.1f} %" for p, v in e["per_type"].items())
         sys.stdout.write(
-            f"{key}: c {c:.3f}  seen ({len(seen)}) {100 * np.abs(rel(seen)).mean():.1f} %"
-            f"  unseen ({len(unseen)}) {100 * e.mean():.1f} %"
+            f"{key}: c {e['c']:.3f}  seen ({len(e['seen'])}) {100 * np.abs(e['seen']).mean():.1f} %"
+            f"  unseen ({len(un)}) {100 * un.mean():.1f} %"
             f" ({100 * np.percentile(boot, 2.5):.1f}-{100 * np.percentile(boot, 97.5):.1f})"
-            f"  bias {100 * rel(unseen).mean():+.1f} %  ({per})\n"
+            f"  bias {100 * e['unseen'].mean():+.1f} %  ({per})\n"
         )
 
 
