@@ -57,6 +57,8 @@ log = logging.getLogger(__name__)
 COUNT_WEIGHT = 1.0
 TRAIN_MARGIN_PX = 40
 BACKGROUND_CROP_FRACTION = 0.3
+MAX_ZOOM = 1.25
+"""Training crops are zoomed by up to this factor either way (the committed model's setting)."""
 SYNTH_COMMAND = "cell synth density --out DIR --scenes N --seed S"
 
 
@@ -224,15 +226,20 @@ def _jitter_height(height_m: np.ndarray, rng: np.random.Generator, mm_per_px: fl
 
 
 def sample_crop(
-    scene: Scene, crop_px: int, rng: np.random.Generator, target_part_px: float = TARGET_PART_PX
+    scene: Scene,
+    crop_px: int,
+    rng: np.random.Generator,
+    target_part_px: float = TARGET_PART_PX,
+    max_zoom: float = MAX_ZOOM,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """One augmented crop: (uint8 crop×crop×3, float32 crop×crop scaled density, and for a scene
     loaded with depth float32 crop×crop `height_feature`, else None).
 
-    The rotation, zoom and mirror are applied at full resolution; the result is then downscaled to
-    the network's scale as at run time (`resize_to_scale`).
+    The rotation, zoom (log-uniform in 1 / `max_zoom` … `max_zoom`) and mirror are applied at full
+    resolution; the result is then downscaled to the network's scale as at run time
+    (`resize_to_scale`).
     """
-    zoom = math.exp(rng.uniform(math.log(0.8), math.log(1.25)))
+    zoom = math.exp(rng.uniform(-math.log(max_zoom), math.log(max_zoom)))
     angle = rng.uniform(0.0, 360.0)
     full_px = max(crop_px, int(round(crop_px / scene.scale)))
     bu0, bv0, bu1, bv1 = scene.source_bin_box
@@ -362,6 +369,8 @@ class TrainSettings:
     shape_inputs: bool = True
     depth_input: bool = False
     """Read the depth frame too (`height_feature`, a fourth image channel)."""
+    max_zoom: float = MAX_ZOOM
+    """Crops are zoomed by a log-uniform factor in 1 / max_zoom … max_zoom."""
 
 
 def train(
@@ -444,6 +453,7 @@ def train(
             "data_manifest_sha256_16": start.meta.get("data_manifest_sha256_16"),
             "widths": list(start.net.widths),
             "depth_input": start.net.depth_input,
+            "init": start.meta.get("init"),  # and what that one started from, down the chain
         }
     net = net.to(device)
     ema = copy.deepcopy(net).eval()
@@ -473,7 +483,10 @@ def train(
         for b in range(steps_per_epoch):
             idx = order[b * settings.batch : (b + 1) * settings.batch]
             crops = [
-                sample_crop(train_scenes[i], settings.crop_px, rng, settings.target_part_px) for i in idx
+                sample_crop(
+                    train_scenes[i], settings.crop_px, rng, settings.target_part_px, settings.max_zoom
+                )
+                for i in idx
             ]
             x = torch.from_numpy(np.stack([network_input(c[0], c[2]) for c in crops])).to(device)
             y = torch.from_numpy(np.stack([c[1] for c in crops])[:, None]).to(device)

@@ -249,6 +249,9 @@ def test_fine_tuning_starts_from_the_checkpoint(tiny_set: Path, tmp_path: Path) 
     train(tiny_set, tmp_path / "scratch.pt", gentle)
     assert meta["settings"]["lr"] == 1e-5
     assert meta["init"]["steps"] == load_checkpoint(tmp_path / "start.pt").meta["steps"]
+    again = train(tiny_set, tmp_path / "again.pt", gentle, init=tmp_path / "tuned.pt")
+    assert again["init"]["path"] == str(tmp_path / "tuned.pt")  # the chain, two steps back
+    assert again["init"]["init"]["path"] == str(tmp_path / "start.pt")
 
     def conv_weights(name: str) -> torch.Tensor:
         state = load_checkpoint(tmp_path / name).net.state_dict()
@@ -575,3 +578,26 @@ def test_augmented_crops_keep_density_on_the_parts(monkeypatch: pytest.MonkeyPat
         on_parts = float((height * den).sum() / den.sum())  # the height plane moved with the image
         assert on_parts > 2.0 * float(height.mean()), "heights off the parts: depth and image misaligned"
     assert checked >= 5, f"only {checked} of 10 crops held parts' density: the checks above barely ran"
+
+
+def test_max_zoom_bounds_the_apparent_part_size(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`max_zoom` 1 keeps every crop's parts at the target size (the GT kernel, whose σ follows the
+    zoom, peaks at one height); the default 1.25 zooms them (peaks differ by up to 1.25⁴)."""
+    from perception import train_density
+    from perception.train_density import Scene, sample_crop
+
+    monkeypatch.setattr(train_density, "BACKGROUND_CROP_FRACTION", 0.0)
+    src = np.zeros((500, 500, 3), np.uint8)
+    dots = np.array([[250.0, 250.0]])
+    scene = Scene(
+        "s", "p", src, dots, (249.0, 249.0, 251.0, 251.0), 0.5, src[::2, ::2], dots * 0.5,
+        np.ones(1), np.ones((250, 250), bool), np.zeros(2, np.float32), 0.008, None,
+    )  # fmt: skip
+
+    def peak_ratio(max_zoom: float) -> float:
+        rng = np.random.default_rng(1)
+        peaks = [sample_crop(scene, 64, rng, 8.0, max_zoom)[1].max() for _ in range(30)]
+        return max(peaks) / min(peaks)
+
+    assert peak_ratio(1.0) < 1.1
+    assert peak_ratio(1.25) > 1.5

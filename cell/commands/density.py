@@ -146,6 +146,15 @@ def train_density(
             " channel); with --init an RGB checkpoint gets the channel with zero weights"
         ),
     ] = False,
+    max_zoom: Annotated[
+        float | None,
+        typer.Option(
+            min=1.0,
+            max=2.0,
+            help="zoom training crops by a factor in 1/max_zoom … max_zoom (1: parts always at"
+            " --target-px) [default: 1.25]",
+        ),
+    ] = None,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Train the density U-Net; prints validation figures per epoch and saves a checkpoint with metadata."""
@@ -154,7 +163,7 @@ def train_density(
     import torch
 
     from perception.density import TARGET_PART_PX
-    from perception.train_density import COUNT_WEIGHT, TrainSettings, train
+    from perception.train_density import COUNT_WEIGHT, MAX_ZOOM, TrainSettings, train
 
     if device not in ("cpu", "cuda"):
         raise ConfigError(f"--device: '{device}'; allowed: cpu, cuda")
@@ -174,6 +183,7 @@ def train_density(
         lr=TrainSettings.lr if lr is None else lr,
         shape_inputs=shape_inputs,
         depth_input=depth,
+        max_zoom=MAX_ZOOM if max_zoom is None else max_zoom,
     )
     with _progress() as bar:
         task = bar.add_task("training", total=None)
