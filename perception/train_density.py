@@ -58,7 +58,8 @@ COUNT_WEIGHT = 1.0
 TRAIN_MARGIN_PX = 40
 BACKGROUND_CROP_FRACTION = 0.3
 MAX_ZOOM = 1.25
-"""Training crops are zoomed by up to this factor either way (the committed model's setting)."""
+"""Training crops are zoomed by up to this factor either way by default (the committed model's first
+two steps; its last used `--max-zoom 1.1`, docs/density.md *Zoom augmentation*)."""
 SYNTH_COMMAND = "cell synth density --out DIR --scenes N --seed S"
 
 
