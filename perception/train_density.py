@@ -20,7 +20,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -375,7 +375,7 @@ class TrainSettings:
 
 
 def train(
-    data_dir: Path,
+    data_dirs: Path | Sequence[Path],
     out_path: Path,
     settings: TrainSettings,
     *,
@@ -385,7 +385,8 @@ def train(
     on_step: Callable[[int, int, float], None] | None = None,
     on_epoch: Callable[[int, dict[str, float]], None] | None = None,
 ) -> dict[str, Any]:
-    """Train on every scene of `data_dir` (the last `val_fraction` validate) and save a checkpoint.
+    """Train on every scene of `data_dirs` (the last `val_fraction` of each folder validate) and
+    save a checkpoint.
 
     Args:
         init: start from this checkpoint's weights (fine-tuning); its width and target part size
@@ -400,19 +401,41 @@ def train(
     torch.set_num_threads(settings.threads)
     torch.manual_seed(settings.seed)
     rng = np.random.default_rng(settings.seed)
-    manifest, digest = read_manifest(data_dir)
-    records = manifest["records"]
-    if len(records) < 2:
-        raise PerceptionError(f"{data_dir}: {len(records)} scene(s); training needs at least 2")
-    n_val = max(1, int(round(len(records) * settings.val_fraction)))
-    unit = float(manifest.get("depth_unit_m", 1e-4))
-    scenes = [
-        load_scene(
-            data_dir, r, target_part_px=settings.target_part_px, depth=settings.depth_input, depth_unit_m=unit
-        )
-        for r in records
-    ]
-    train_scenes, val_scenes = scenes[:-n_val], scenes[-n_val:]
+    dirs = [Path(data_dirs)] if isinstance(data_dirs, str | Path) else [Path(d) for d in data_dirs]
+    if not dirs:
+        raise PerceptionError(f"no training data; render scenes with `{SYNTH_COMMAND}`")
+    manifests: dict[str, dict[str, Any]] = {}
+    digests: dict[str, str] = {}
+    train_scenes: list[Scene] = []
+    val_scenes: list[Scene] = []
+    for data_dir in dirs:
+        manifest, digest = read_manifest(data_dir)
+        records = manifest["records"]
+        if len(records) < 2:
+            raise PerceptionError(f"{data_dir}: {len(records)} scene(s); training needs at least 2")
+        n_val = max(1, int(round(len(records) * settings.val_fraction)))
+        unit = float(manifest.get("depth_unit_m", 1e-4))
+        scenes = [
+            load_scene(
+                data_dir,
+                r,
+                target_part_px=settings.target_part_px,
+                depth=settings.depth_input,
+                depth_unit_m=unit,
+            )
+            for r in records
+        ]
+        train_scenes += scenes[:-n_val]
+        val_scenes += scenes[-n_val:]
+        manifests[str(data_dir)], digests[str(data_dir)] = manifest, digest
+    n_val = len(val_scenes)
+    manifest = manifests[str(dirs[0])]
+    # one folder: its manifest's hash, as before; several: a hash over theirs, in order
+    digest = (
+        digests[str(dirs[0])]
+        if len(dirs) == 1
+        else hashlib.sha256(" ".join(digests.values()).encode()).hexdigest()[:16]
+    )
     log.info(
         "loaded %d training and %d validation scenes in %.1f s",
         len(train_scenes),
@@ -535,10 +558,11 @@ def train(
     meta: dict[str, Any] = {
         "count_calibration": calibration,
         "target_part_px": settings.target_part_px,
-        "parts": manifest.get("parts", []),
+        "parts": sorted({p for m in manifests.values() for p in m.get("parts", [])}),
         "random_fraction": manifest.get("random_fraction"),
         "data_manifest_sha256_16": digest,
-        "data_scenes": len(records),
+        "data_manifests": digests,
+        "data_scenes": len(train_scenes) + n_val,
         "validation_scenes": n_val,
         "image": {
             "target_part_px": settings.target_part_px,

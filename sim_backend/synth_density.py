@@ -68,6 +68,9 @@ DEPTH_UNIT_M = 1e-4
 RANDOM_SHAPE = "random_shape"
 HOLED_FRACTION = 0.5
 """Share of the round and hexagonal random shapes (plates, discs, hex prisms) drawn with a hole."""
+RANDOM_FAMILIES = ("box", "cylinder", "capsule", "sphere", "hex", "plate", "L", "cross", "dumbbell", "headed")
+"""What `random_shape` draws from, uniformly. `data/density_train` was rendered before "headed"
+existed: its scenes come from the first nine (`cell synth density --random-families`)."""
 
 
 @dataclass(frozen=True)
@@ -115,9 +118,11 @@ class RandomShape:
         return float(self.extents_m[0])
 
 
-def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomShape:
-    """A random generic shape, 5–20 mm: box, rod/disc, capsule, ball, hex prism, flat plate or a
-    2–3-body compound.
+def random_shape(
+    rng: np.random.Generator, name: str = RANDOM_SHAPE, families: Sequence[str] = RANDOM_FAMILIES
+) -> RandomShape:
+    """A random generic shape, 5–20 mm, of one of `families`: box, rod/disc, capsule, ball, hex
+    prism, flat plate, a 2–3-body compound, or a headed rod.
 
     None is built from the bolt or washer parameterisations of `cell.parts`, so the held-out
     library types stay unseen as part types. The flat plates (discs, squares, hexagons 5–20 % as
@@ -127,11 +132,17 @@ def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomSh
     have a round through-hole, 30–70 % of their width, drawn as a ring mesh over the solid
     collider as for the library's nuts (`HOLED_FRACTION`): small parts often have a bore, and
     without any thin ring in training the washer was over-counted by 11–33 %.
+    The headed rods (a shank with a round or hexagonal head of random width and height) exist
+    because a fastener's head sets how much of the floor one part covers at the same bounding box:
+    with the M3 screw the only headed part in training, the held-out M4 bolt, whose head covers
+    more, was over-counted on single-layer piles.
     """
+    unknown = sorted(set(families) - set(RANDOM_FAMILIES))
+    if unknown or not families:
+        choices = ", ".join(RANDOM_FAMILIES)
+        raise ValueError(f"random shape families {unknown or '(none)'}: choose from {choices}")
     size = rng.uniform(5.0, 20.0) * MM
-    family = str(
-        rng.choice(["box", "cylinder", "capsule", "sphere", "hex", "plate", "L", "cross", "dumbbell"])
-    )
+    family = str(rng.choice(list(families)))
     prims: list[Primitive]
     # A round or hexagonal prism may get a hole: (outline radius at an angle, apothem, height).
     holeable: tuple[Callable[[float], float], float, float] | None = None
@@ -180,6 +191,17 @@ def random_shape(rng: np.random.Generator, name: str = RANDOM_SHAPE) -> RandomSh
         t = size * rng.uniform(0.1, 0.25) / 2
         a = size / 2
         prims = [Primitive("box", (a, t, t)), Primitive("box", (t, a * rng.uniform(0.4, 1.0), t))]
+    elif family == "headed":  # a shank under a round or hexagonal head, along z
+        head_w = size * rng.uniform(0.3, 0.7)
+        head_h = min(head_w * rng.uniform(0.25, 0.7), 0.4 * size)
+        shank_r = head_w / 2 * rng.uniform(0.35, 0.75)
+        z_head = size / 2 - head_h / 2
+        shank = Primitive("cylinder", (shank_r, (size - head_h) / 2), (0.0, 0.0, -head_h / 2))
+        if rng.random() < 0.5:
+            head = Primitive("cylinder", (head_w / 2, head_h / 2), (0.0, 0.0, z_head))
+        else:
+            head = hex_prism(head_w, head_h, z_head)
+        prims = [head, shank]
     else:  # dumbbell: a capsule rod with a square plate at one or both ends
         r_rod = size * rng.uniform(0.08, 0.18)
         a_end = r_rod * rng.uniform(1.5, 2.8)
@@ -220,6 +242,7 @@ class SynthSettings:
 
     parts: tuple[str, ...]
     random_fraction: float = 0.4
+    random_families: tuple[str, ...] = RANDOM_FAMILIES
     count_range: tuple[int, int] = (100, 300)
     nominal: NominalCell = field(default_factory=NominalCell)
     settle_s: float = 1.0
@@ -582,7 +605,7 @@ class SceneWriter:
             spec = self.library[part_name]
             family = spec.dimensions_mm.shape
         elif not st.parts or rng.random() < st.random_fraction:
-            spec: PartSpec | RandomShape = random_shape(rng)
+            spec: PartSpec | RandomShape = random_shape(rng, families=st.random_families)
             part_name, family = RANDOM_SHAPE, spec.family  # type: ignore[union-attr]
         else:
             part_name = str(rng.choice(list(st.parts)))
@@ -732,6 +755,7 @@ def generate(
         "scenes": scenes,
         "parts": list(settings.parts),
         "random_fraction": settings.random_fraction,
+        "random_families": list(settings.random_families),
         "count_range": list(settings.count_range),
         "sigma_per_size": SIGMA_PER_SIZE,
         "counted_fraction_ramp": list(COUNTED_FRACTION_RAMP),

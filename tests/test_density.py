@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -601,3 +603,67 @@ def test_max_zoom_bounds_the_apparent_part_size(monkeypatch: pytest.MonkeyPatch)
 
     assert peak_ratio(1.0) < 1.1
     assert peak_ratio(1.25) > 1.5
+
+
+def test_headed_rods_have_a_head_wider_than_the_shank() -> None:
+    """The "headed" family: a shank under a round or hexagonal head, the size its overall length;
+    the head's width (the second extent) varies at a fixed length, so the part's area does too."""
+    from sim_backend.synth_density import RANDOM_FAMILIES, random_shape
+
+    assert "headed" in RANDOM_FAMILIES
+    shapes = [random_shape(np.random.default_rng(seed), families=("headed",)) for seed in range(40)]
+    assert {s.family for s in shapes} == {"headed"}
+    assert {p.kind for s in shapes for p in s.primitives()[:1]} == {"cylinder", "mesh"}  # round, hex heads
+    for s in shapes:
+        head, shank = s.primitives()
+        assert shank.kind == "cylinder"
+        length, width, _ = s.extents_m
+        assert 5e-3 <= length <= 20e-3
+        assert shank.size_m[0] < 0.8 * width / 2  # the head overhangs the shank
+        if head.kind == "mesh":
+            head_bottom_m = min(v[2] for v in head.vertices_m)
+        else:
+            head_bottom_m = head.pos_m[2] - head.size_m[1]
+        assert head_bottom_m == pytest.approx(shank.pos_m[2] + shank.size_m[1])  # stacked on the shank
+        assert head_bottom_m > 0  # the head at the +z end, at most 40 % of the length
+    widths = [s.extents_m[1] / s.extents_m[0] for s in shapes]
+    assert max(widths) - min(widths) > 0.25
+    anywhere = {random_shape(np.random.default_rng(seed)).family for seed in range(300)}
+    assert "headed" in anywhere  # the default draws from every family
+    with pytest.raises(ValueError, match="choose from"):
+        random_shape(np.random.default_rng(0), families=("headed", "torus"))
+
+
+def test_training_on_two_folders_validates_on_both(
+    tiny_set: Path, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    """`cell synth density --random-families headed` renders only headed rods; `cell train density
+    --data A --data B` trains on both folders, keeps the last scenes of each for validation and
+    records both manifests."""
+    from sim_backend.synth_density import SynthSettings, generate
+
+    headed = tmp_path_factory.mktemp("headed")
+    library = load_library(REPO / "config" / "parts")
+    settings = SynthSettings(
+        parts=(), random_fraction=1.0, random_families=("headed",), count_range=(100, 110), settle_s=0.3
+    )
+    generate(headed, 2, 3, settings, library, workers=1)
+    manifest, digest = read_manifest(headed)
+    assert manifest["random_families"] == ["headed"]
+    assert {r["family"] for r in manifest["records"]} == {"headed"}
+
+    out = tmp_path_factory.mktemp("two") / "d.pt"
+    train_settings = TrainSettings(epochs=1, crops_per_scene=4, batch=4, crop_px=48, base=4, seed=1)
+    meta = train([tiny_set, headed], out, train_settings)
+    assert meta["validation_scenes"] == 2  # one from each folder
+    assert meta["data_scenes"] == 5
+    assert meta["data_manifests"] == {str(tiny_set): read_manifest(tiny_set)[1], str(headed): digest}
+    assert meta["data_manifest_sha256_16"] not in (digest, read_manifest(tiny_set)[1])
+
+    bad = subprocess.run(  # what the operator sees: the error names the bad family and the choices
+        [sys.executable, "-m", "cell.cli", "synth", "density", "--out", str(headed / "x"), "--scenes", "1",
+         "--random-families", "headed,torus"],
+        capture_output=True, text=True, cwd=REPO, timeout=120,
+    )  # fmt: skip
+    assert bad.returncode == 2 and "torus" in bad.stderr and "dumbbell" in bad.stderr, bad.stderr
+    assert not (headed / "x").exists()

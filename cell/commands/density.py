@@ -56,13 +56,17 @@ def synth_density(
             help="fraction of scenes with procedurally generated shapes; 0 = a balanced set over --parts",
         ),
     ] = 0.4,
+    random_families: Annotated[
+        str,
+        typer.Option(help="comma-separated families the random shapes are drawn from; default: all of them"),
+    ] = "",
     workers: Annotated[int, typer.Option(min=1, max=2, help="worker processes (at most 2)")] = 2,
     config: Annotated[Path, typer.Option(help="cell config (bin, bin camera, part library)")] = Path(
         "config/sim.yaml"
     ),
 ) -> None:
     """Render randomised bin scenes (RGB, depth, dots, GT density, manifest) for density training."""
-    from sim_backend.synth_density import NominalCell, SynthSettings, generate
+    from sim_backend.synth_density import RANDOM_FAMILIES, NominalCell, SynthSettings, generate
 
     loaded, library = _library(config)
     names = tuple(p.strip() for p in parts.split(",") if p.strip()) or tuple(
@@ -72,6 +76,11 @@ def synth_density(
     if unknown:
         known = ", ".join(sorted(library))
         raise ConfigError(f"--parts: unknown part(s) {unknown}; the library has: {known}")
+    families = tuple(f.strip() for f in random_families.split(",") if f.strip()) or RANDOM_FAMILIES
+    bad = [f for f in families if f not in RANDOM_FAMILIES]
+    if bad:
+        choices = ", ".join(RANDOM_FAMILIES)
+        raise ConfigError(f"--random-families: unknown famil(ies) {bad}; choose from: {choices}")
     cfg = loaded.config
     cam = cfg.cameras["bin_camera"]
     intr = cam.intrinsics
@@ -86,7 +95,9 @@ def synth_density(
         cx=intr.cx,
         cy=intr.cy,
     )
-    settings = SynthSettings(parts=names, random_fraction=random_shapes, nominal=nominal)
+    settings = SynthSettings(
+        parts=names, random_fraction=random_shapes, random_families=families, nominal=nominal
+    )
     with _progress() as bar:
         task = bar.add_task("rendering scenes", total=scenes)
         records = generate(
@@ -100,7 +111,10 @@ def synth_density(
 
 @train_app.command("density")
 def train_density(
-    data: Annotated[Path, typer.Option(help="folder written by `cell synth density`")],
+    data: Annotated[
+        list[Path],
+        typer.Option(help="folder written by `cell synth density`; repeat it to train on several"),
+    ],
     out: Annotated[Path, typer.Option(help="checkpoint to write")] = DEFAULT_MODEL,
     epochs: Annotated[int, typer.Option(min=1, help="passes over the training scenes")] = 200,
     crops_per_scene: Annotated[int, typer.Option(min=1, help="augmented crops per scene and epoch")] = 2,
