@@ -233,7 +233,9 @@ class Bolt(_HeadedFastener):
         return (head + math.pi / 4 * self.shank_diameter**2 * self.length) * MM**3
 
     def extents_mm(self) -> tuple[float, float, float]:
-        return (self.head_height + self.length, self.head_across_flats, self.head_across_flats)
+        # the bounding box: the hex head is as wide as its corners one way and its flats the other
+        across_corners = self.head_across_flats * 2 / math.sqrt(3.0)
+        return (self.head_height + self.length, across_corners, self.head_across_flats)
 
 
 class Screw(_HeadedFastener):

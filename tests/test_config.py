@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -36,6 +37,17 @@ def test_shipped_configs_load() -> None:
     assert len(library) >= 8
     sizes_mm = [p.size_m * 1e3 for p in library.values()]
     assert min(sizes_mm) >= 4.0 and max(sizes_mm) <= 25.0
+
+
+def test_every_part_reports_the_bounding_box_of_its_geometry() -> None:
+    """`extents_m` (the density model's shape inputs, the footprint) is the collision geometry's
+    bounding box: the M4 bolt once reported its hex head's flats (7.0 mm) where its box is as wide
+    as the corners (8.1 mm), telling the density network it was slimmer than it is."""
+    from sim_backend.scene import part_frame_extents_m
+
+    for name, spec in load_library(CONFIG_DIR / "parts").items():
+        box_m = np.sort(part_frame_extents_m(spec))[::-1]
+        np.testing.assert_allclose(spec.extents_m, box_m, rtol=1e-6, err_msg=name)
 
 
 def test_unknown_key_names_file_key_and_allowed(cfg_dir: Path) -> None:
