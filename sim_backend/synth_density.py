@@ -134,8 +134,8 @@ def random_shape(
     without any thin ring in training the washer was over-counted by 11–33 %.
     The headed rods (a shank with a round or hexagonal head of random width and height) exist
     because a fastener's head sets how much of the floor one part covers at the same bounding box:
-    with the M3 screw the only headed part in training, the held-out M4 bolt, whose head covers
-    more, was over-counted on single-layer piles.
+    with the M3 screw the only headed part in training, a model under-counted dense piles of the
+    held-out M4 bolt and of headed rods alike (docs/density.md, *Headed rods*).
     """
     unknown = sorted(set(families) - set(RANDOM_FAMILIES))
     if unknown or not families:
