@@ -83,7 +83,8 @@ def flat_rotation(spec: PartSpec) -> np.ndarray:
 
 
 def part_frame_extents_m(spec: PartSpec) -> np.ndarray:
-    """Axis-aligned extents (x, y, z) of a part in its own frame, from its primitives."""
+    """Axis-aligned extents (x, y, z) of a part (or a random training shape) in its own frame,
+    from its primitives."""
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     for prim in spec.primitives():
@@ -96,6 +97,8 @@ def part_frame_extents_m(spec: PartSpec) -> np.ndarray:
             half = np.array(prim.size_m[:3])
         elif prim.kind == "cylinder":
             half = np.array([prim.size_m[0], prim.size_m[0], prim.size_m[1]])
+        elif prim.kind == "sphere":
+            half = np.full(3, prim.size_m[0])
         else:  # capsule
             half = np.array([prim.size_m[0], prim.size_m[0], prim.size_m[1] + prim.size_m[0]])
         lo, hi = np.minimum(lo, pos - half), np.maximum(hi, pos + half)

@@ -58,6 +58,7 @@ from cell.parts import (
 from cell.workers import exit_with_parent
 from perception.density import SIGMA_PER_SIZE, splat_gaussians
 from sim_backend.mjcf_parts import COLLISION_ONLY_GROUP, part_assets, part_body, physical_part_dynamics
+from sim_backend.scene import part_frame_extents_m
 
 log = logging.getLogger(__name__)
 
@@ -94,24 +95,8 @@ class RandomShape:
 
     @property
     def extents_m(self) -> np.ndarray:
-        lo = np.full(3, np.inf)
-        hi = np.full(3, -np.inf)
-        for p in self.prims:
-            pos = np.array(p.pos_m)
-            if p.kind == "mesh":
-                v = np.array(p.vertices_m)
-                lo, hi = np.minimum(lo, v.min(0)), np.maximum(hi, v.max(0))
-                continue
-            if p.kind == "box":
-                half = np.array(p.size_m)
-            elif p.kind == "sphere":
-                half = np.full(3, p.size_m[0])
-            elif p.kind == "capsule":
-                half = np.array([p.size_m[0], p.size_m[0], p.size_m[1] + p.size_m[0]])
-            else:
-                half = np.array([p.size_m[0], p.size_m[0], p.size_m[1]])
-            lo, hi = np.minimum(lo, pos - half), np.maximum(hi, pos + half)
-        return np.sort(hi - lo)[::-1]
+        """Sorted bounding-box extents (largest first), as `PartSpec.extents_m`."""
+        return np.sort(part_frame_extents_m(self))[::-1]  # type: ignore[arg-type]
 
     @property
     def size_m(self) -> float:
