@@ -372,6 +372,20 @@ class TrainSettings:
     """Read the depth frame too (`height_feature`, a fourth image channel)."""
     max_zoom: float = MAX_ZOOM
     """Crops are zoomed by a log-uniform factor in 1 / max_zoom … max_zoom."""
+    freeze_batchnorm: bool = False
+    """Fine-tunes only: keep the start's BatchNorm statistics and normalise with them in training
+    too, so each step trains the function inference computes (`BatchNorm` otherwise normalises a
+    training batch by its own statistics, eight crops, and a whole frame at run time by the running
+    ones). The BatchNorm scales and shifts still learn."""
+
+
+def training_mode(net: torch.nn.Module, freeze_batchnorm: bool) -> None:
+    """`net.train()`, with its BatchNorm layers left in inference mode if `freeze_batchnorm`."""
+    net.train()
+    if freeze_batchnorm:
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.eval()
 
 
 def train(
@@ -452,6 +466,10 @@ def train(
         depth_input=settings.depth_input,
     )
     init_meta: dict[str, Any] | None = None
+    if settings.freeze_batchnorm and init is None:
+        raise PerceptionError(
+            "--freeze-batchnorm keeps a trained network's BatchNorm statistics: pass --init CHECKPOINT"
+        )
     if init is not None:
         start = load_checkpoint(init)
         if start.target_part_px != settings.target_part_px:
@@ -502,7 +520,7 @@ def train(
     step = 0
     stopped_early = False
     for epoch in range(settings.epochs):
-        net.train()
+        training_mode(net, settings.freeze_batchnorm)
         order = rng.permutation(np.repeat(np.arange(len(train_scenes)), settings.crops_per_scene))
         for b in range(steps_per_epoch):
             idx = order[b * settings.batch : (b + 1) * settings.batch]

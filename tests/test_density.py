@@ -35,7 +35,15 @@ from perception.density import (
     splat_gaussians,
 )
 from perception.rough_density import DensityRoughEstimator, plan_from_density
-from perception.train_density import TrainSettings, evaluate, load_scene, read_manifest, scene_view, train
+from perception.train_density import (
+    TrainSettings,
+    evaluate,
+    load_scene,
+    read_manifest,
+    scene_view,
+    train,
+    training_mode,
+)
 from perception.views import ContainerView
 
 REPO = Path(__file__).resolve().parents[1]
@@ -266,6 +274,45 @@ def test_fine_tuning_starts_from_the_checkpoint(tiny_set: Path, tmp_path: Path) 
     narrower = dataclasses.replace(settings, base=3)
     with pytest.raises(PerceptionError, match="--widths no narrower"):
         train(tiny_set, tmp_path / "narrower.pt", narrower, init=tmp_path / "start.pt")
+
+
+def test_frozen_batchnorm_fine_tune_keeps_the_statistics_and_trains_what_inference_runs(
+    tiny_set: Path, tmp_path: Path
+) -> None:
+    settings = TrainSettings(epochs=1, crops_per_scene=8, batch=4, crop_px=48, lr=3e-3, base=4, seed=1)
+    with pytest.raises(PerceptionError, match="--init"):
+        train(tiny_set, tmp_path / "nothing.pt", dataclasses.replace(settings, freeze_batchnorm=True))
+    train(tiny_set, tmp_path / "start.pt", settings)
+    frozen = dataclasses.replace(settings, seed=2, freeze_batchnorm=True)
+    meta = train(tiny_set, tmp_path / "frozen.pt", frozen, init=tmp_path / "start.pt")
+    train(
+        tiny_set,
+        tmp_path / "free.pt",
+        dataclasses.replace(frozen, freeze_batchnorm=False),
+        init=tmp_path / "start.pt",
+    )
+    assert meta["settings"]["freeze_batchnorm"] is True
+
+    def stats(name: str) -> dict[str, torch.Tensor]:
+        state = load_checkpoint(tmp_path / name).net.state_dict()
+        return {k: v for k, v in state.items() if k.endswith(("running_mean", "running_var"))}
+
+    start, kept, moved = stats("start.pt"), stats("frozen.pt"), stats("free.pt")
+    assert start and all(torch.equal(start[k], kept[k]) for k in start)
+    assert not all(torch.equal(start[k], moved[k]) for k in start)
+    tuned = load_checkpoint(tmp_path / "frozen.pt").net.state_dict()
+    first = load_checkpoint(tmp_path / "start.pt").net.state_dict()
+    assert any(not torch.equal(first[k], tuned[k]) for k in first if k.endswith("weight"))
+
+    net = load_checkpoint(tmp_path / "frozen.pt").net
+    x = torch.rand(2, 3, 48, 48)
+    f = torch.zeros(2, 2)
+    with torch.no_grad():
+        inference = net.eval()(x, f)
+        training_mode(net, freeze_batchnorm=True)
+        assert torch.equal(net(x, f), inference)  # what a frozen step trains is what inference runs
+        training_mode(net, freeze_batchnorm=False)
+        assert not torch.allclose(net(x, f), inference)
 
 
 def test_fine_tuning_a_wider_network_starts_from_what_the_checkpoint_computes(

@@ -169,6 +169,13 @@ def train_density(
             " --target-px) [default: 1.25]",
         ),
     ] = None,
+    freeze_batchnorm: Annotated[
+        bool,
+        typer.Option(
+            help="with --init: keep its BatchNorm statistics and normalise with them in training too,"
+            " so training computes what inference does (the scales and shifts still learn)"
+        ),
+    ] = False,
     seed: Annotated[int, typer.Option()] = 0,
 ) -> None:
     """Train the density U-Net; prints validation figures per epoch and saves a checkpoint with metadata."""
@@ -198,6 +205,7 @@ def train_density(
         shape_inputs=shape_inputs,
         depth_input=depth,
         max_zoom=MAX_ZOOM if max_zoom is None else max_zoom,
+        freeze_batchnorm=freeze_batchnorm,
     )
     with _progress() as bar:
         task = bar.add_task("training", total=None)
