@@ -408,11 +408,17 @@ class DensityResult:
 class DensityModel:
     """A trained density network and its metadata, ready for inference on one device."""
 
-    def __init__(self, net: DensityUNet, meta: dict[str, Any], device: str = "cpu") -> None:
+    def __init__(
+        self, net: DensityUNet, meta: dict[str, Any], device: str = "cpu", half_turn_average: bool = True
+    ) -> None:
         self.net = net.to(device).eval()  # as trained: what a fine-tune starts from
         self._infer = fold_batchnorm(self.net).to(memory_format=torch.channels_last)  # what runs
         self.meta = meta
         self.device = device
+        self.half_turn_average = half_turn_average
+        """Average each prediction with that of the image turned by 180° (both in one batch): the
+        committed model's unseen-type count error 6.3 → 5.9 % for twice the network time
+        (docs/density.md, *Half-turn averaging*)."""
 
     @property
     def target_part_px(self) -> float:
@@ -452,6 +458,8 @@ class DensityModel:
         x = torch.from_numpy(np.stack([network_input(b, hb) for b, hb in zip(batch_u8, hs, strict=True)])).to(
             self.device
         )
+        if self.half_turn_average:  # turned before the padding, so the padding stays bottom right
+            x = torch.cat([x, x.flip(2, 3)])
         if ph or pw:
             x = nn.functional.pad(x, (0, pw, 0, ph), mode="replicate")
         x = x.contiguous(memory_format=torch.channels_last)
@@ -459,9 +467,12 @@ class DensityModel:
         if self.net.shape_inputs:
             if shape is None:
                 raise PerceptionError("this density model needs the part's extents (shape features)")
-            f = torch.from_numpy(np.repeat(np.asarray(shape, np.float32)[None], n, 0)).to(self.device)
+            f = torch.from_numpy(np.repeat(np.asarray(shape, np.float32)[None], len(x), 0)).to(self.device)
         with torch.inference_mode():
-            out = self._infer(x, f)[:, 0, :h, :w].float().cpu().numpy()
+            out = self._infer(x, f)[:, 0, :h, :w]
+            if self.half_turn_average:
+                out = (out[:n] + out[n:].flip(1, 2)) / 2
+            out = out.float().cpu().numpy()
         return out * (self.count_calibration / DENSITY_SCALE)
 
     def predict(
@@ -537,8 +548,8 @@ def save_checkpoint(path: Path, net: DensityUNet, meta: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-def load_checkpoint(path: Path | str, device: str = "cpu") -> DensityModel:
-    """Load a checkpoint written by `save_checkpoint`.
+def load_checkpoint(path: Path | str, device: str = "cpu", half_turn_average: bool = True) -> DensityModel:
+    """Load a checkpoint written by `save_checkpoint` (`half_turn_average`: see `DensityModel`).
 
     Raises:
         CheckpointError: the file is missing, unreadable, not a density checkpoint, or its weights
@@ -576,7 +587,7 @@ def load_checkpoint(path: Path | str, device: str = "cpu") -> DensityModel:
         )
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: weights do not match the network ({exc}); {MAKE_ONE}") from None
-    return DensityModel(net, meta, device)
+    return DensityModel(net, meta, device, half_turn_average)
 
 
 def nominal_bin_view() -> ContainerView:
@@ -603,7 +614,7 @@ def bench_density_ms(
     repeats: int = 20,
     threads: int = 1,
     view: ContainerView | None = None,
-) -> dict[str, float]:
+) -> dict[str, float | bool]:
     """Wall time of `DensityModel.predict` on a 640×480 frame: crop, rescale, network, read-back
     (and, for a depth model, the depth frame's heights).
 
@@ -612,7 +623,8 @@ def bench_density_ms(
     two OpenMP threads thrash (measured 810 ms against 109 ms with one, load average 10).
 
     Returns:
-        {"density_ms": median, "density_p90_ms": 90th percentile, "input_px": W×H of the network input}.
+        {"density_ms": median, "density_p90_ms": 90th percentile, "density_half_turn_average": the
+        model's setting (twice the network time when on), "input_px": W×H of the network input}.
     """
     torch.set_num_threads(threads)
     if model is None:
@@ -638,6 +650,7 @@ def bench_density_ms(
     return {
         "density_ms": float(np.median(times)),
         "density_p90_ms": float(np.percentile(times, 90)),
+        "density_half_turn_average": model.half_turn_average,
         "input_px": float(res.density.shape[0] * res.density.shape[1]),
         "threads": float(threads),
     }

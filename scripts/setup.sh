@@ -15,3 +15,5 @@ if [ ${#need[@]} -gt 0 ]; then
   fi
 fi
 python3 -m pip install -q --disable-pip-version-check -e '.[test]'
+# pyenv (as on this project's machines) only sees a newly installed console script after a rehash
+if command -v pyenv >/dev/null 2>&1; then pyenv rehash; fi

@@ -405,7 +405,7 @@ def test_inference_folds_batchnorm_into_the_convolutions() -> None:
     x, f = torch.randn(1, 3, 48, 56), torch.tensor([[0.9, 0.4]])
     with torch.no_grad():
         torch.testing.assert_close(folded(x, f), net(x, f), rtol=1e-4, atol=1e-5)
-    model = DensityModel(net, {})
+    model = DensityModel(net, {}, half_turn_average=False)
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model._infer.modules())  # runs folded
     assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.net.modules())  # keeps the trained net
     img = np.random.default_rng(0).integers(0, 255, (48, 56, 3), dtype=np.uint8)
@@ -414,6 +414,25 @@ def test_inference_folds_batchnorm_into_the_convolutions() -> None:
     np.testing.assert_allclose(
         model.predict_net(img, np.array([0.9, 0.4])), ref[0, 0].numpy() / DENSITY_SCALE, rtol=1e-3, atol=1e-6
     )
+
+
+def test_half_turn_average_is_the_mean_of_the_image_and_its_half_turn() -> None:
+    net, shape = _random_net(), np.array([0.9, 0.4])
+    img = np.random.default_rng(1).integers(0, 255, (45, 61, 3), dtype=np.uint8)  # padded inside
+    single = DensityModel(net, {}, half_turn_average=False)
+    averaged = DensityModel(net, {})
+    assert averaged.half_turn_average  # what the cell runs
+    turned = np.ascontiguousarray(img[::-1, ::-1])
+    expected = (single.predict_net(img, shape) + single.predict_net(turned, shape)[::-1, ::-1]) / 2
+    np.testing.assert_allclose(averaged.predict_net(img, shape), expected, rtol=1e-4, atol=1e-7)
+    # the averaged prediction turns with the image; a single pass of a random network does not
+    np.testing.assert_allclose(
+        averaged.predict_net(turned, shape)[::-1, ::-1],
+        averaged.predict_net(img, shape),
+        rtol=1e-4,
+        atol=1e-7,
+    )
+    assert not np.allclose(single.predict_net(turned, shape)[::-1, ::-1], single.predict_net(img, shape))
 
 
 def test_checkpoint_errors_name_the_command(tmp_path: Path) -> None:

@@ -250,6 +250,9 @@ def eval_density(
     figure: Annotated[Path, typer.Option(help="PNG: image | GT | prediction")] = DEFAULT_FIGURE,
     as_json: Annotated[bool, typer.Option("--json", help="print the figures as JSON on stdout")] = False,
     threads: Annotated[int, typer.Option(min=1, help="torch CPU threads")] = 1,
+    half_turn: Annotated[
+        bool, typer.Option(help="average each prediction with the image's turned by 180° (as the cell runs)")
+    ] = True,
 ) -> None:
     """Table I: per part type density MSE, count MAE and relative count error on held-out scenes."""
     import torch
@@ -258,7 +261,7 @@ def eval_density(
     from perception.train_density import evaluate
 
     torch.set_num_threads(threads)
-    dm = load_checkpoint(model)
+    dm = load_checkpoint(model, half_turn_average=half_turn)
     result = evaluate(dm, data, held_out=tuple(dm.meta.get("held_out", HELD_OUT_PARTS)), figure_path=figure)
     result["model"] = str(model)
     result["bench"] = bench_density_ms(dm, threads=threads)
