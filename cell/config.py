@@ -252,6 +252,12 @@ class TaskConfig(_Model):
         " density U-Net named by models.density (config/cell.yaml picks density; a config that"
         " names none gets depth, which needs no model file)",
     )
+    density_half_turn: bool = Field(
+        default=True,
+        description="the density U-Net averages each bin frame's prediction with that of the frame"
+        " turned by 180° (unseen-type count error 6.3 -> 5.9 %, 2-2.5x the network time;"
+        " docs/density.md, Half-turn averaging)",
+    )
     keep_tray_leftovers: bool = Field(
         default=False,
         description="after a pick, leave the other parts on the manipulation tray for the next"

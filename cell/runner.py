@@ -162,6 +162,7 @@ def make_rough_estimator(cell: Cell, name: str) -> RoughGraspEstimator:
             finger_thickness_m=g.finger_thickness_m,
             finger_width_m=g.finger_width_m,
             body_footprint_m=g.body_footprint_m,
+            half_turn_average=cell.config.task.density_half_turn,
         )
     raise CellError(f"unknown rough estimator '{name}'; choose density or depth")
 

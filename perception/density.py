@@ -405,20 +405,39 @@ class DensityResult:
         return out
 
 
+def cpu_runs_bfloat16() -> bool:
+    """Does this CPU run bfloat16 convolutions natively (oneDNN on AVX512-BF16 or AMX)?"""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a private torch function: absent is "no"
+        return False
+
+
 class DensityModel:
     """A trained density network and its metadata, ready for inference on one device."""
 
     def __init__(
-        self, net: DensityUNet, meta: dict[str, Any], device: str = "cpu", half_turn_average: bool = True
+        self,
+        net: DensityUNet,
+        meta: dict[str, Any],
+        device: str = "cpu",
+        half_turn_average: bool = True,
+        dtype: torch.dtype | None = None,
     ) -> None:
         self.net = net.to(device).eval()  # as trained: what a fine-tune starts from
-        self._infer = fold_batchnorm(self.net).to(memory_format=torch.channels_last)  # what runs
+        if dtype is None:
+            dtype = torch.bfloat16 if device == "cpu" and cpu_runs_bfloat16() else torch.float32
+        self.dtype = dtype
+        """What inference computes in: bfloat16 on a CPU that has it (half the time of float32 on
+        this project's machine; counts +0.2 % on average, docs/density.md *Half-turn averaging*),
+        else float32."""
+        self._infer = fold_batchnorm(self.net).to(dtype=dtype, memory_format=torch.channels_last)  # what runs
         self.meta = meta
         self.device = device
         self.half_turn_average = half_turn_average
-        """Average each prediction with that of the image turned by 180° (both in one batch): the
-        committed model's unseen-type count error 6.3 → 5.9 % for twice the network time
-        (docs/density.md, *Half-turn averaging*)."""
+        """Average each prediction with that of the image turned by 180° (a second pass): the
+        committed model's unseen-type count error 6.3 → 5.9 % (docs/density.md, *Half-turn
+        averaging*)."""
 
     @property
     def target_part_px(self) -> float:
@@ -456,24 +475,26 @@ class DensityModel:
             raise PerceptionError("this density model reads depth: pass the frame's depth (depth_m)")
         hs = heights if self.depth_input else [None] * n
         x = torch.from_numpy(np.stack([network_input(b, hb) for b, hb in zip(batch_u8, hs, strict=True)])).to(
-            self.device
+            self.device, self.dtype
         )
-        if self.half_turn_average:  # turned before the padding, so the padding stays bottom right
-            x = torch.cat([x, x.flip(2, 3)])
-        if ph or pw:
-            x = nn.functional.pad(x, (0, pw, 0, ph), mode="replicate")
-        x = x.contiguous(memory_format=torch.channels_last)
         f = None
         if self.net.shape_inputs:
             if shape is None:
                 raise PerceptionError("this density model needs the part's extents (shape features)")
-            f = torch.from_numpy(np.repeat(np.asarray(shape, np.float32)[None], len(x), 0)).to(self.device)
+            f = torch.from_numpy(np.repeat(np.asarray(shape, np.float32)[None], n, 0))
+            f = f.to(self.device, self.dtype)
+        # the turned image is padded at its own bottom right; two passes, since one batch of two
+        # took more than twice one pass's time here (the feature maps outgrow the cache)
+        turns = (False, True) if self.half_turn_average else (False,)
+        out = torch.zeros((n, h, w), dtype=torch.float32, device=self.device)
         with torch.inference_mode():
-            out = self._infer(x, f)[:, 0, :h, :w]
-            if self.half_turn_average:
-                out = (out[:n] + out[n:].flip(1, 2)) / 2
-            out = out.float().cpu().numpy()
-        return out * (self.count_calibration / DENSITY_SCALE)
+            for turned in turns:
+                xi = x.flip(2, 3) if turned else x
+                if ph or pw:
+                    xi = nn.functional.pad(xi, (0, pw, 0, ph), mode="replicate")
+                o = self._infer(xi.contiguous(memory_format=torch.channels_last), f)[:, 0, :h, :w].float()
+                out += o.flip(1, 2) if turned else o
+        return out.cpu().numpy() * (self.count_calibration / (DENSITY_SCALE * len(turns)))
 
     def predict(
         self,

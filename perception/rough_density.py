@@ -226,9 +226,11 @@ class DensityRoughEstimator:
         *,
         checkpoint: Path | str = "models/density.pt",
         settings: FootprintSettings | None = None,
+        half_turn_average: bool = True,
     ) -> None:
         self._model = model
         self._checkpoint = Path(checkpoint)
+        self._half_turn_average = half_turn_average  # for a model loaded later (`model`)
         self.settings = settings or FootprintSettings()
         self.last_result: DensityResult | None = None
 
@@ -240,21 +242,27 @@ class DensityRoughEstimator:
         finger_thickness_m: float,
         finger_width_m: float,
         body_footprint_m: tuple[float, float] | None = None,
+        half_turn_average: bool = True,
     ) -> DensityRoughEstimator:
         """Load the checkpoint now (a missing or bad one is a `CheckpointError` at start-up).
 
         `body_footprint_m`: the gripper body's [length, width] from above (`gripper.body_footprint_m`);
-        None keeps `FootprintSettings`' defaults.
+        None keeps `FootprintSettings`' defaults. `half_turn_average`: `DensityModel`'s.
         """
         fp = FootprintSettings(finger_thickness_m=finger_thickness_m, finger_width_m=finger_width_m)
         if body_footprint_m is not None:
             fp = dataclasses.replace(fp, body_length_m=body_footprint_m[0], body_width_m=body_footprint_m[1])
-        return cls(load_checkpoint(path), checkpoint=path, settings=fp)
+        return cls(
+            load_checkpoint(path, half_turn_average=half_turn_average),
+            checkpoint=path,
+            settings=fp,
+            half_turn_average=half_turn_average,
+        )
 
     @property
     def model(self) -> DensityModel:
         if self._model is None:
-            self._model = load_checkpoint(self._checkpoint)
+            self._model = load_checkpoint(self._checkpoint, half_turn_average=self._half_turn_average)
         return self._model
 
     def propose(

@@ -405,7 +405,7 @@ def test_inference_folds_batchnorm_into_the_convolutions() -> None:
     x, f = torch.randn(1, 3, 48, 56), torch.tensor([[0.9, 0.4]])
     with torch.no_grad():
         torch.testing.assert_close(folded(x, f), net(x, f), rtol=1e-4, atol=1e-5)
-    model = DensityModel(net, {}, half_turn_average=False)
+    model = DensityModel(net, {}, half_turn_average=False, dtype=torch.float32)
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model._infer.modules())  # runs folded
     assert any(isinstance(m, torch.nn.BatchNorm2d) for m in model.net.modules())  # keeps the trained net
     img = np.random.default_rng(0).integers(0, 255, (48, 56, 3), dtype=np.uint8)
@@ -419,8 +419,8 @@ def test_inference_folds_batchnorm_into_the_convolutions() -> None:
 def test_half_turn_average_is_the_mean_of_the_image_and_its_half_turn() -> None:
     net, shape = _random_net(), np.array([0.9, 0.4])
     img = np.random.default_rng(1).integers(0, 255, (45, 61, 3), dtype=np.uint8)  # padded inside
-    single = DensityModel(net, {}, half_turn_average=False)
-    averaged = DensityModel(net, {})
+    single = DensityModel(net, {}, half_turn_average=False, dtype=torch.float32)
+    averaged = DensityModel(net, {}, dtype=torch.float32)
     assert averaged.half_turn_average  # what the cell runs
     turned = np.ascontiguousarray(img[::-1, ::-1])
     expected = (single.predict_net(img, shape) + single.predict_net(turned, shape)[::-1, ::-1]) / 2
@@ -433,6 +433,18 @@ def test_half_turn_average_is_the_mean_of_the_image_and_its_half_turn() -> None:
         atol=1e-7,
     )
     assert not np.allclose(single.predict_net(turned, shape)[::-1, ::-1], single.predict_net(img, shape))
+
+
+def test_bfloat16_inference_counts_like_float32() -> None:
+    net, shape = _random_net(), np.array([0.9, 0.4])
+    img = np.random.default_rng(2).integers(0, 255, (64, 80, 3), dtype=np.uint8)
+    full = DensityModel(net, {}, dtype=torch.float32).predict_net(img, shape)
+    bf16 = DensityModel(net, {}, dtype=torch.bfloat16)
+    assert next(bf16._infer.parameters()).dtype == torch.bfloat16  # it does run in bfloat16
+    half = bf16.predict_net(img, shape)
+    assert half.dtype == np.float32 and not np.array_equal(half, full)
+    assert float(half.sum()) == pytest.approx(float(full.sum()), rel=0.01)
+    np.testing.assert_allclose(half, full, rtol=0.03, atol=2e-4)
 
 
 def test_checkpoint_errors_name_the_command(tmp_path: Path) -> None:
@@ -591,7 +603,7 @@ class _RedChannel(torch.nn.Module):
 def test_whole_image_inference_keeps_pixels_in_place_and_applies_the_calibration() -> None:
     rng = np.random.default_rng(3)
     image = rng.integers(0, 255, (77, 131, 3), dtype=np.uint8)  # not a multiple of 8: padded, cut back
-    model = DensityModel(_RedChannel(), {"count_calibration": 1.25})  # type: ignore[arg-type]
+    model = DensityModel(_RedChannel(), {"count_calibration": 1.25}, dtype=torch.float32)  # type: ignore[arg-type]
     out = model.predict_net(image)
     expected = (image[..., 0].astype(np.float32) / 255.0 - 0.5) / 0.25 * 1.25
     assert out.shape == image.shape[:2]

@@ -294,11 +294,13 @@ def run_rough_grabs(
     per_pile: int,
     seed: int,
     rough: str = "density",
+    half_turn: bool | None = None,
     on_grab: Callable[[dict], None] | None = None,
 ) -> dict:
     """Rough grabs in the sim cell at the rough estimator's candidates; parts held counted from truth.
 
     `rough`: "density" (the U-Net checkpoint `model_path`) or "depth" (the heuristic, for comparison).
+    `half_turn`: the U-Net's half-turn averaging on or off; None: the config's `task.density_half_turn`.
 
     Each pile is a fresh settled bin (`reset_bin`); its top `per_pile` candidates are each grabbed
     from the same saved state, so a pile's grabs are independent.
@@ -329,6 +331,7 @@ def run_rough_grabs(
             finger_thickness_m=cfg.gripper.finger_thickness_m,
             finger_width_m=cfg.gripper.finger_width_m,
             body_footprint_m=cfg.gripper.body_footprint_m,
+            half_turn_average=cfg.task.density_half_turn if half_turn is None else half_turn,
         )
         if rough == "density"
         else make_rough_estimator(cell, rough)
@@ -409,6 +412,7 @@ def run_rough_grabs(
     first = np.array([r["held"] for r in grabs if r["rank"] == 0], float)
     return {
         "rough": rough,
+        "half_turn_average": est.model.half_turn_average if isinstance(est, DensityRoughEstimator) else None,
         "part": part,
         "bin_count": count,
         "piles": piles,
@@ -436,6 +440,10 @@ def eval_density_grabs(
     rough: Annotated[
         str, typer.Option(help="density (the --model U-Net) or depth (the heuristic, to compare)")
     ] = "density",
+    half_turn: Annotated[
+        bool | None,
+        typer.Option(help="the U-Net's half-turn averaging on or off [default: task.density_half_turn]"),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print the figures as JSON on stdout")] = False,
 ) -> None:
     """Rough grabs in the sim cell at the rough estimator's candidates: distribution of parts held."""
@@ -452,6 +460,7 @@ def eval_density_grabs(
             per_pile=per_pile,
             seed=seed,
             rough=rough,
+            half_turn=half_turn,
             on_grab=lambda r: bar.advance(task, 1),
         )
     if as_json:
