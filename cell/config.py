@@ -253,10 +253,11 @@ class TaskConfig(_Model):
         " names none gets depth, which needs no model file)",
     )
     density_half_turn: bool = Field(
-        default=True,
+        default=False,
         description="the density U-Net averages each bin frame's prediction with that of the frame"
-        " turned by 180° (unseen-type count error 6.3 -> 5.9 %, 2-2.5x the network time;"
-        " docs/density.md, Half-turn averaging)",
+        " turned by 180°: unseen-type count error 6.3 -> 5.9 %, but rough grabs in the sim came up"
+        " empty 7.25 % of the time against 4.25 %, and twice the network time; off as shipped"
+        " (docs/density.md, Half-turn averaging)",
     )
     keep_tray_leftovers: bool = Field(
         default=False,

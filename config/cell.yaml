@@ -94,9 +94,10 @@ task:
   # density (the U-Net of models.density, the default) or depth (the heuristic). In the sim, 100
   # rough grabs each: the U-Net held 2.6 M5 nuts, 2 % empty; the heuristic 2.7, 2 % (docs/density.md).
   rough_estimator: density
-  # the U-Net averages its prediction with that of the frame turned 180°: 6.3 -> 5.9 % count error
-  # on unseen part types, at 2-2.5x the network's time (docs/density.md, Half-turn averaging)
-  density_half_turn: true
+  # true: the U-Net averages its prediction with that of the frame turned 180°: 6.3 -> 5.9 % count
+  # error on unseen part types, but 7.25 % empty rough grabs against 4.25 % in the sim, and twice
+  # the network's time (docs/density.md, Half-turn averaging)
+  density_half_turn: false
   # true: after a pick the other parts stay on the manipulation tray and the next cycle starts
   # there (no rough grab while the tray has parts; reflow only when the fine stage gives a load
   # up). false: the paper's cycle, leftovers reflowed after every pick (`cell experiment compare`

@@ -421,7 +421,7 @@ class DensityModel:
         net: DensityUNet,
         meta: dict[str, Any],
         device: str = "cpu",
-        half_turn_average: bool = True,
+        half_turn_average: bool = False,
         dtype: torch.dtype | None = None,
     ) -> None:
         self.net = net.to(device).eval()  # as trained: what a fine-tune starts from
@@ -429,14 +429,16 @@ class DensityModel:
             dtype = torch.bfloat16 if device == "cpu" and cpu_runs_bfloat16() else torch.float32
         self.dtype = dtype
         """What inference computes in: bfloat16 on a CPU that has it (half the time of float32 on
-        this project's machine; counts +0.2 % on average, docs/density.md *Half-turn averaging*),
+        this project's machine; counts +0.2 % on average, docs/density.md *Half-turn averaging and
+        bfloat16 inference*),
         else float32."""
         self._infer = fold_batchnorm(self.net).to(dtype=dtype, memory_format=torch.channels_last)  # what runs
         self.meta = meta
         self.device = device
         self.half_turn_average = half_turn_average
         """Average each prediction with that of the image turned by 180° (a second pass): the
-        committed model's unseen-type count error 6.3 → 5.9 % (docs/density.md, *Half-turn
+        committed model's unseen-type count error 6.3 → 5.9 %, but its rough grabs came up empty
+        more often (7.25 % against 4.25 % of 400), so off by default (docs/density.md, *Half-turn
         averaging*)."""
 
     @property
@@ -569,7 +571,7 @@ def save_checkpoint(path: Path, net: DensityUNet, meta: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-def load_checkpoint(path: Path | str, device: str = "cpu", half_turn_average: bool = True) -> DensityModel:
+def load_checkpoint(path: Path | str, device: str = "cpu", half_turn_average: bool = False) -> DensityModel:
     """Load a checkpoint written by `save_checkpoint` (`half_turn_average`: see `DensityModel`).
 
     Raises:

@@ -226,7 +226,7 @@ class DensityRoughEstimator:
         *,
         checkpoint: Path | str = "models/density.pt",
         settings: FootprintSettings | None = None,
-        half_turn_average: bool = True,
+        half_turn_average: bool = False,
     ) -> None:
         self._model = model
         self._checkpoint = Path(checkpoint)
@@ -242,7 +242,7 @@ class DensityRoughEstimator:
         finger_thickness_m: float,
         finger_width_m: float,
         body_footprint_m: tuple[float, float] | None = None,
-        half_turn_average: bool = True,
+        half_turn_average: bool = False,
     ) -> DensityRoughEstimator:
         """Load the checkpoint now (a missing or bad one is a `CheckpointError` at start-up).
 

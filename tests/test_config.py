@@ -119,10 +119,10 @@ def test_rough_estimator_is_one_config_line(cfg_dir: Path) -> None:
     _edit(cfg_dir / "cell.yaml", lambda d: d["models"].update(density=str(model)))
     shipped = CellRun(load_config(cfg_dir / "sim.yaml"), RunOptions(bin_count=5))
     assert shipped.rough_name == "density" and isinstance(shipped.ctx.rough, DensityRoughEstimator)
-    assert shipped.ctx.rough.model.half_turn_average  # task.density_half_turn as shipped
-    _edit(cfg_dir / "cell.yaml", lambda d: d["task"].update(density_half_turn=False))
-    single = CellRun(load_config(cfg_dir / "sim.yaml"), RunOptions(bin_count=5))
-    assert not single.ctx.rough.model.half_turn_average
+    assert not shipped.ctx.rough.model.half_turn_average  # task.density_half_turn as shipped
+    _edit(cfg_dir / "cell.yaml", lambda d: d["task"].update(density_half_turn=True))
+    averaged = CellRun(load_config(cfg_dir / "sim.yaml"), RunOptions(bin_count=5))
+    assert averaged.ctx.rough.model.half_turn_average
     _edit(cfg_dir / "cell.yaml", lambda d: d["task"].update(rough_estimator="depth"))
     chosen = CellRun(load_config(cfg_dir / "sim.yaml"), RunOptions(bin_count=5))
     assert chosen.rough_name == "depth" and isinstance(chosen.ctx.rough, DepthPeakEstimator)

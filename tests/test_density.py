@@ -420,8 +420,8 @@ def test_half_turn_average_is_the_mean_of_the_image_and_its_half_turn() -> None:
     net, shape = _random_net(), np.array([0.9, 0.4])
     img = np.random.default_rng(1).integers(0, 255, (45, 61, 3), dtype=np.uint8)  # padded inside
     single = DensityModel(net, {}, half_turn_average=False, dtype=torch.float32)
-    averaged = DensityModel(net, {}, dtype=torch.float32)
-    assert averaged.half_turn_average  # what the cell runs
+    averaged = DensityModel(net, {}, half_turn_average=True, dtype=torch.float32)
+    assert not DensityModel(net, {}).half_turn_average  # off unless asked for (task.density_half_turn)
     turned = np.ascontiguousarray(img[::-1, ::-1])
     expected = (single.predict_net(img, shape) + single.predict_net(turned, shape)[::-1, ::-1]) / 2
     np.testing.assert_allclose(averaged.predict_net(img, shape), expected, rtol=1e-4, atol=1e-7)
@@ -603,11 +603,17 @@ class _RedChannel(torch.nn.Module):
 def test_whole_image_inference_keeps_pixels_in_place_and_applies_the_calibration() -> None:
     rng = np.random.default_rng(3)
     image = rng.integers(0, 255, (77, 131, 3), dtype=np.uint8)  # not a multiple of 8: padded, cut back
-    model = DensityModel(_RedChannel(), {"count_calibration": 1.25}, dtype=torch.float32)  # type: ignore[arg-type]
-    out = model.predict_net(image)
     expected = (image[..., 0].astype(np.float32) / 255.0 - 0.5) / 0.25 * 1.25
-    assert out.shape == image.shape[:2]
-    np.testing.assert_allclose(out, expected, atol=1e-5)
+    for half_turn in (False, True):  # the turned pass lands back on the same pixels
+        model = DensityModel(
+            _RedChannel(),  # type: ignore[arg-type]
+            {"count_calibration": 1.25},
+            half_turn_average=half_turn,
+            dtype=torch.float32,
+        )
+        out = model.predict_net(image)
+        assert out.shape == image.shape[:2]
+        np.testing.assert_allclose(out, expected, atol=1e-5)
 
 
 def test_shape_inputs_are_required_and_used() -> None:

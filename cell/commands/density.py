@@ -251,8 +251,9 @@ def eval_density(
     as_json: Annotated[bool, typer.Option("--json", help="print the figures as JSON on stdout")] = False,
     threads: Annotated[int, typer.Option(min=1, help="torch CPU threads")] = 1,
     half_turn: Annotated[
-        bool, typer.Option(help="average each prediction with the image's turned by 180° (as the cell runs)")
-    ] = True,
+        bool,
+        typer.Option(help="average each prediction with the image's turned by 180° (task.density_half_turn)"),
+    ] = False,
 ) -> None:
     """Table I: per part type density MSE, count MAE and relative count error on held-out scenes."""
     import torch
