@@ -428,10 +428,9 @@ class DensityModel:
         if dtype is None:
             dtype = torch.bfloat16 if device == "cpu" and cpu_runs_bfloat16() else torch.float32
         self.dtype = dtype
-        """What inference computes in: bfloat16 on a CPU that has it (half the time of float32 on
-        this project's machine; counts +0.2 % on average, docs/density.md *Half-turn averaging and
-        bfloat16 inference*),
-        else float32."""
+        """What inference computes in: bfloat16 on a CPU that has it (about 60 % of float32's time
+        on this project's machine, counts +0.2 % on average: docs/density.md *Half-turn averaging
+        and bfloat16 inference*), else float32."""
         self._infer = fold_batchnorm(self.net).to(dtype=dtype, memory_format=torch.channels_last)  # what runs
         self.meta = meta
         self.device = device
