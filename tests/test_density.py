@@ -447,6 +447,17 @@ def test_bfloat16_inference_counts_like_float32() -> None:
     np.testing.assert_allclose(half, full, rtol=0.03, atol=2e-4)
 
 
+def test_inference_dtype_follows_the_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    import perception.density as density
+
+    net = _random_net()
+    monkeypatch.setattr(density, "cpu_runs_bfloat16", lambda: True)
+    assert DensityModel(net, {}).dtype == torch.bfloat16
+    monkeypatch.setattr(density, "cpu_runs_bfloat16", lambda: False)
+    assert DensityModel(net, {}).dtype == torch.float32
+    assert next(DensityModel(net, {})._infer.parameters()).dtype == torch.float32
+
+
 def test_checkpoint_errors_name_the_command(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="cell train density"):
         load_checkpoint(tmp_path / "missing.pt")
