@@ -762,3 +762,24 @@ def test_training_on_two_folders_validates_on_both(
     )  # fmt: skip
     assert bad.returncode == 2 and "torus" in bad.stderr and "dumbbell" in bad.stderr, bad.stderr
     assert not (headed / "x").exists()
+
+
+def test_synth_parts_per_scene_range(tmp_path: Path) -> None:
+    """`cell synth density --min-parts A --max-parts B` drops A…B parts per scene and records the
+    range in the manifest; a range given backwards is refused before anything is rendered."""
+    out = tmp_path / "sparse"
+    cmd = [sys.executable, "-m", "cell.cli", "synth", "density", "--out", str(out), "--scenes", "2",
+           "--random-shapes", "1", "--random-families", "box", "--workers", "1"]  # fmt: skip
+    small = [*cmd, "--min-parts", "12", "--max-parts", "15"]
+    done = subprocess.run(small, capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert done.returncode == 0, done.stderr
+    manifest, _ = read_manifest(out)
+    assert manifest["count_range"] == [12, 15]
+    assert all(12 <= r["count_total"] <= 15 for r in manifest["records"])
+
+    bad = subprocess.run(
+        [*cmd[:6], str(tmp_path / "bad"), *cmd[7:], "--min-parts", "50", "--max-parts", "10"],
+        capture_output=True, text=True, cwd=REPO, timeout=120,
+    )  # fmt: skip
+    assert bad.returncode != 0 and "--min-parts 50 is above --max-parts 10" in bad.stderr + bad.stdout
+    assert not (tmp_path / "bad").exists()

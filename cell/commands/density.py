@@ -60,6 +60,8 @@ def synth_density(
         str,
         typer.Option(help="comma-separated families the random shapes are drawn from; default: all of them"),
     ] = "",
+    min_parts: Annotated[int, typer.Option(min=1, help="fewest parts dropped into one scene")] = 100,
+    max_parts: Annotated[int, typer.Option(min=1, help="most parts dropped into one scene")] = 300,
     workers: Annotated[int, typer.Option(min=1, max=2, help="worker processes (at most 2)")] = 2,
     config: Annotated[Path, typer.Option(help="cell config (bin, bin camera, part library)")] = Path(
         "config/sim.yaml"
@@ -81,6 +83,8 @@ def synth_density(
     if bad:
         choices = ", ".join(RANDOM_FAMILIES)
         raise ConfigError(f"--random-families: unknown famil(ies) {bad}; choose from: {choices}")
+    if min_parts > max_parts:
+        raise ConfigError(f"--min-parts {min_parts} is above --max-parts {max_parts}; give min ≤ max")
     cfg = loaded.config
     cam = cfg.cameras["bin_camera"]
     intr = cam.intrinsics
@@ -96,7 +100,11 @@ def synth_density(
         cy=intr.cy,
     )
     settings = SynthSettings(
-        parts=names, random_fraction=random_shapes, random_families=families, nominal=nominal
+        parts=names,
+        random_fraction=random_shapes,
+        random_families=families,
+        count_range=(min_parts, max_parts),
+        nominal=nominal,
     )
     with _progress() as bar:
         task = bar.add_task("rendering scenes", total=scenes)
