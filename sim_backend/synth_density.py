@@ -45,6 +45,7 @@ import mujoco
 import numpy as np
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from cell.errors import ConfigError
 from cell.parts import (
     MM,
     PartSpec,
@@ -710,7 +711,7 @@ def generate(
     Returns:
         every scene record, in index order.
     """
-    out_dir.mkdir(parents=True, exist_ok=True)
+    _check_same_settings(out_dir, seed, settings)
     todo = [i for i in range(scenes) if not (out_dir / f"scene_{i:05d}.json").exists()]
     if progress is not None and scenes - len(todo):
         progress(scenes - len(todo))
@@ -751,6 +752,49 @@ def generate(
     (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=1))
     log.info("wrote %d scenes to %s", scenes, out_dir)
     return records
+
+
+def _generator_record(seed: int, settings: SynthSettings) -> dict:
+    """What decides a folder's scenes besides their index (as JSON would read it back)."""
+    record = {
+        "seed": seed,
+        "parts": list(settings.parts),
+        "random_fraction": settings.random_fraction,
+        "random_families": list(settings.random_families),
+        "count_range": list(settings.count_range),
+        "nominal": dataclasses.asdict(settings.nominal),
+        "settle_s": settings.settle_s,
+    }
+    return json.loads(json.dumps(record))
+
+
+def _check_same_settings(out_dir: Path, seed: int, settings: SynthSettings) -> None:
+    """A resumed (or extended) folder must be rendered with the settings it was started with.
+
+    The settings go to `generator.json` before the first scene, so an interrupted run is checked
+    too; a folder from before that file existed is checked against its manifest.
+
+    Raises:
+        ConfigError: naming the settings that differ.
+    """
+    new = _generator_record(seed, settings)
+    path = out_dir / "generator.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+    elif (out_dir / "manifest.json").exists():
+        manifest = json.loads((out_dir / "manifest.json").read_text())
+        old = {k: manifest[k] for k in new if k in manifest}
+    else:
+        old = {}
+    differ = sorted(k for k in old if old[k] != new.get(k))
+    if differ:
+        was = ", ".join(f"{k} {old[k]} (now {new[k]})" for k in differ)
+        raise ConfigError(
+            f"{out_dir} holds scenes rendered with other settings: {was}. Render into a new folder,"
+            " or repeat the options the folder was made with"
+        )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(new, indent=1))
 
 
 def manifest_hash(manifest_path: Path) -> str:

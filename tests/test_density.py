@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +15,7 @@ import pytest
 import torch
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from cell.errors import CheckpointError, PerceptionError
+from cell.errors import CheckpointError, ConfigError, PerceptionError
 from cell.hal import Intrinsics, RGBDFrame
 from cell.parts import load_library
 from perception.density import (
@@ -63,15 +64,21 @@ def _top_view(height_m: float = 0.36) -> ContainerView:
     )
 
 
+def _tiny_settings():
+    """The settings `tiny_set` is rendered with (also what resuming it must repeat)."""
+    from sim_backend.synth_density import SynthSettings
+
+    return SynthSettings(parts=("m5_nut",), random_fraction=0.34, count_range=(100, 110), settle_s=0.3)
+
+
 @pytest.fixture(scope="module")
 def tiny_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Three rendered scenes of 100–110 M5 nuts / random shapes (one process, one renderer)."""
-    from sim_backend.synth_density import SynthSettings, generate
+    from sim_backend.synth_density import generate
 
     out = tmp_path_factory.mktemp("synth")
     library = load_library(REPO / "config" / "parts")
-    settings = SynthSettings(parts=("m5_nut",), random_fraction=0.34, count_range=(100, 110), settle_s=0.3)
-    generate(out, 3, 7, settings, library, workers=1)
+    generate(out, 3, 7, _tiny_settings(), library, workers=1)
     return out
 
 
@@ -117,11 +124,9 @@ def test_synthetic_scenes_and_manifest(tiny_set: Path) -> None:
         assert (tiny_set / f"{rec['stem']}_rgb.png").stat().st_size > 10_000
     # resumable: a second run renders nothing new and keeps the scene files
     before = {p.name: p.stat().st_mtime_ns for p in tiny_set.glob("scene_*_rgb.png")}
-    from sim_backend.synth_density import SynthSettings, generate
+    from sim_backend.synth_density import generate
 
-    generate(
-        tiny_set, 3, 7, SynthSettings(parts=("m5_nut",)), load_library(REPO / "config" / "parts"), workers=1
-    )
+    generate(tiny_set, 3, 7, _tiny_settings(), load_library(REPO / "config" / "parts"), workers=1)
     assert {p.name: p.stat().st_mtime_ns for p in tiny_set.glob("scene_*_rgb.png")} == before
 
 
@@ -783,3 +788,24 @@ def test_synth_parts_per_scene_range(tmp_path: Path) -> None:
     )  # fmt: skip
     assert bad.returncode != 0 and "--min-parts 50 is above --max-parts 10" in bad.stderr + bad.stdout
     assert not (tmp_path / "bad").exists()
+
+
+def test_resuming_with_other_settings_is_refused(tiny_set: Path, tmp_path: Path) -> None:
+    """A folder resumed or extended with other settings would mix two distributions under one
+    manifest: refused, naming what differs; the same settings resume (nothing re-rendered)."""
+    from sim_backend.synth_density import generate
+
+    folder = tmp_path / "copy"
+    shutil.copytree(tiny_set, folder)
+    before = {p.name: p.stat().st_mtime_ns for p in folder.glob("scene_*")}
+    library = load_library(REPO / "config" / "parts")
+    same = _tiny_settings()
+    with pytest.raises(ConfigError, match=r"count_range \[100, 110\] \(now \[20, 30\]\)"):
+        generate(folder, 3, 7, dataclasses.replace(same, count_range=(20, 30)), library, workers=1)
+    (folder / "generator.json").unlink()  # a folder rendered before that file: its manifest is read
+    with pytest.raises(ConfigError, match=r"seed 7 \(now 8\)"):
+        generate(folder, 3, 8, same, library, workers=1)
+    records = generate(folder, 3, 7, same, library, workers=1)
+    assert len(records) == 3
+    assert {p.name: p.stat().st_mtime_ns for p in folder.glob("scene_*")} == before
+    assert json.loads((folder / "generator.json").read_text())["count_range"] == [100, 110]
