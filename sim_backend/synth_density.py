@@ -737,16 +737,11 @@ def generate(
     records = [json.loads((out_dir / f"scene_{i:05d}.json").read_text()) for i in range(scenes)]
     manifest = {
         "generator": "sim_backend.synth_density",
-        "seed": seed,
+        **_generator_record(seed, settings),
         "scenes": scenes,
-        "parts": list(settings.parts),
-        "random_fraction": settings.random_fraction,
-        "random_families": list(settings.random_families),
-        "count_range": list(settings.count_range),
         "sigma_per_size": SIGMA_PER_SIZE,
         "counted_fraction_ramp": list(COUNTED_FRACTION_RAMP),
         "depth_unit_m": DEPTH_UNIT_M,
-        "nominal": dataclasses.asdict(settings.nominal),
         "records": records,
     }
     (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=1))
