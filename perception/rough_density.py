@@ -230,7 +230,7 @@ class DensityRoughEstimator:
     ) -> None:
         self._model = model
         self._checkpoint = Path(checkpoint)
-        self._half_turn_average = half_turn_average  # for a model loaded later (`model`)
+        self._half_turn_average = half_turn_average  # for the model `model` loads from `checkpoint`
         self.settings = settings or FootprintSettings()
         self.last_result: DensityResult | None = None
 
@@ -252,12 +252,9 @@ class DensityRoughEstimator:
         fp = FootprintSettings(finger_thickness_m=finger_thickness_m, finger_width_m=finger_width_m)
         if body_footprint_m is not None:
             fp = dataclasses.replace(fp, body_length_m=body_footprint_m[0], body_width_m=body_footprint_m[1])
-        return cls(
-            load_checkpoint(path, half_turn_average=half_turn_average),
-            checkpoint=path,
-            settings=fp,
-            half_turn_average=half_turn_average,
-        )
+        estimator = cls(checkpoint=path, settings=fp, half_turn_average=half_turn_average)
+        estimator.model  # noqa: B018  (loads it now)
+        return estimator
 
     @property
     def model(self) -> DensityModel:
