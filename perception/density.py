@@ -32,10 +32,13 @@ from torch import nn
 
 from cell.errors import CheckpointError, PerceptionError
 from cell.geometry import project_points
+from perception.count_calibration import CountFeatures, PartCalibration, count_features
 from perception.views import ContainerView
 
 log = logging.getLogger(__name__)
 
+RANDOM_SHAPE = "random_shape"
+"""The part name of synthetic scenes of procedurally generated shapes (`sim_backend.synth_density`)."""
 TARGET_PART_PX = 12.0
 DENSITY_SCALE = 100.0
 SIGMA_PER_SIZE = 0.25
@@ -378,12 +381,22 @@ class DensityResult:
         count: estimated number of (visible) parts.
         roi: (u0, v0, u1, v1) of the full frame that `density` covers.
         scale: network pixels per frame pixel.
+        calibration_factor: the part's count calibration applied to `density` and `count`
+            (`perception.count_calibration`); 1 where the model holds none for the part.
     """
 
     density: np.ndarray
     count: float
     roi: tuple[int, int, int, int]
     scale: float
+    calibration_factor: float = 1.0
+    count_features: CountFeatures | None = None
+    """What the calibration read (None where none was applied)."""
+
+    @property
+    def network_count(self) -> float:
+        """The count before the part's calibration."""
+        return self.count / self.calibration_factor
 
     def net_to_frame(self, u_net: np.ndarray, v_net: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Frame pixel coordinates of network pixel centres."""
@@ -433,6 +446,10 @@ class DensityModel:
         and bfloat16 inference*), else float32."""
         self._infer = fold_batchnorm(self.net).to(dtype=dtype, memory_format=torch.channels_last)  # what runs
         self.meta = meta
+        self.part_calibrations = {
+            part: PartCalibration.from_meta(d) for part, d in meta.get("part_count_calibration", {}).items()
+        }
+        """Per-part count corrections (`cell calibrate density`), by part name."""
         self.device = device
         self.half_turn_average = half_turn_average
         """Average each prediction with that of the image turned by 180° (a second pass): the
@@ -504,13 +521,22 @@ class DensityModel:
         part_size_m: float,
         part_extents_m: Sequence[float] | None = None,
         depth_m: np.ndarray | None = None,
+        part_name: str | None = None,
     ) -> DensityResult:
         """Density over the container's region of a full frame, for parts `part_size_m` long.
 
         `part_extents_m` (the part's three bounding-box lengths) is needed by a model trained with
         shape inputs (`DensityUNet.shape_inputs`), `depth_m` (the aligned depth frame, metres, 0 =
-        invalid) by one trained with depth (`depth_input`).
+        invalid) by one trained with depth (`depth_input`). Where the model holds a count
+        calibration for `part_name` (`part_calibrations`), it is applied; it reads `depth_m`.
         """
+        calibration = self.part_calibrations.get(part_name) if part_name else None
+        if calibration is not None:
+            calibration.check_part(part_name, part_extents_m)  # type: ignore[arg-type]
+            if depth_m is None or part_extents_m is None:
+                raise PerceptionError(
+                    f"the count calibration for '{part_name}' needs the depth frame and the part's extents"
+                )
         if (
             rgb.ndim != 3
             or rgb.shape[2] != 3
@@ -538,7 +564,19 @@ class DensityModel:
             )
         density = self.predict_net(net_img, shape, height)
         density *= container_mask(view, (u0, v0, u1, v1), density.shape)
-        return DensityResult(density=density, count=float(density.sum()), roi=(u0, v0, u1, v1), scale=scale)
+        factor, features = 1.0, None
+        if calibration is not None:
+            features = count_features(depth_m, view, float(density.sum()), part_extents_m)  # type: ignore[arg-type]
+            factor = calibration.factor(features)
+            density *= factor
+        return DensityResult(
+            density=density,
+            count=float(density.sum()),
+            roi=(u0, v0, u1, v1),
+            scale=scale,
+            calibration_factor=factor,
+            count_features=features,
+        )
 
 
 def save_checkpoint(path: Path, net: DensityUNet, meta: dict[str, Any]) -> None:
@@ -568,6 +606,21 @@ def save_checkpoint(path: Path, net: DensityUNet, meta: dict[str, Any]) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(payload, tmp)
     tmp.replace(path)
+
+
+def write_part_calibrations(src: Path, dst: Path, calibrations: dict[str, PartCalibration]) -> None:
+    """Copy checkpoint `src` to `dst` (may be the same file) with these parts' count calibrations
+    added or replaced; the weights and other metadata are copied as they are."""
+    load_checkpoint(src)  # the same checks and errors as for any use of it
+    payload = torch.load(src, map_location="cpu", weights_only=True)
+    meta = payload["meta"]
+    stored = dict(meta.get("part_count_calibration", {}))
+    stored.update({part: c.to_meta() for part, c in calibrations.items()})
+    meta["part_count_calibration"] = dict(sorted(stored.items()))
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_suffix(dst.suffix + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(dst)
 
 
 def load_checkpoint(path: Path | str, device: str = "cpu", half_turn_average: bool = False) -> DensityModel:
@@ -609,7 +662,12 @@ def load_checkpoint(path: Path | str, device: str = "cpu", half_turn_average: bo
         )
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: weights do not match the network ({exc}); {MAKE_ONE}") from None
-    return DensityModel(net, meta, device, half_turn_average)
+    try:
+        return DensityModel(net, meta, device, half_turn_average)
+    except (PerceptionError, KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(
+            f"{path}: its part count calibrations are unreadable ({exc}); run `cell calibrate density` again"
+        ) from None
 
 
 def nominal_bin_view() -> ContainerView:
@@ -638,7 +696,8 @@ def bench_density_ms(
     view: ContainerView | None = None,
 ) -> dict[str, float | bool]:
     """Wall time of `DensityModel.predict` on a 640×480 frame: crop, rescale, network, read-back
-    (and, for a depth model, the depth frame's heights).
+    (and, for a depth model, the depth frame's heights; where the model holds a count calibration
+    for the default part, the calibration's reading of the depth frame).
 
     The default part is the library's smallest (`config/parts`: the M3 nut, 6.35 mm), whose rescale
     makes the network's input largest: the worst case. One thread by default: on a busy 2-core machine
@@ -646,28 +705,31 @@ def bench_density_ms(
 
     Returns:
         {"density_ms": median, "density_p90_ms": 90th percentile, "density_half_turn_average": the
-        model's setting (twice the network time when on), "input_px": W×H of the network input}.
+        model's setting (twice the network time when on), "input_px": W×H of the network input,
+        "count_calibrated": whether the calibration ran}.
     """
     torch.set_num_threads(threads)
     if model is None:
         repo = Path(__file__).resolve().parents[1]
         model = load_checkpoint(repo / "models" / "density.pt")
     view = view or nominal_bin_view()
+    part_name = None
     if part_extents_m is None:
         from cell.parts import load_library
 
         library = load_library(Path(__file__).resolve().parents[1] / "config" / "parts")
-        part_extents_m = min(library.values(), key=lambda p: p.size_m).extents_m
+        smallest = min(library.values(), key=lambda p: p.size_m)
+        part_extents_m, part_name = smallest.extents_m, smallest.name
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 255, (view.intrinsics.height, view.intrinsics.width, 3), dtype=np.uint8)
     depth_m = view.floor_depth_m() - rng.uniform(0.0, 0.02, frame.shape[:2]).astype(np.float32)
     size_m = max(part_extents_m)
     for _ in range(3):
-        res = model.predict(frame, view, size_m, part_extents_m, depth_m)
+        res = model.predict(frame, view, size_m, part_extents_m, depth_m, part_name)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        res = model.predict(frame, view, size_m, part_extents_m, depth_m)
+        res = model.predict(frame, view, size_m, part_extents_m, depth_m, part_name)
         times.append((time.perf_counter() - t0) * 1000.0)
     return {
         "density_ms": float(np.median(times)),
@@ -675,4 +737,5 @@ def bench_density_ms(
         "density_half_turn_average": model.half_turn_average,
         "input_px": float(res.density.shape[0] * res.density.shape[1]),
         "threads": float(threads),
+        "count_calibrated": res.count_features is not None,
     }

@@ -40,9 +40,11 @@ class RoughGraspEstimator(Protocol):
         open_aperture_m: float,
         max_candidates: int = 5,
         part_extents_m: Sequence[float] | None = None,
+        part_name: str | None = None,
     ) -> list[RoughGrasp]:
         """Candidates best first; an empty list means the bin looks empty.
 
-        `part_extents_m`: the part's bounding box (largest first), for estimators that use its shape.
+        `part_extents_m`: the part's bounding box (largest first), for estimators that use its shape;
+        `part_name`: the library name, for estimators that hold per-part calibrations.
         """
         ...

@@ -20,6 +20,7 @@ once the gripper's body is kept off the walls: half a part size held 2.05 parts,
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -30,9 +31,12 @@ import numpy as np
 
 from cell.geometry import image_angle_to_base_yaw
 from cell.hal import RGBDFrame
+from perception.count_calibration import DepthUnusableError
 from perception.density import DensityModel, DensityResult, load_checkpoint
 from perception.rough import RoughGrasp
 from perception.views import ContainerView
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -271,9 +275,17 @@ class DensityRoughEstimator:
         open_aperture_m: float,
         max_candidates: int = 5,
         part_extents_m: Sequence[float] | None = None,
+        part_name: str | None = None,
     ) -> list[RoughGrasp]:
-        """Candidates best first; an empty list means the bin looks empty."""
-        res = self.model.predict(frame.color, view, part_size_m, part_extents_m, frame.depth_m)
+        """Candidates best first; an empty list means the bin looks empty. The model's count
+        calibration for `part_name` is applied where it holds one (it scales the density only)."""
+        try:
+            res = self.model.predict(frame.color, view, part_size_m, part_extents_m, frame.depth_m, part_name)
+        except DepthUnusableError as exc:
+            # the grasp does not need the calibrated count: a depth frame it cannot read costs the
+            # count's accuracy only, not the grab
+            log.warning("count calibration for %s skipped: %s", part_name, exc)
+            res = self.model.predict(frame.color, view, part_size_m, part_extents_m, frame.depth_m)
         self.last_result = res
         return plan_from_density(
             res,

@@ -66,6 +66,7 @@ class DepthPeakEstimator:
         open_aperture_m: float,
         max_candidates: int = 5,
         part_extents_m: Sequence[float] | None = None,
+        part_name: str | None = None,
     ) -> list[RoughGrasp]:
         mpp = view.metres_per_pixel()
         height = view.height_above_floor_m(frame.depth_m)

@@ -31,9 +31,11 @@ import torch
 
 from cell.errors import PerceptionError
 from cell.hal import Intrinsics
+from perception.count_calibration import CountFeatures, PartCalibration, count_features, fit_part_calibration
 from perception.density import (
     DENSITY_SCALE,
     NET_SIGMA_PER_SIZE,
+    RANDOM_SHAPE,
     SHAPE_FEATURES,
     TARGET_PART_PX,
     DensityModel,
@@ -332,14 +334,18 @@ BOOTSTRAP_RESAMPLES = 2000
 
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Count and density figures over scenes, with a 95 % bootstrap interval on the relative count
-    error (the scenes resampled, a fixed seed): on 30–60 scenes it spans several points."""
+    error (the scenes resampled, a fixed seed): on 30–60 scenes it spans several points.
+    `relative_count_error_network`: the same error of the network's counts before any per-part
+    count calibration (equal to the other where no part is calibrated)."""
     gt = np.array([r["count_gt"] for r in rows], float)
     pred = np.array([r["count_pred"] for r in rows], float)
     err = pred - gt
     rel = np.abs(err) / np.maximum(gt, 1.0)
     resampled = np.random.default_rng(0).choice(rel, (BOOTSTRAP_RESAMPLES, len(rel))).mean(axis=1)
+    network = np.array([r.get("count_network", r["count_pred"]) for r in rows], float)
     return {
         "scenes": len(rows),
+        "relative_count_error_network": float(np.mean(np.abs(network - gt) / np.maximum(gt, 1.0))),
         "density_mse": float(np.mean([r["mse"] for r in rows])),
         "count_mae": float(np.mean(np.abs(err))),
         "count_bias": float(np.mean(err)),
@@ -604,26 +610,42 @@ def train(
 
 
 def evaluate(
-    model: DensityModel, data_dir: Path, *, held_out: tuple[str, ...] = (), figure_path: Path | None = None
+    model: DensityModel,
+    data_dir: Path,
+    *,
+    held_out: tuple[str, ...] = (),
+    figure_path: Path | None = None,
+    depth_noise_m: float = 0.0,
+    calibrated: bool = True,
 ) -> dict[str, Any]:
     """Table I on held-out scenes: per part type density MSE, count MAE and relative count error,
     and the per-scene rows they summarise (`scenes`).
 
     Each scene goes through `DensityModel.predict` exactly as at run time (full frame, bin ROI,
-    size-normalised by the scene's part size).
+    size-normalised by the scene's part size, the part's count calibration where the model holds
+    one, unless not `calibrated`). Each row also holds the network's count before the calibration
+    (`count_network`) and the calibration's inputs for the frame (`cover`, `fill`).
+    `depth_noise_m`: Gaussian noise (σ, metres, seeded) added to each valid depth pixel, to see how
+    the calibration stands a real camera's depth.
     """
     manifest, digest = read_manifest(data_dir)
+    depth_unit_m = float(manifest.get("depth_unit_m", 1e-4))
     seen = set(model.meta.get("parts", []))
+    rng = np.random.default_rng(0)
     rows = []
     examples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     for rec in manifest["records"]:
         rgb = cv2.cvtColor(cv2.imread(str(data_dir / f"{rec['stem']}_rgb.png")), cv2.COLOR_BGR2RGB)
         dots, weights = read_counted_dots(data_dir, rec)
         view = scene_view(rec)
-        depth_m = None
-        if model.depth_input:
-            depth_m = read_depth_m(data_dir, rec, float(manifest.get("depth_unit_m", 1e-4)))
-        res = model.predict(rgb, view, rec["size_m"], rec["extents_m"], depth_m)
+        depth_m = read_depth_m(data_dir, rec, depth_unit_m)
+        if depth_noise_m > 0:
+            noise = rng.normal(0.0, depth_noise_m, depth_m.shape).astype(np.float32)
+            depth_m = np.where(depth_m > 0, depth_m + noise, 0.0).astype(np.float32)
+        res = model.predict(
+            rgb, view, rec["size_m"], rec["extents_m"], depth_m, part_name=rec["part"] if calibrated else None
+        )
+        features = res.count_features or count_features(depth_m, view, res.network_count, rec["extents_m"])
         u0, v0, u1, v1 = res.roi
         h, w = res.density.shape
         sx, sy = w / (u1 - u0), h / (v1 - v0)
@@ -638,6 +660,9 @@ def evaluate(
                 "part": rec["part"],
                 "count_gt": float(weights.sum()),
                 "count_pred": res.count,
+                "count_network": res.network_count,
+                "cover": features.cover,
+                "fill": features.fill,
                 "mse": float(np.mean(((res.density - gt) * DENSITY_SCALE)[mask] ** 2)),
             }
         )
@@ -646,11 +671,13 @@ def evaluate(
                 dots, rgb.shape[:2], NET_SIGMA_PER_SIZE * rec["part_px_at_floor"], weights
             )
             examples[rec["part"]] = (rgb, full_gt, res.frame_density(rgb.shape[:2]))
+    calibrated_parts = set(model.part_calibrations) if calibrated else set()
     per_part: dict[str, Any] = {}
     for part in sorted({r["part"] for r in rows}):
         s = summarise([r for r in rows if r["part"] == part])
         s["seen_in_training"] = part in seen
         s["held_out"] = part in held_out
+        s["calibrated"] = part in calibrated_parts
         per_part[part] = s
     unseen = [r for r in rows if r["part"] not in seen]
     seen_rows = [r for r in rows if r["part"] in seen]
@@ -658,16 +685,61 @@ def evaluate(
         "data": str(data_dir),
         "data_manifest_sha256_16": digest,
         "density_scale": DENSITY_SCALE,
+        "depth_noise_m": depth_noise_m,
+        "calibrated_parts": sorted(calibrated_parts),
         "per_part": per_part,
         "seen": summarise(seen_rows) if seen_rows else None,
         "unseen": summarise(unseen) if unseen else None,
         "unseen_parts": sorted({r["part"] for r in unseen}),
-        "scenes": rows,  # per scene (stem, part, GT and predicted count, MSE): for error analysis
+        "scenes": rows,  # per scene: GT, predicted and network counts, calibration inputs, MSE
     }
     if figure_path is not None:
         write_overlay(examples, figure_path)
         result["figure"] = str(figure_path)
     return result
+
+
+def calibrate(
+    model: DensityModel, data_dirs: Sequence[Path], *, parts: Sequence[str] = (), depth_noise_m: float = 0.0
+) -> dict[str, PartCalibration]:
+    """Fit the count calibration of each library part in `data_dirs` (or of `parts` only) on its
+    scenes there: the network's counts without any calibration against the scenes' GT counts.
+
+    Raises:
+        PerceptionError: no scenes of a requested part, or too few (`MIN_SCENES`) of one.
+    """
+    rows: list[dict[str, Any]] = []
+    sources: dict[str, list[str]] = {}
+    extents: dict[str, list[float]] = {}
+    for d in data_dirs:
+        manifest, digest = read_manifest(d)
+        for rec in manifest["records"]:
+            extents.setdefault(rec["part"], rec["extents_m"])
+        for r in evaluate(model, d, depth_noise_m=depth_noise_m, calibrated=False)["scenes"]:
+            rows.append(r)
+            if f"{d}@{digest}" not in sources.setdefault(r["part"], []):
+                sources[r["part"]].append(f"{d}@{digest}")
+    found = sorted({r["part"] for r in rows} - {RANDOM_SHAPE})
+    wanted = list(parts) or found
+    missing = [p for p in wanted if p not in found]
+    if missing:
+        raise PerceptionError(
+            f"no scenes of {', '.join(missing)} in {', '.join(map(str, data_dirs))};"
+            f" render them with `cell synth density --parts {','.join(missing)} --random-shapes 0 ...`"
+        )
+    out = {}
+    for part in wanted:
+        mine = [r for r in rows if r["part"] == part]
+        out[part] = fit_part_calibration(
+            part,
+            extents[part],
+            [CountFeatures(r["cover"], r["fill"]) for r in mine],
+            [r["count_network"] for r in mine],
+            [r["count_gt"] for r in mine],
+            data=sources[part],
+            depth_noise_m=depth_noise_m,
+        )
+    return out
 
 
 def write_overlay(examples: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], path: Path) -> None:

@@ -72,10 +72,13 @@ class ContainerView:
             depth = (self.floor_z_m - origin[2]) / ray_z
         return np.where(ray_z < 0, depth, 0.0).astype(np.float32)
 
-    def height_above_floor_m(self, depth_m: np.ndarray) -> np.ndarray:
-        """float32 H×W height of each observed point above the floor (0 where depth is invalid)."""
+    def height_above_floor_m(self, depth_m: np.ndarray, origin_px: tuple[int, int] = (0, 0)) -> np.ndarray:
+        """float32 H×W height of each observed point above the floor (0 where depth is invalid).
+
+        `depth_m` is the depth frame, or a crop of it whose top left pixel is `origin_px` (u, v)."""
         intr = self.intrinsics
-        u, v = np.meshgrid(np.arange(intr.width, dtype=float), np.arange(intr.height, dtype=float))
+        h, w = depth_m.shape
+        u, v = np.meshgrid(np.arange(w, dtype=float) + origin_px[0], np.arange(h, dtype=float) + origin_px[1])
         x = (u - intr.cx) / intr.fx * depth_m
         y = (v - intr.cy) / intr.fy * depth_m
         rot, origin = self.t_base_cam[:3, :3], self.t_base_cam[:3, 3]

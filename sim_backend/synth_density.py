@@ -57,7 +57,7 @@ from cell.parts import (
     round_outline_radius,
 )
 from cell.workers import exit_with_parent
-from perception.density import SIGMA_PER_SIZE, splat_gaussians
+from perception.density import RANDOM_SHAPE, SIGMA_PER_SIZE, splat_gaussians
 from sim_backend.mjcf_parts import COLLISION_ONLY_GROUP, part_assets, part_body, physical_part_dynamics
 from sim_backend.scene import part_frame_extents_m
 
@@ -67,7 +67,6 @@ COUNTED_FRACTION_RAMP = (0.25, 0.75)
 """A part counts 0 when at most 25 % of its own silhouette is visible, 1 from 75 %, linearly between."""
 HIDDEN_GEOM_GROUP = 5
 DEPTH_UNIT_M = 1e-4
-RANDOM_SHAPE = "random_shape"
 HOLED_FRACTION = 0.5
 """Share of the round and hexagonal random shapes (plates, discs, hex prisms) drawn with a hole."""
 RANDOM_FAMILIES = ("box", "cylinder", "capsule", "sphere", "hex", "plate", "L", "cross", "dumbbell", "headed")

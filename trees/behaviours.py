@@ -285,6 +285,7 @@ class EstimateRoughGrasp(CellBehaviour):
                 part_size_m=ctx.part.size_m,
                 open_aperture_m=ctx.cell.gripper.max_aperture_m,
                 part_extents_m=ctx.part.extents_m,
+                part_name=ctx.part.name,
             )
         except CellError as exc:
             return self.fail(str(exc))

@@ -1,4 +1,5 @@
-"""`cell synth density`, `cell train density`, `cell eval density`: the rough stage's density model."""
+"""`cell synth density`, `cell train density`, `cell calibrate density`, `cell eval density`: the rough
+stage's density model."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from typing import Annotated
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from cell.cli import console, eval_app, synth_app, train_app
+from cell.cli import calibrate_app, console, eval_app, synth_app, train_app
 from cell.config import LoadedConfig, load_config
 from cell.errors import ConfigError
 from cell.parts import PartSpec, load_library
@@ -262,6 +263,12 @@ def eval_density(
         bool,
         typer.Option(help="average each prediction with the image's turned by 180° (task.density_half_turn)"),
     ] = False,
+    calibrated: Annotated[
+        bool, typer.Option(help="apply the model's per-part count calibrations (`cell calibrate density`)")
+    ] = True,
+    depth_noise_m: Annotated[
+        float, typer.Option(min=0.0, max=0.01, help="Gaussian noise σ (m) added to the scenes' depth frames")
+    ] = 0.0,
 ) -> None:
     """Table I: per part type density MSE, count MAE and relative count error on held-out scenes."""
     import torch
@@ -271,7 +278,14 @@ def eval_density(
 
     torch.set_num_threads(threads)
     dm = load_checkpoint(model, half_turn_average=half_turn)
-    result = evaluate(dm, data, held_out=tuple(dm.meta.get("held_out", HELD_OUT_PARTS)), figure_path=figure)
+    result = evaluate(
+        dm,
+        data,
+        held_out=tuple(dm.meta.get("held_out", HELD_OUT_PARTS)),
+        figure_path=figure,
+        depth_noise_m=depth_noise_m,
+        calibrated=calibrated,
+    )
     result["model"] = str(model)
     result["bench"] = bench_density_ms(dm, threads=threads)
     if as_json:
@@ -279,18 +293,67 @@ def eval_density(
         return
     for part, s in result["per_part"].items():
         tag = "seen" if s["seen_in_training"] else "UNSEEN"
+        network = 100 * s["relative_count_error_network"]
+        cal = f"  calibrated (network alone {network:.1f} %)" if s["calibrated"] else ""
         console.print(
             f"{part:14s} {tag:6s} n={s['scenes']:2d}  MSE {s['density_mse']:.4f}  MAE {s['count_mae']:6.1f}"
-            f"  rel {100 * s['relative_count_error']:5.1f} %  bias {s['count_bias']:+6.1f}"
+            f"  rel {100 * s['relative_count_error']:5.1f} %  bias {s['count_bias']:+6.1f}{cal}",
+            soft_wrap=True,
         )
     for group in ("seen", "unseen"):
         if (s := result[group]) is not None:
             lo, hi = s["relative_count_error_ci95"]
             console.print(
                 f"{'all ' + group:21s} n={s['scenes']:2d}  rel {100 * s['relative_count_error']:5.1f} %"
-                f"  (95 % bootstrap interval {100 * lo:.1f}–{100 * hi:.1f} %)"
+                f"  (95 % bootstrap interval {100 * lo:.1f}–{100 * hi:.1f} %;"
+                f" network alone {100 * s['relative_count_error_network']:.1f} %)",
+                soft_wrap=True,
             )
     console.print(f"figure: {figure}; density_ms {result['bench']['density_ms']:.1f}")
+
+
+@calibrate_app.command("density")
+def calibrate_density(
+    data: Annotated[
+        list[Path],
+        typer.Option(
+            help="scenes of the part(s) from `cell synth density --parts P --random-shapes 0`; repeatable"
+        ),
+    ],
+    model: Annotated[Path, typer.Option(help="checkpoint to calibrate")] = DEFAULT_MODEL,
+    out: Annotated[Path | None, typer.Option(help="checkpoint to write; default: --model, in place")] = None,
+    parts: Annotated[str, typer.Option(help="comma-separated parts; default: every part in --data")] = "",
+    depth_noise_m: Annotated[
+        float,
+        typer.Option(
+            min=0.0, max=0.01, help="Gaussian noise σ (m) added to the rendered depth: the cell camera's own"
+        ),
+    ] = 0.0,
+    threads: Annotated[int, typer.Option(min=1, help="torch CPU threads")] = 1,
+    as_json: Annotated[bool, typer.Option("--json", help="print the calibrations as JSON on stdout")] = False,
+) -> None:
+    """Fit each part's count calibration from the depth frame (docs/density.md, *Count calibration
+    per part*) and store it in the checkpoint; the network's weights are not changed."""
+    import torch
+
+    from perception.density import load_checkpoint, write_part_calibrations
+    from perception.train_density import calibrate
+
+    torch.set_num_threads(threads)
+    dm = load_checkpoint(model)
+    wanted = [p.strip() for p in parts.split(",") if p.strip()]
+    calibrations = calibrate(dm, data, parts=wanted, depth_noise_m=depth_noise_m)
+    target = out or model
+    write_part_calibrations(model, target, calibrations)
+    if as_json:
+        typer.echo(json.dumps({p: c.to_meta() for p, c in calibrations.items()}, indent=1))
+        return
+    for part, c in calibrations.items():
+        console.print(
+            f"{part:14s} n={c.scenes:3d}  network alone {100 * c.error_before:5.1f} %"
+            f"  calibrated {100 * c.error_after_loo:5.1f} % (leave-one-out)"
+        )
+    console.print(f"written: {target}")
 
 
 def run_rough_grabs(
@@ -379,6 +442,7 @@ def run_rough_grabs(
                 open_aperture_m=g.max_aperture_m,
                 max_candidates=per_pile,
                 part_extents_m=spec.extents_m,
+                part_name=part,
             )
             last = getattr(est, "last_result", None)
             predicted = last.count if last is not None else float("nan")
