@@ -17,7 +17,7 @@ import torch
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from cell.errors import CheckpointError, PerceptionError
-from cell.hal import Intrinsics, RGBDFrame
+from cell.hal import RGBDFrame
 from cell.parts import load_library
 from perception.count_calibration import (
     MIN_SCENES,
@@ -36,22 +36,8 @@ MODEL = REPO / "models" / "density.pt"
 NUT_EXTENTS_M = (0.009, 0.0078, 0.004)
 
 
-def _top_view() -> ContainerView:
-    """A camera 0.36 m straight above a 0.13 × 0.10 m bin: depth = 0.36 m − height."""
-    t = np.eye(4)
-    t[:3, :3] = np.diag([1.0, -1.0, -1.0])
-    t[:3, 3] = [0.0, 0.0, 0.36]
-    return ContainerView(
-        intrinsics=Intrinsics(640, 480, 615.0, 615.0, 320.0, 240.0),
-        t_base_cam=t,
-        floor_center_m=(0.0, 0.0, 0.0),
-        inner_size_m=(0.13, 0.10),
-        wall_height_m=0.06,
-    )
-
-
-def test_cover_is_the_covered_share_of_the_floor_and_ignores_a_floor_offset() -> None:
-    view = _top_view()
+def test_cover_is_the_covered_share_of_the_floor_and_ignores_a_floor_offset(top_view: ContainerView) -> None:
+    view = top_view
     region = view.region_mask()
     depth = view.floor_depth_m()
     covered = region & (np.arange(640)[None, :] < 300)  # parts 5 mm high over the left of the floor
@@ -136,6 +122,11 @@ def test_calibrate_command_stores_the_correction_and_eval_applies_it(
 
     def squared_relative_error(rows: list[dict]) -> float:
         return float(np.mean([((r["count_pred"] - r["count_gt"]) / r["count_gt"]) ** 2 for r in rows]))
+
+    noisy = evaluate(cal, nut_scenes, depth_noise_m=0.003)["scenes"]  # the noise reaches the depth only
+    clean_network = [r["count_network"] for r in result["scenes"]]
+    assert [r["count_network"] for r in noisy] == pytest.approx(clean_network)
+    assert any(abs(a["cover"] - b["cover"]) > 1e-3 for a, b in zip(noisy, result["scenes"], strict=True))
 
     # the fit's own scenes: least squares can only do better than no correction
     assert squared_relative_error(result["scenes"]) < squared_relative_error(raw["scenes"])

@@ -16,7 +16,7 @@ import torch
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from cell.errors import CheckpointError, ConfigError, PerceptionError
-from cell.hal import Intrinsics, RGBDFrame
+from cell.hal import RGBDFrame
 from cell.parts import load_library
 from perception.density import (
     DENSITY_SCALE,
@@ -50,20 +50,6 @@ from perception.views import ContainerView
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _top_view(height_m: float = 0.36) -> ContainerView:
-    """The cell's bin camera looking straight down at a 0.13 × 0.10 m bin centred at the origin."""
-    t = np.eye(4)
-    t[:3, :3] = np.diag([1.0, -1.0, -1.0])
-    t[:3, 3] = [0.0, 0.0, height_m]
-    return ContainerView(
-        intrinsics=Intrinsics(640, 480, 615.0, 615.0, 320.0, 240.0),
-        t_base_cam=t,
-        floor_center_m=(0.0, 0.0, 0.0),
-        inner_size_m=(0.13, 0.10),
-        wall_height_m=0.06,
-    )
-
-
 def _tiny_settings():
     """The settings `tiny_set` is rendered with (also what resuming it must repeat)."""
     from sim_backend.synth_density import SynthSettings
@@ -93,8 +79,8 @@ def test_gaussians_integrate_to_the_count() -> None:
     assert np.min(np.hypot(dots[:, 0] - u, dots[:, 1] - v)) < 1.5
 
 
-def test_size_scale_makes_the_part_target_px() -> None:
-    view = _top_view()
+def test_size_scale_makes_the_part_target_px(top_view: ContainerView) -> None:
+    view = top_view
     part_px = 0.009 * 615.0 / 0.36
     assert size_scale(0.009, view) == pytest.approx(TARGET_PART_PX / part_px)
     assert size_scale(0.018, view) == pytest.approx(size_scale(0.009, view) / 2)
@@ -383,10 +369,10 @@ def test_depth_input_grown_onto_an_rgb_network_starts_silent_and_can_learn() -> 
         new(x, f)
 
 
-def test_depth_frame_becomes_heights_in_part_sizes() -> None:
+def test_depth_frame_becomes_heights_in_part_sizes(top_view: ContainerView) -> None:
     """`DensityModel.predict` on a depth model: the floor reads 0, a plateau 4 mm up reads 4 mm /
     part size where it is seen, and a frame without depth is refused naming it."""
-    view = _top_view()
+    view = top_view
     torch.manual_seed(0)
     model = DensityModel(DensityUNet(base=4, shape_inputs=2, depth_input=True), {})
     seen: list[np.ndarray] = []
@@ -503,8 +489,8 @@ def _blob_result(
     return DensityResult(density=dens, count=float(dens.sum()), roi=(u0, v0, u1, v1), scale=scale)
 
 
-def test_rough_grasp_goes_to_the_pile_and_keeps_off_the_walls() -> None:
-    view = _top_view()
+def test_rough_grasp_goes_to_the_pile_and_keeps_off_the_walls(top_view: ContainerView) -> None:
+    view = top_view
     res = _blob_result(view, [(0.02, -0.01), (-0.05, 0.04)], [6.0, 9.0])  # the bigger pile is in a corner
     depth = np.full((480, 640), 0.36, np.float32)
     grasps = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036, max_candidates=3)
@@ -526,12 +512,12 @@ def test_rough_grasp_goes_to_the_pile_and_keeps_off_the_walls() -> None:
     assert all(math.hypot(g.x_m + 0.05, g.y_m - 0.04) > 0.005 for g in grasps)
 
 
-def test_rough_grasp_keeps_the_gripper_body_off_the_walls() -> None:
+def test_rough_grasp_keeps_the_gripper_body_off_the_walls(top_view: ContainerView) -> None:
     """A pile against a wall: the fingers alone would fit closing along the wall, but the body above
     them (48 × 24 mm) would hit it, so the grasp point keeps the body's half width off the wall."""
     from perception.rough_density import FootprintSettings
 
-    view = _top_view()
+    view = top_view
     res = _blob_result(view, [(0.0, 0.041)], [8.0])  # 9 mm from the +y wall
     depth = np.full((480, 640), 0.36, np.float32)
     fingers = FootprintSettings(body_length_m=0.0, body_width_m=0.0)
@@ -543,10 +529,12 @@ def test_rough_grasp_keeps_the_gripper_body_off_the_walls() -> None:
     assert g.y_m + s_ * (0.018 + 0.002 + 0.004) + c * (0.012 + 0.004) <= 0.05 + 1e-3
 
 
-def test_rough_grasp_descends_into_a_heap_but_not_onto_parts_under_the_fingers() -> None:
+def test_rough_grasp_descends_into_a_heap_but_not_onto_parts_under_the_fingers(
+    top_view: ContainerView,
+) -> None:
     from perception.rough_density import FootprintSettings
 
-    view = _top_view()
+    view = top_view
     res = _blob_result(view, [(0.0, 0.0)], [12.0])
     depth = np.full((480, 640), 0.36 - 0.025, np.float32)  # a 25 mm high heap everywhere
     g = plan_from_density(res, depth, view, part_size_m=0.009, open_aperture_m=0.036)[0]
@@ -562,14 +550,14 @@ def test_rough_grasp_descends_into_a_heap_but_not_onto_parts_under_the_fingers()
     assert g.tip_z_m == pytest.approx(0.025 - 0.7 * 0.009, abs=1e-3)
 
 
-def test_empty_bin_gives_no_candidates() -> None:
-    view = _top_view()
+def test_empty_bin_gives_no_candidates(top_view: ContainerView) -> None:
+    view = top_view
     res = _blob_result(view, [], [])
     assert plan_from_density(res, None, view, part_size_m=0.009, open_aperture_m=0.036) == []
 
 
-def test_estimator_on_a_frame_and_the_benchmark() -> None:
-    view = _top_view()
+def test_estimator_on_a_frame_and_the_benchmark(top_view: ContainerView) -> None:
+    view = top_view
     model = DensityModel(DensityUNet(base=4), {"parts": []})
     rng = np.random.default_rng(0)
     frame = RGBDFrame(
