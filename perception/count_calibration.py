@@ -118,8 +118,9 @@ class PartCalibration:
     """The same with the correction, each scene's correction fit on the other scenes."""
     data: tuple[str, ...] = ()
     """The calibration folders and their manifest hashes ("DIR@HASH")."""
-    depth_noise_m: float = 0.0
-    """The Gaussian noise added to the rendered depth when fitting: the camera's, ideally."""
+    depth_noise_m: tuple[float, ...] = (0.0,)
+    """The Gaussian noise σ added to the rendered depth when fitting, the camera's ideally; with
+    several, each scene was read at each."""
 
     def factor(self, features: CountFeatures) -> float:
         return float(np.clip(1.0 + features.vector() @ np.asarray(self.coefficients), *FACTOR_BOUNDS))
@@ -155,7 +156,7 @@ class PartCalibration:
             error_before=float(d["error_before"]),
             error_after_loo=float(d["error_after_loo"]),
             data=tuple(d.get("data", ())),
-            depth_noise_m=float(d.get("depth_noise_m", 0.0)),
+            depth_noise_m=tuple(float(v) for v in np.atleast_1d(d.get("depth_noise_m", 0.0))),
         )
 
 
@@ -179,9 +180,13 @@ def fit_part_calibration(
     count_pred: Sequence[float],
     count_gt: Sequence[float],
     data: Sequence[str] = (),
-    depth_noise_m: float = 0.0,
+    depth_noise_m: Sequence[float] = (0.0,),
+    scene_ids: Sequence[str] | None = None,
 ) -> PartCalibration:
     """Fit one part's correction on its calibration scenes (the network's uncalibrated counts).
+
+    `scene_ids`: which scene each row is, where a scene gives several rows (read at several depth
+    noises); the leave-one-out error then leaves a whole scene out. Default: one row per scene.
 
     Raises:
         PerceptionError: fewer than `MIN_SCENES` usable scenes (ground-truth count ≥ 1).
@@ -189,25 +194,28 @@ def fit_part_calibration(
     pred = np.asarray(count_pred, float)
     gt = np.asarray(count_gt, float)
     x = np.array([f.vector() for f in features]).reshape(-1, len(FEATURES))
+    ids = np.asarray(scene_ids if scene_ids is not None else np.arange(len(pred)).astype(str))
     ok = (gt >= 1.0) & (pred > 0)
-    if int(ok.sum()) < MIN_SCENES:
+    x, pred, gt, ids = x[ok], pred[ok], gt[ok], ids[ok]
+    scenes = list(dict.fromkeys(ids.tolist()))
+    if len(scenes) < MIN_SCENES:
         raise PerceptionError(
-            f"'{part}': {int(ok.sum())} usable calibration scenes, at least {MIN_SCENES} needed;"
+            f"'{part}': {len(scenes)} usable calibration scenes, at least {MIN_SCENES} needed;"
             f" {MAKE_ONE.replace('PART', part)}"
         )
-    x, pred, gt = x[ok], pred[ok], gt[ok]
     b = _solve(x, pred, gt)
     loo = []  # each scene's error with the correction fit on the other scenes
-    for i in range(len(gt)):
-        b_other = _solve(np.delete(x, i, 0), np.delete(pred, i), np.delete(gt, i))
-        loo.append(_errors(x[i : i + 1], pred[i : i + 1], gt[i : i + 1], b_other)[0])
+    for scene in scenes:
+        out = ids == scene
+        b_other = _solve(x[~out], pred[~out], gt[~out])
+        loo.extend(_errors(x[out], pred[out], gt[out], b_other))
     e = sorted((float(v) for v in extents_m), reverse=True)
     return PartCalibration(
         coefficients=(float(b[0]), float(b[1]), float(b[2])),
         extents_m=(e[0], e[1], e[2]),
-        scenes=len(gt),
+        scenes=len(scenes),
         error_before=float(np.mean(np.abs(pred - gt) / gt)),
         error_after_loo=float(np.mean(loo)),
         data=tuple(data),
-        depth_noise_m=depth_noise_m,
+        depth_noise_m=tuple(float(v) for v in depth_noise_m),
     )

@@ -700,10 +700,15 @@ def evaluate(
 
 
 def calibrate(
-    model: DensityModel, data_dirs: Sequence[Path], *, parts: Sequence[str] = (), depth_noise_m: float = 0.0
+    model: DensityModel,
+    data_dirs: Sequence[Path],
+    *,
+    parts: Sequence[str] = (),
+    depth_noise_m: Sequence[float] = (0.0,),
 ) -> dict[str, PartCalibration]:
     """Fit the count calibration of each library part in `data_dirs` (or of `parts` only) on its
     scenes there: the network's counts without any calibration against the scenes' GT counts.
+    Each scene is read once per `depth_noise_m` level (Gaussian σ added to its depth, metres).
 
     Raises:
         PerceptionError: no scenes of a requested part, or too few (`MIN_SCENES`) of one.
@@ -715,10 +720,11 @@ def calibrate(
         manifest, digest = read_manifest(d)
         for rec in manifest["records"]:
             extents.setdefault(rec["part"], rec["extents_m"])
-        for r in evaluate(model, d, depth_noise_m=depth_noise_m, calibrated=False)["scenes"]:
-            rows.append(r)
-            if f"{d}@{digest}" not in sources.setdefault(r["part"], []):
-                sources[r["part"]].append(f"{d}@{digest}")
+        for noise_m in depth_noise_m:
+            for r in evaluate(model, d, depth_noise_m=noise_m, calibrated=False)["scenes"]:
+                rows.append({**r, "scene_id": f"{d}/{r['stem']}"})
+                if f"{d}@{digest}" not in sources.setdefault(r["part"], []):
+                    sources[r["part"]].append(f"{d}@{digest}")
     found = sorted({r["part"] for r in rows} - {RANDOM_SHAPE})
     wanted = list(parts) or found
     missing = [p for p in wanted if p not in found]
@@ -738,6 +744,7 @@ def calibrate(
             [r["count_gt"] for r in mine],
             data=sources[part],
             depth_noise_m=depth_noise_m,
+            scene_ids=[r["scene_id"] for r in mine],
         )
     return out
 

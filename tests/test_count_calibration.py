@@ -140,6 +140,12 @@ def test_calibrate_command_stores_the_correction_and_eval_applies_it(
         cal.predict(rgb, view, 0.012, (0.012, 0.0078, 0.004), view.floor_depth_m(), part_name="m5_nut")
     with pytest.raises(PerceptionError, match="cell synth density --parts m6_washer"):
         calibrate(cal, [nut_scenes], parts=["m6_washer"])
+    # over several depth noises: each scene read at each, still counted (and left out) as one scene
+    mixed = calibrate(cal, [nut_scenes], depth_noise_m=(0.0, 0.003))["m5_nut"]
+    assert mixed.scenes == MIN_SCENES and mixed.depth_noise_m == (0.0, 0.003)
+    assert mixed.coefficients != correction.coefficients
+    bad = subprocess.run([*cmd[:-1], "--depth-noise-m", "0.5"], capture_output=True, text=True, cwd=REPO)
+    assert bad.returncode == 2 and "0–0.01 m" in bad.stderr
 
     # in the cell: applied to the rough stage's estimate, and a depth frame it cannot read costs
     # the calibration only, not the grasp

@@ -324,11 +324,12 @@ def calibrate_density(
     out: Annotated[Path | None, typer.Option(help="checkpoint to write; default: --model, in place")] = None,
     parts: Annotated[str, typer.Option(help="comma-separated parts; default: every part in --data")] = "",
     depth_noise_m: Annotated[
-        float,
+        list[float] | None,
         typer.Option(
-            min=0.0, max=0.01, help="Gaussian noise σ (m) added to the rendered depth: the cell camera's own"
+            help="Gaussian noise σ (m, 0–0.01) added to the rendered depth, the camera's own; repeat it"
+            " to calibrate over several (each scene is read at each). Default: 0"
         ),
-    ] = 0.0,
+    ] = None,
     threads: Annotated[int, typer.Option(min=1, help="torch CPU threads")] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="print the calibrations as JSON on stdout")] = False,
 ) -> None:
@@ -339,10 +340,13 @@ def calibrate_density(
     from perception.density import load_checkpoint, write_part_calibrations
     from perception.train_density import calibrate
 
+    noise_m = depth_noise_m or [0.0]
+    if bad := [v for v in noise_m if not 0.0 <= v <= 0.01]:
+        raise ConfigError(f"--depth-noise-m {bad}: each must be 0–0.01 m (e.g. 0.001 for 1 mm)")
     torch.set_num_threads(threads)
     dm = load_checkpoint(model)
     wanted = [p.strip() for p in parts.split(",") if p.strip()]
-    calibrations = calibrate(dm, data, parts=wanted, depth_noise_m=depth_noise_m)
+    calibrations = calibrate(dm, data, parts=wanted, depth_noise_m=noise_m)
     target = out or model
     write_part_calibrations(model, target, calibrations)
     if as_json:
