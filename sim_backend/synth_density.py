@@ -231,6 +231,10 @@ class SynthSettings:
     count_range: tuple[int, int] = (100, 300)
     nominal: NominalCell = field(default_factory=NominalCell)
     settle_s: float = 1.0
+    frozen_fraction: float = 0.0
+    """Share of scenes settled with `mjcf_parts`' heavy part damping instead of physical values
+    (`use_physical_part_dynamics`): parts freeze mid-fall, leaning and on edge, as in the sim cell's
+    bin. Not for training; a count calibration fit on both kinds of pile holds on both."""
 
 
 def use_physical_part_dynamics(model: mujoco.MjModel, data: mujoco.MjData, body_ids: np.ndarray) -> None:
@@ -603,7 +607,12 @@ class SceneWriter:
         body_ids = np.array(
             [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"p{i}") for i in range(count)]
         )
-        use_physical_part_dynamics(model, data, body_ids)
+        # its own stream, so a folder without frozen piles renders as before
+        frozen = st.frozen_fraction > 0 and np.random.default_rng([scene_seed(seed, index), 1]).random() < (
+            st.frozen_fraction
+        )
+        if not frozen:
+            use_physical_part_dynamics(model, data, body_ids)
         # PGS at 4 ms with a loose sleep tolerance: only plausible resting poses are needed here
         # (not grasp physics), and it settles a 300-part drop ~5× faster than CG/Newton at 2 ms.
         for step in range(int(st.settle_s / model.opt.timestep)):
@@ -660,6 +669,7 @@ class SceneWriter:
             "count_total": count,
             "count_in_bin": int(in_bin.sum()),
             "count_visible": float(weight.sum()),
+            "pile": "frozen" if frozen else "settled",
             "part_px_at_floor": size_px,
             "sigma_px": SIGMA_PER_SIZE * size_px,
             "intrinsics": {
@@ -758,6 +768,7 @@ def _generator_record(seed: int, settings: SynthSettings) -> dict:
         "count_range": list(settings.count_range),
         "nominal": dataclasses.asdict(settings.nominal),
         "settle_s": settings.settle_s,
+        "frozen_fraction": settings.frozen_fraction,
     }
     return json.loads(json.dumps(record))
 
@@ -780,6 +791,8 @@ def _check_same_settings(out_dir: Path, seed: int, settings: SynthSettings) -> N
         old = {k: manifest[k] for k in new if k in manifest}
     else:
         old = {}
+    if old:
+        old.setdefault("frozen_fraction", 0.0)  # folders from before the option have none
     differ = sorted(k for k in old if old[k] != new.get(k))
     if differ:
         was = ", ".join(f"{k} {old[k]} (now {new[k]})" for k in differ)

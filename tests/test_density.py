@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -793,7 +794,42 @@ def test_resuming_with_other_settings_is_refused(tiny_set: Path, tmp_path: Path)
     (folder / "generator.json").unlink()  # a folder rendered before that file: its manifest is read
     with pytest.raises(ConfigError, match=r"seed 7 \(now 8\)"):
         generate(folder, 3, 8, same, library, workers=1)
+    with pytest.raises(ConfigError, match=r"frozen_fraction 0.0 \(now 0.5\)"):
+        generate(folder, 3, 7, dataclasses.replace(same, frozen_fraction=0.5), library, workers=1)
     records = generate(folder, 3, 7, same, library, workers=1)
     assert len(records) == 3
     assert {p.name: p.stat().st_mtime_ns for p in folder.glob("scene_*")} == before
     assert json.loads((folder / "generator.json").read_text())["count_range"] == [100, 110]
+
+
+def test_frozen_piles_stand_taller_and_leave_settled_scenes_as_they_were(tmp_path: Path) -> None:
+    """`--frozen-fraction`: the chosen scenes keep the cell bin's heavy damping, so washers freeze
+    leaning and on edge (a taller pile); the other scenes render exactly as without the option."""
+    from sim_backend.synth_density import SynthSettings, generate
+
+    library = load_library(REPO / "config" / "parts")
+    base = SynthSettings(parts=("m6_washer",), random_fraction=0.0, count_range=(40, 40), settle_s=0.5)
+    runs = {f: tmp_path / str(f) for f in (0.0, 1.0, 0.5)}
+    records = {
+        f: generate(d, 3, 3, dataclasses.replace(base, frozen_fraction=f), library, workers=1)
+        for f, d in runs.items()
+    }
+
+    def mean_height_mm(folder: Path, rec: dict) -> float:
+        view = scene_view(rec)
+        depth = cv2.imread(str(folder / f"{rec['stem']}_depth.png"), cv2.IMREAD_UNCHANGED) * 1e-4
+        h = view.height_above_floor_m(depth.astype(np.float32))[view.region_mask()]
+        return float(h[h > 0.0005].mean() * 1000)
+
+    assert [r["pile"] for r in records[0.0]] == ["settled"] * 3
+    assert [r["pile"] for r in records[1.0]] == ["frozen"] * 3
+    settled = np.mean([mean_height_mm(runs[0.0], r) for r in records[0.0]])
+    frozen = np.mean([mean_height_mm(runs[1.0], r) for r in records[1.0]])
+    assert frozen > settled + 0.5, (frozen, settled)
+    mixed = [r["pile"] for r in records[0.5]]
+    assert "settled" in mixed and "frozen" in mixed
+    for r0, r in zip(records[0.0], records[0.5], strict=True):
+        same = (runs[0.0] / f"{r0['stem']}_rgb.png").read_bytes() == (
+            runs[0.5] / f"{r['stem']}_rgb.png"
+        ).read_bytes()
+        assert same == (r["pile"] == "settled")

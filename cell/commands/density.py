@@ -63,6 +63,15 @@ def synth_density(
     ] = "",
     min_parts: Annotated[int, typer.Option(min=1, help="fewest parts dropped into one scene")] = 100,
     max_parts: Annotated[int, typer.Option(min=1, help="most parts dropped into one scene")] = 300,
+    frozen_fraction: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            help="share of scenes whose parts freeze mid-fall (heavy damping, as the sim cell's bin):"
+            " for count calibrations, not training",
+        ),
+    ] = 0.0,
     workers: Annotated[int, typer.Option(min=1, max=2, help="worker processes (at most 2)")] = 2,
     config: Annotated[Path, typer.Option(help="cell config (bin, bin camera, part library)")] = Path(
         "config/sim.yaml"
@@ -106,6 +115,7 @@ def synth_density(
         random_families=families,
         count_range=(min_parts, max_parts),
         nominal=nominal,
+        frozen_fraction=frozen_fraction,
     )
     with _progress() as bar:
         task = bar.add_task("rendering scenes", total=scenes)
