@@ -45,7 +45,7 @@ FACTOR_BOUNDS = (0.5, 1.5)
 """The correction factor is clipped to this range, so a frame far outside the calibration's cannot
 turn the count upside down."""
 RIDGE = 1e-3
-FEATURES = ("one", "cover", "fill")
+FEATURES = ("one", "cover", "fill", "thickness")
 MAKE_ONE = (
     "calibrate it: `cell synth density --out data/cal_PART --parts PART --random-shapes 0 --scenes 30"
     " --seed 100` then `cell calibrate density --model MODEL --data data/cal_PART`"
@@ -60,9 +60,10 @@ class DepthUnusableError(PerceptionError):
 class CountFeatures:
     cover: float
     fill: float
+    thickness: float = 0.0
 
     def vector(self) -> np.ndarray:
-        return np.array([1.0, self.cover, self.fill])
+        return np.array([1.0, self.cover, self.fill, self.thickness])
 
 
 def count_features(
@@ -96,19 +97,22 @@ def count_features(
     total = cv2.boxFilter(heights, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
     smooth = total / np.maximum(weight, 1.0)  # the mean over the valid floor pixels around each
     floor_heights = smooth[valid]
-    reference = float(np.percentile(floor_heights, FLOOR_PERCENTILE))
-    cover = float(np.mean(floor_heights - reference > COVER_HEIGHT_M))
+    above = floor_heights - float(np.percentile(floor_heights, FLOOR_PERCENTILE))
+    covered = above > COVER_HEIGHT_M
     e = sorted((float(v) for v in part_extents_m), reverse=True)
-    fill = float(count) * e[0] * e[1] / (view.inner_size_m[0] * view.inner_size_m[1])
-    return CountFeatures(cover=cover, fill=fill)
+    return CountFeatures(
+        cover=float(np.mean(covered)),
+        fill=float(count) * e[0] * e[1] / (view.inner_size_m[0] * view.inner_size_m[1]),
+        thickness=float(above[covered].mean() / e[2]) if covered.any() else 0.0,
+    )
 
 
 @dataclass(frozen=True)
 class PartCalibration:
     """One part type's count correction (module docstring), as stored in a density checkpoint."""
 
-    coefficients: tuple[float, float, float]
-    """b for (1, cover, fill)."""
+    coefficients: tuple[float, ...]
+    """b for `FEATURES`: (1, cover, fill, thickness)."""
     extents_m: tuple[float, float, float]
     """The part's bounding box when calibrated: a part edited since is refused (`check_part`)."""
     scenes: int
@@ -211,7 +215,7 @@ def fit_part_calibration(
         loo.extend(_errors(x[out], pred[out], gt[out], b_other))
     e = sorted((float(v) for v in extents_m), reverse=True)
     return PartCalibration(
-        coefficients=(float(b[0]), float(b[1]), float(b[2])),
+        coefficients=tuple(float(v) for v in b),
         extents_m=(e[0], e[1], e[2]),
         scenes=len(scenes),
         error_before=float(np.mean(np.abs(pred - gt) / gt)),

@@ -32,6 +32,7 @@ from torch import nn
 
 from cell.errors import CheckpointError, PerceptionError
 from cell.geometry import project_points
+from perception.count_calibration import FEATURES as CALIBRATION_FEATURES
 from perception.count_calibration import CountFeatures, PartCalibration, count_features
 from perception.views import ContainerView
 
@@ -446,10 +447,19 @@ class DensityModel:
         and bfloat16 inference*), else float32."""
         self._infer = fold_batchnorm(self.net).to(dtype=dtype, memory_format=torch.channels_last)  # what runs
         self.meta = meta
-        self.part_calibrations = {
-            part: PartCalibration.from_meta(d) for part, d in meta.get("part_count_calibration", {}).items()
-        }
+        self.part_calibrations: dict[str, PartCalibration] = {}
         """Per-part count corrections (`cell calibrate density`), by part name."""
+        for part, d in meta.get("part_count_calibration", {}).items():
+            if "features" in d and list(d["features"]) != list(CALIBRATION_FEATURES):
+                log.warning(
+                    "the count calibration for %s reads %s, this code %s: not applied; make it again with"
+                    " `cell calibrate density`",
+                    part,
+                    d.get("features"),
+                    CALIBRATION_FEATURES,
+                )
+                continue
+            self.part_calibrations[part] = PartCalibration.from_meta(d)
         self.device = device
         self.half_turn_average = half_turn_average
         """Average each prediction with that of the image turned by 180° (a second pass): the

@@ -624,7 +624,7 @@ def evaluate(
     Each scene goes through `DensityModel.predict` exactly as at run time (full frame, bin ROI,
     size-normalised by the scene's part size, the part's count calibration where the model holds
     one, unless not `calibrated`). Each row also holds the network's count before the calibration
-    (`count_network`) and the calibration's inputs for the frame (`cover`, `fill`).
+    (`count_network`) and the calibration's inputs for the frame (`cover`, `fill`, `thickness`).
     `depth_noise_m`: Gaussian noise (σ, metres, seeded) added to each valid depth pixel, to see how
     the calibration stands a real camera's depth.
     """
@@ -663,6 +663,7 @@ def evaluate(
                 "count_network": res.network_count,
                 "cover": features.cover,
                 "fill": features.fill,
+                "thickness": features.thickness,
                 "mse": float(np.mean(((res.density - gt) * DENSITY_SCALE)[mask] ** 2)),
             }
         )
@@ -739,7 +740,7 @@ def calibrate(
         out[part] = fit_part_calibration(
             part,
             extents[part],
-            [CountFeatures(r["cover"], r["fill"]) for r in mine],
+            [CountFeatures(r["cover"], r["fill"], r["thickness"]) for r in mine],
             [r["count_network"] for r in mine],
             [r["count_gt"] for r in mine],
             data=sources[part],

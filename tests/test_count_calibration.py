@@ -46,6 +46,7 @@ def test_cover_is_the_covered_share_of_the_floor_and_ignores_a_floor_offset(top_
     f = count_features(depth, view, 100.0, NUT_EXTENTS_M)
     assert f.cover == pytest.approx(truth, abs=0.02) and 0.2 < truth < 0.8
     assert f.fill == pytest.approx(100 * 0.009 * 0.0078 / (0.13 * 0.10))
+    assert f.thickness == pytest.approx(5 / 4, abs=0.1)  # 5 mm high, the nut 4 mm thick
     # a floor 4 mm off its calibrated height reads the same (the frame's own floor reference)
     assert count_features(depth - 0.004, view, 100.0, NUT_EXTENTS_M).cover == pytest.approx(f.cover, abs=1e-3)
     assert count_features(view.floor_depth_m(), view, 100.0, NUT_EXTENTS_M).cover == 0.0
@@ -58,15 +59,15 @@ def test_cover_is_the_covered_share_of_the_floor_and_ignores_a_floor_offset(top_
 
 def test_fit_recovers_a_known_correction_and_refuses_too_few_scenes() -> None:
     rng = np.random.default_rng(0)
-    b = np.array([0.05, -0.12, 0.04])
-    covers, fills = rng.uniform(0, 1, 30), rng.uniform(0.5, 2, 30)
-    feats = [CountFeatures(float(c), float(f)) for c, f in zip(covers, fills, strict=True)]
+    b = np.array([0.05, -0.12, 0.04, 0.03])
+    covers, fills, thicknesses = rng.uniform(0, 1, 30), rng.uniform(0.5, 2, 30), rng.uniform(1, 3, 30)
+    feats = [CountFeatures(*map(float, v)) for v in zip(covers, fills, thicknesses, strict=True)]
     pred = rng.uniform(50, 250, 30)
     gt = pred * (1 + np.array([f.vector() for f in feats]) @ b)
     cal = fit_part_calibration("m5_nut", NUT_EXTENTS_M, feats, pred, gt)
     np.testing.assert_allclose(cal.coefficients, b, atol=2e-3)
     assert cal.error_after_loo < 1e-3 < 0.01 < cal.error_before
-    assert cal.factor(CountFeatures(0.5, 1.0)) == pytest.approx(1 + b @ [1, 0.5, 1], abs=2e-3)
+    assert cal.factor(CountFeatures(0.5, 1.0, 2.0)) == pytest.approx(1 + b @ [1, 0.5, 1, 2], abs=2e-3)
     assert cal.factor(CountFeatures(50.0, 0.0)) == 0.5  # far outside: clipped, not negative
     assert PartCalibration.from_meta(json.loads(json.dumps(cal.to_meta()))) == cal
 
@@ -76,7 +77,7 @@ def test_fit_recovers_a_known_correction_and_refuses_too_few_scenes() -> None:
 
 
 def test_a_part_edited_since_its_calibration_is_refused() -> None:
-    cal = PartCalibration((0.0, 0.0, 0.0), NUT_EXTENTS_M, 30, 0.06, 0.02)
+    cal = PartCalibration((0.0, 0.0, 0.0, 0.0), NUT_EXTENTS_M, 30, 0.06, 0.02)
     cal.check_part("m5_nut", (0.0078, 0.009, 0.004))  # the same box, other order: fine
     with pytest.raises(PerceptionError, match="cell calibrate density"):
         cal.check_part("m5_nut", (0.0095, 0.0078, 0.004))
@@ -117,7 +118,7 @@ def test_calibrate_command_stores_the_correction_and_eval_applies_it(
     assert result["per_part"]["m5_nut"]["calibrated"] and not raw["per_part"]["m5_nut"]["calibrated"]
     for r0, r in zip(raw["scenes"], result["scenes"], strict=True):
         assert r["count_network"] == pytest.approx(r0["count_pred"], rel=1e-5)
-        factor = correction.factor(CountFeatures(r["cover"], r["fill"]))
+        factor = correction.factor(CountFeatures(r["cover"], r["fill"], r["thickness"]))
         assert r["count_pred"] == pytest.approx(factor * r["count_network"], rel=1e-5)
 
     def squared_relative_error(rows: list[dict]) -> float:
@@ -161,10 +162,21 @@ def test_calibrate_command_stores_the_correction_and_eval_applies_it(
     assert "count calibration for m5_nut skipped" in caplog.text
 
 
-def test_unreadable_calibrations_are_a_checkpoint_error(tmp_path: Path) -> None:
+def test_unreadable_calibrations_are_a_checkpoint_error_and_stale_ones_are_skipped(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     payload = torch.load(MODEL, map_location="cpu", weights_only=True)
     payload["meta"]["part_count_calibration"] = {"m5_nut": {"coefficients": [1.0]}}
     bad = tmp_path / "bad.pt"
     torch.save(payload, bad)
     with pytest.raises(CheckpointError, match="cell calibrate density"):
         load_checkpoint(bad)
+    # made by code that read other features: left out with a warning, so it can be made again
+    stored = dict(load_checkpoint(MODEL).meta["part_count_calibration"])
+    stored["m5_nut"] = {**stored["m5_nut"], "features": ["one", "cover", "fill"], "coefficients": [0.1, 0, 0]}
+    payload["meta"]["part_count_calibration"] = stored
+    torch.save(payload, bad)
+    with caplog.at_level(logging.WARNING):
+        model = load_checkpoint(bad)
+    assert "m5_nut" not in model.part_calibrations and "m6_nut" in model.part_calibrations
+    assert "not applied; make it again with `cell calibrate density`" in caplog.text
