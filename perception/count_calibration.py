@@ -2,20 +2,23 @@
 
 The density U-Net counts a part type it never saw within about 6 % (docs/density.md), and how it
 errs depends on the pile: for the held-out M4 bolt it over-counts a sparse single layer by ~8 % and
-under-counts a deep pile by ~3 %, for the M6 washer nearly the other way round. Two numbers the cell
-has for every bin frame follow that regime:
+under-counts a deep pile by ~3 %, for the M6 washer nearly the other way round. Three numbers the
+cell has for every bin frame follow that regime:
 
 - `cover`: the fraction of the bin floor's pixels whose height, smoothed over 7 × 7 pixels and taken
   above the frame's own floor reference (its 1st percentile inside the floor region, so a floor
   that sits millimetres off its calibrated height changes nothing), is over 3 mm;
 - `fill`: the network's count × the part's footprint (its two largest extents) / the bin's floor
-  area: how many layers the network itself says there are.
+  area: how many layers the network itself says there are;
+- `thickness`: the covered pixels' mean height above that reference, in the part's smallest
+  extents (1 for a flat single layer, more where parts stack, lean or stand).
 
 For one part type the network's relative error is nearly linear in them, so the count is corrected
-by the factor `1 + b · (1, cover, fill)`, three numbers fit by least squares on the relative error
-over a few rendered scenes of that part alone (`cell synth density --parts P --random-shapes 0`,
-then `cell calibrate density`): no image is labelled, and the network is not retrained. The
-factor scales the whole density map, so the grasp point does not move.
+by the factor `1 + b · (1, cover, fill, thickness)`, four numbers fit by least squares on the
+relative error over rendered scenes of that part alone, half of them settled piles and half frozen
+ones (`cell synth density --parts P --random-shapes 0 --frozen-fraction 0.5`, then
+`cell calibrate density`): no image is labelled, and the network is not retrained. The factor
+scales the whole density map, so the grasp point does not move.
 """
 
 from __future__ import annotations
@@ -33,22 +36,23 @@ COVER_HEIGHT_M = 0.003
 """A floor pixel is covered where its smoothed height is this far above the floor reference."""
 COVER_SMOOTH_PX = 7
 """Box filter over valid floor pixels before the threshold (frame pixels; ~4 mm at the bin floor).
-With 5 px and 2 mm the calibrated counts were 0.4 points better on clean depth, but depth noise
-the calibration had not seen (3 mm) cost up to 3 points on the held-out types and 12 on the seen
-ones; 7 px and 3 mm lose at most 0.9 and 2.8 (docs/density.md, *Count calibration per part*)."""
+Chosen on the first version (cover and fill only): with 5 px and 2 mm the calibrated counts were
+0.4 points better on clean depth, but depth noise the calibration had not seen (3 mm) cost up to
+3 points on the held-out types and 12 on the seen ones; 7 px and 3 mm lost at most 0.9 and 2.8
+(docs/density.md, *Count calibration per part*)."""
 FLOOR_PERCENTILE = 1.0
 """The floor reference: this percentile of the smoothed heights inside the floor region."""
 MIN_FLOOR_PX = 200
 MIN_SCENES = 8
-"""Fewer calibration scenes of one part than this are refused (3 coefficients; 20–30 recommended)."""
+"""Fewer calibration scenes of one part than this are refused (4 coefficients; 60 recommended)."""
 FACTOR_BOUNDS = (0.5, 1.5)
 """The correction factor is clipped to this range, so a frame far outside the calibration's cannot
 turn the count upside down."""
 RIDGE = 1e-3
 FEATURES = ("one", "cover", "fill", "thickness")
 MAKE_ONE = (
-    "calibrate it: `cell synth density --out data/cal_PART --parts PART --random-shapes 0 --scenes 30"
-    " --seed 100` then `cell calibrate density --model MODEL --data data/cal_PART`"
+    "calibrate it: `cell synth density --out data/calib_PART --parts PART --random-shapes 0 --scenes 60"
+    " --seed 200 --frozen-fraction 0.5` then `cell calibrate density --model MODEL --data data/calib_PART`"
 )
 
 
@@ -69,7 +73,7 @@ class CountFeatures:
 def count_features(
     depth_m: np.ndarray, view: ContainerView, count: float, part_extents_m: Sequence[float]
 ) -> CountFeatures:
-    """`cover` and `fill` (module docstring) of one bin frame and the network's count for it.
+    """`cover`, `fill` and `thickness` (module docstring) of one bin frame and the network's count.
 
     Raises:
         DepthUnusableError: the depth frame is the wrong size or shows almost none of the bin floor.
