@@ -327,7 +327,8 @@ def calibrate_density(
     data: Annotated[
         list[Path],
         typer.Option(
-            help="scenes of the part(s) from `cell synth density --parts P --random-shapes 0`; repeatable"
+            help="scenes of the part(s) from `cell synth density --parts P --random-shapes 0"
+            " --frozen-fraction 0.5`; repeatable"
         ),
     ],
     model: Annotated[Path, typer.Option(help="checkpoint to calibrate")] = DEFAULT_MODEL,
