@@ -645,7 +645,9 @@ def evaluate(
         res = model.predict(
             rgb, view, rec["size_m"], rec["extents_m"], depth_m, part_name=rec["part"] if calibrated else None
         )
-        features = res.count_features or count_features(depth_m, view, res.network_count, rec["extents_m"])
+        features = res.count_features
+        if features is None:  # not calibrated: what a calibration would read, for `cell calibrate`
+            features = count_features(depth_m, view, res.network_count, rec["extents_m"])
         u0, v0, u1, v1 = res.roi
         h, w = res.density.shape
         sx, sy = w / (u1 - u0), h / (v1 - v0)
