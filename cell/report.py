@@ -637,6 +637,9 @@ def shortfalls(res: CompareResult) -> list[str]:
     return lines
 
 
+COUNT_ERROR_COLUMNS = ("relative count error", "network alone")
+
+
 def _density_blocks(path: Path) -> list[Block]:
     jpath = density_json(path)
     assert jpath is not None
@@ -652,6 +655,7 @@ def _density_blocks(path: Path) -> list[Block]:
                 _num(s.get("density_mse"), ".4f"),
                 _num(s.get("count_mae"), ".1f"),
                 _pct(s.get("relative_count_error")),
+                _pct(s.get("relative_count_error_network")) if s.get("calibrated") else "—",
             ]
         )
     blocks: list[Block] = [
@@ -660,8 +664,10 @@ def _density_blocks(path: Path) -> list[Block]:
             f"From `{jpath}` (`cell eval density --json`; model `{data.get('model', '?')}`, "
             f"scenes `{data.get('data', '?')}`). The paper's Table I reports MSE 0.08–0.19 on real images; "
             f"the MSE here is on the density × {data.get('density_scale', '?')}, so the scales differ."
+            " The counts are after each part's count calibration (`cell calibrate density`) where the"
+            " model holds one; *network alone* is the error without it."
         ),
-        Table(["part", "in training", "scenes", "density MSE", "count MAE", "relative count error"], rows),
+        Table(["part", "in training", "scenes", "density MSE", "count MAE", *COUNT_ERROR_COLUMNS], rows),
     ]
     folder = jpath.parent
     figure = data.get("figure")

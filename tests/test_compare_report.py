@@ -280,6 +280,8 @@ def _synthetic_results(root: Path) -> None:
             "density_mse": 0.0812,
             "count_mae": 7.5,
             "relative_count_error": 0.05,
+            "relative_count_error_network": 0.08,
+            "calibrated": True,
             "seen_in_training": True,
         }
     }
@@ -329,7 +331,7 @@ def test_report_markdown_tables_and_figures(report_dir: Path):
     assert "| 30% speed | 8 | 60 | 58.5 | 14.6 | 4.0 |" in md
     # singulation and density sections
     assert "Singulation (Fig. 7 in simulation)" in md and "| algorithm1 | 1.2 | 4.0 |" in md
-    assert "| m5_nut | seen | 6 | 0.0812 |" in md
+    assert "| m5_nut | seen | 6 | 0.0812 | 7.5 | 5.0 % | 8.0 % |" in md  # calibrated, and the network alone
     # every compare figure states the command and the seed
     captions = [c for c in re.findall(r"^\*(.+)\*$", md, flags=re.M) if "Made by" in c]
     assert len(captions) == 4
