@@ -60,11 +60,15 @@ class DepthUnusableError(PerceptionError):
     """The depth frame cannot give the calibration's inputs (wrong size, almost no valid floor)."""
 
 
+class StaleCalibrationError(PerceptionError):
+    """A stored calibration reads other inputs than this code's `FEATURES` (made by an older version)."""
+
+
 @dataclass(frozen=True)
 class CountFeatures:
     cover: float
     fill: float
-    thickness: float = 0.0
+    thickness: float
 
     def vector(self) -> np.ndarray:
         return np.array([1.0, self.cover, self.fill, self.thickness])
@@ -154,8 +158,9 @@ class PartCalibration:
     @classmethod
     def from_meta(cls, d: dict) -> PartCalibration:
         if list(d.get("features", FEATURES)) != list(FEATURES):
-            raise PerceptionError(
-                f"count calibration features {d.get('features')} are not this code's {FEATURES}"
+            raise StaleCalibrationError(
+                f"it reads {d.get('features')}, this code {list(FEATURES)}: not applied; make it again with"
+                " `cell calibrate density`"
             )
         return cls(
             coefficients=tuple(float(v) for v in d["coefficients"]),  # type: ignore[arg-type]

@@ -32,8 +32,7 @@ from torch import nn
 
 from cell.errors import CheckpointError, PerceptionError
 from cell.geometry import project_points
-from perception.count_calibration import FEATURES as CALIBRATION_FEATURES
-from perception.count_calibration import CountFeatures, PartCalibration, count_features
+from perception.count_calibration import CountFeatures, PartCalibration, StaleCalibrationError, count_features
 from perception.views import ContainerView
 
 log = logging.getLogger(__name__)
@@ -450,16 +449,10 @@ class DensityModel:
         self.part_calibrations: dict[str, PartCalibration] = {}
         """Per-part count corrections (`cell calibrate density`), by part name."""
         for part, d in meta.get("part_count_calibration", {}).items():
-            if "features" in d and list(d["features"]) != list(CALIBRATION_FEATURES):
-                log.warning(
-                    "the count calibration for %s reads %s, this code %s: not applied; make it again with"
-                    " `cell calibrate density`",
-                    part,
-                    d.get("features"),
-                    CALIBRATION_FEATURES,
-                )
-                continue
-            self.part_calibrations[part] = PartCalibration.from_meta(d)
+            try:
+                self.part_calibrations[part] = PartCalibration.from_meta(d)
+            except StaleCalibrationError as exc:
+                log.warning("the count calibration for %s: %s", part, exc)
         self.device = device
         self.half_turn_average = half_turn_average
         """Average each prediction with that of the image turned by 180° (a second pass): the

@@ -68,7 +68,7 @@ def test_fit_recovers_a_known_correction_and_refuses_too_few_scenes() -> None:
     np.testing.assert_allclose(cal.coefficients, b, atol=2e-3)
     assert cal.error_after_loo < 1e-3 < 0.01 < cal.error_before
     assert cal.factor(CountFeatures(0.5, 1.0, 2.0)) == pytest.approx(1 + b @ [1, 0.5, 1, 2], abs=2e-3)
-    assert cal.factor(CountFeatures(50.0, 0.0)) == 0.5  # far outside: clipped, not negative
+    assert cal.factor(CountFeatures(50.0, 0.0, 0.0)) == 0.5  # far outside: clipped, not negative
     assert PartCalibration.from_meta(json.loads(json.dumps(cal.to_meta()))) == cal
 
     with pytest.raises(PerceptionError, match="cell calibrate density"):
