@@ -14,18 +14,18 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from cell.errors import (
+from cell.base.errors import (
     ConfigError,
     DeviceError,
     DeviceFaultError,
     DeviceNotConnectedError,
     DeviceTimeoutError,
 )
-from cell.hal import RegulatorStatus
+from cell.base.hal import RegulatorStatus
 from drivers.register_maps import BUILTIN_MAPS, Register, RegisterMap, Word
 
 if TYPE_CHECKING:
-    from cell.factory import BuildContext
+    from cell.base.devices import DeviceContext
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +140,7 @@ class ModbusRegulator:
         self._setpoint_kpa = 0.0
 
     @classmethod
-    def create(cls, name: str, options: ModbusRegulator.Options, ctx: BuildContext) -> ModbusRegulator:
+    def create(cls, name: str, options: ModbusRegulator.Options, ctx: DeviceContext) -> ModbusRegulator:
         return cls(name, options)
 
     # --- lifecycle -------------------------------------------------------------------------

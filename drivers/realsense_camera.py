@@ -16,11 +16,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from cell.errors import ConfigError, DeviceFaultError, DeviceNotConnectedError, DeviceTimeoutError
-from cell.hal import CameraStatus, Intrinsics, RGBDFrame
+from cell.base.errors import ConfigError, DeviceFaultError, DeviceNotConnectedError, DeviceTimeoutError
+from cell.base.hal import CameraStatus, Intrinsics, RGBDFrame
 
 if TYPE_CHECKING:
-    from cell.factory import BuildContext
+    from cell.base.devices import DeviceContext
 
 log = logging.getLogger(__name__)
 
@@ -70,8 +70,8 @@ class RealSenseCamera:
         self._fault = ""
 
     @classmethod
-    def create(cls, name: str, options: RealSenseCamera.Options, ctx: BuildContext) -> RealSenseCamera:
-        path = ctx.loaded.resolve(options.playback_file) if options.playback_file else None
+    def create(cls, name: str, options: RealSenseCamera.Options, ctx: DeviceContext) -> RealSenseCamera:
+        path = ctx.resolve(options.playback_file) if options.playback_file else None
         return cls(name, options, path)
 
     @property

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from cell.errors import (
+from cell.base.errors import (
     ConfigError,
     DeviceError,
     DeviceFaultError,
@@ -35,11 +35,11 @@ from cell.errors import (
     DeviceTimeoutError,
     ProtectiveStopError,
 )
-from cell.hal import ArmMode, ArmStatus, Pose
+from cell.base.hal import ArmMode, ArmStatus, Pose
 from drivers.ur_dashboard import Dashboard, probe_rtde
 
 if TYPE_CHECKING:
-    from cell.factory import BuildContext
+    from cell.base.devices import DeviceContext
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +113,7 @@ class URArm:
         self._fault = ""
 
     @classmethod
-    def create(cls, name: str, options: URArm.Options, ctx: BuildContext) -> URArm:
+    def create(cls, name: str, options: URArm.Options, ctx: DeviceContext) -> URArm:
         return cls(name, options)
 
     # --- lifecycle -------------------------------------------------------------------------

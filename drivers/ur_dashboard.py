@@ -12,7 +12,7 @@ import socket
 import struct
 from dataclasses import dataclass
 
-from cell.errors import DeviceNotConnectedError, DeviceTimeoutError
+from cell.base.errors import DeviceNotConnectedError, DeviceTimeoutError
 
 RTDE_PORT = 30004
 DASHBOARD_PORT = 29999

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from cell.errors import PerceptionError
+from cell.base.errors import PerceptionError
 from perception.views import ContainerView
 
 COVER_HEIGHT_M = 0.003

@@ -30,8 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from cell.errors import CheckpointError, PerceptionError
-from cell.geometry import project_points
+from cell.base.errors import CheckpointError, PerceptionError
+from cell.base.geometry import project_points
 from perception.count_calibration import CountFeatures, PartCalibration, StaleCalibrationError, count_features
 from perception.views import ContainerView
 
@@ -675,7 +675,7 @@ def load_checkpoint(path: Path | str, device: str = "cpu", half_turn_average: bo
 
 def nominal_bin_view() -> ContainerView:
     """The bin as seen by the bin camera of `config/cell.yaml` (for benchmarks and defaults)."""
-    from cell.config import load_config
+    from cell.runtime.config_loading import load_config
 
     repo = Path(__file__).resolve().parents[1]
     cfg = load_config(repo / "config" / "sim.yaml").config
@@ -718,7 +718,7 @@ def bench_density_ms(
     view = view or nominal_bin_view()
     part_name = None
     if part_extents_m is None:
-        from cell.parts import load_library
+        from cell.base.parts import load_library
 
         library = load_library(Path(__file__).resolve().parents[1] / "config" / "parts")
         smallest = min(library.values(), key=lambda p: p.size_m)

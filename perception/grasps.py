@@ -53,11 +53,11 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from cell.config import GripperConfig
-from cell.errors import SafetyLimitError
-from cell.geometry import image_angle_to_base_yaw, pixel_to_plane, pose_from_xyz_yaw
-from cell.hal import Pose, RGBDFrame
-from cell.parts import PartSpec
+from cell.base.config import GripperConfig
+from cell.base.errors import SafetyLimitError
+from cell.base.geometry import image_angle_to_base_yaw, pixel_to_plane, pose_from_xyz_yaw
+from cell.base.hal import Pose, RGBDFrame
+from cell.base.parts import PartSpec
 from perception.segmentation import Instance, Segmentation
 from perception.views import ContainerView
 
@@ -68,7 +68,7 @@ _TO_NORMAL = np.array([-1.0, 1.0])
 
 
 class GripperModel(Protocol):
-    """What grasp detection needs of `cell.gripper.SoftGripper`."""
+    """What grasp detection needs of `cell.runtime.gripper.SoftGripper`."""
 
     @property
     def min_aperture_m(self) -> float: ...
@@ -686,9 +686,10 @@ def tray_setup_from_config() -> tuple[ContainerView, dict[str, PartSpec], Grippe
     """
     from pathlib import Path
 
-    from cell.config import CameraConfig, Container, read_yaml
-    from cell.gripper import SoftGripper
-    from cell.parts import load_library
+    from cell.base.config import CameraConfig, Container
+    from cell.base.parts import load_library
+    from cell.base.yaml_files import read_yaml
+    from cell.runtime.gripper import SoftGripper
     from perception.views import view_of
 
     config_dir = Path(__file__).resolve().parents[1] / "config"

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cell.hal import RGBDFrame
-from cell.parts import Bolt, HexNut, PartSpec, Pin, Screw, Spacer, Washer
+from cell.base.hal import RGBDFrame
+from cell.base.parts import Bolt, HexNut, PartSpec, Pin, Screw, Spacer, Washer
 from perception.views import ContainerView
 
 # One standard deviation of the measurement, in mm: a silhouette edge is good to about ±1 px

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
-from cell.hal import RGBDFrame
+from cell.base.hal import RGBDFrame
 from perception.views import ContainerView
 
 

@@ -29,8 +29,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cell.geometry import image_angle_to_base_yaw
-from cell.hal import RGBDFrame
+from cell.base.geometry import image_angle_to_base_yaw
+from cell.base.hal import RGBDFrame
 from perception.count_calibration import DepthUnusableError
 from perception.density import DensityModel, DensityResult, load_checkpoint
 from perception.rough import RoughGrasp

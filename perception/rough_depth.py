@@ -16,8 +16,8 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from cell.geometry import image_angle_to_base_yaw, pixel_to_plane
-from cell.hal import RGBDFrame
+from cell.base.geometry import image_angle_to_base_yaw, pixel_to_plane
+from cell.base.hal import RGBDFrame
 from perception.rough import RoughGrasp
 from perception.views import ContainerView
 

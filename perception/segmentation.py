@@ -34,9 +34,9 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from cell.geometry import pixel_to_plane
-from cell.hal import RGBDFrame
-from cell.parts import PartSpec
+from cell.base.geometry import pixel_to_plane
+from cell.base.hal import RGBDFrame
+from cell.base.parts import PartSpec
 from perception.part_types import Descriptor, PartClassifier, TypeMatch
 from perception.views import ContainerView
 

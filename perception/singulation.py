@@ -46,8 +46,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from cell.config import Container, GripperConfig
-from cell.errors import PerceptionError
+from cell.base.config import Container, GripperConfig
+from cell.base.errors import PerceptionError
 
 METHODS = ("baseline", "outsweep", "breakoff", "algorithm1")
 MIN_WALL_MARGIN_M = 0.0005
@@ -118,7 +118,7 @@ class PushPlan:
         method: "outsweep", "breakoff" or "baseline".
         start_xy_m: where the fingertips go down (free space).
         end_xy_m: where the stroke stops.
-        yaw_rad: yaw of the closing axis in the base frame (`cell.geometry.pose_from_xyz_yaw`).
+        yaw_rad: yaw of the closing axis in the base frame (`cell.base.geometry.pose_from_xyz_yaw`).
         aperture_start_m: aperture during the approach and the stroke.
         aperture_end_m: aperture commanded at the end (≠ start for outsweep: open rapidly).
         tip_z_m: fingertip height during the stroke (base frame).

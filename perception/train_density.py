@@ -29,8 +29,8 @@ import cv2
 import numpy as np
 import torch
 
-from cell.errors import PerceptionError
-from cell.hal import Intrinsics
+from cell.base.errors import PerceptionError
+from cell.base.hal import Intrinsics
 from perception.count_calibration import CountFeatures, PartCalibration, count_features, fit_part_calibration
 from perception.density import (
     DENSITY_SCALE,

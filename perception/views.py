@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cell.geometry import project_points
-from cell.hal import Intrinsics
+from cell.base.geometry import project_points
+from cell.base.hal import Intrinsics
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,7 @@ class ContainerView:
 
 
 def view_of(intrinsics: Intrinsics, t_base_cam: np.ndarray, container: object) -> ContainerView:
-    """A view from a `cell.config.Container`-like object (floor centre, inner size, wall height)."""
+    """A view from a `cell.base.config.Container`-like object (floor centre, inner size, wall height)."""
     return ContainerView(
         intrinsics=intrinsics,
         t_base_cam=np.asarray(t_base_cam, dtype=float),

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from cell.config import load_config
-from cell.factory import build_cell
-from cell.geometry import project_points, yaw_of_pose
-from cell.hal import Pose
-from cell.motions import MotionRunner, RunState, Speeds, transfer_to
+from cell.base.geometry import project_points, yaw_of_pose
+from cell.base.hal import Pose
+from cell.runtime.config_loading import load_config
+from cell.runtime.factory import build_cell
+from cell.runtime.motions import MotionRunner, RunState, Speeds, transfer_to
 from perception.density import container_mask, load_checkpoint
 from perception.views import view_of
 from sim_backend.synth_density import OffscreenRenderer, counted_weight, silhouette_px
@@ -36,7 +36,7 @@ def main(part: str, count: int, piles: int, seed: int, model_path: str = "models
     loaded = load_config(Path("config/sim.yaml"))
     cfg = loaded.config
     cell = build_cell(loaded, seed=seed, bin_part=part, bin_count=count)
-    world = cell.world
+    world = cell.sim.world
     model = load_checkpoint(model_path)
     spec = cell.library[part]
     cam = cfg.cameras["bin_camera"]

@@ -15,8 +15,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from cell.config import CellConfig
-from cell.parts import PartSpec
+from cell.base.config import CellConfig
+from cell.base.parts import PartSpec
 from sim_backend.world import SimWorld
 
 

@@ -15,35 +15,33 @@ from typing import TYPE_CHECKING
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from cell.errors import DeviceNotConnectedError, ProtectiveStopError, SafetyLimitError
-from cell.geometry import tool_tilt_rad, yaw_of_pose
-from cell.hal import ArmMode, ArmStatus, CameraStatus, Intrinsics, Pose, RegulatorStatus, RGBDFrame
+from cell.base.devices import DeviceContext, DeviceLifecycle
+from cell.base.errors import DeviceNotConnectedError, ProtectiveStopError, SafetyLimitError
+from cell.base.geometry import tool_tilt_rad, yaw_of_pose
+from cell.base.hal import ArmMode, ArmStatus, CameraStatus, Intrinsics, Pose, RegulatorStatus, RGBDFrame
+from sim_backend.simulator import Simulator
 
 if TYPE_CHECKING:
-    from cell.factory import BuildContext
     from sim_backend.world import SimWorld
 
 _TILT_TOL_RAD = math.radians(0.5)
 
 
-class _Device:
+class _Device(DeviceLifecycle):
     def __init__(self, name: str, world: SimWorld) -> None:
         self.name = name
         self.world = world
         self._connected = False
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
 
     def connect(self) -> None:
         self._connected = True
 
     def close(self) -> None:
         self._connected = False
-
-    def __enter__(self) -> _Device:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def _require(self) -> None:
         if not self._connected:
@@ -64,12 +62,13 @@ class SimArm(_Device):
         )
 
     @classmethod
-    def create(cls, name: str, options: SimArm.Options, ctx: BuildContext) -> SimArm:
-        arm = cls(name, ctx.world())
+    def create(cls, name: str, options: SimArm.Options, ctx: DeviceContext) -> SimArm:
+        sim = Simulator.of(ctx)
+        arm = cls(name, sim.world)
         if options.max_yaw_rate_radps is not None:
             arm.world.carriage.max_yaw_rate_radps = options.max_yaw_rate_radps
             arm.world.carriage.max_yaw_accel_radps2 = 4.0 * options.max_yaw_rate_radps
-        return arm
+        return sim.with_faults(arm)
 
     def close(self) -> None:
         if self._connected:
@@ -153,8 +152,9 @@ class SimRegulator(_Device):
         model_config = ConfigDict(extra="forbid")
 
     @classmethod
-    def create(cls, name: str, options: SimRegulator.Options, ctx: BuildContext) -> SimRegulator:
-        return cls(name, ctx.world())
+    def create(cls, name: str, options: SimRegulator.Options, ctx: DeviceContext) -> SimRegulator:
+        sim = Simulator.of(ctx)
+        return sim.with_faults(cls(name, sim.world))
 
     def close(self) -> None:
         if self._connected:
@@ -191,8 +191,9 @@ class SimCamera(_Device):
         model_config = ConfigDict(extra="forbid")
 
     @classmethod
-    def create(cls, name: str, options: SimCamera.Options, ctx: BuildContext) -> SimCamera:
-        return cls(name, ctx.world())
+    def create(cls, name: str, options: SimCamera.Options, ctx: DeviceContext) -> SimCamera:
+        sim = Simulator.of(ctx)
+        return sim.with_faults(cls(name, sim.world))
 
     def __init__(self, name: str, world: SimWorld) -> None:
         super().__init__(name, world)

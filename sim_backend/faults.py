@@ -27,16 +27,19 @@ import math
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from cell.config import FaultsConfig, FaultSpec
-from cell.errors import DeviceFaultError, DeviceNotConnectedError, DeviceTimeoutError
-from cell.hal import ArmMode, ArmStatus, CameraStatus, Intrinsics, Pose, RegulatorStatus, RGBDFrame
+from cell.base.config import FaultsConfig, FaultSpec
+from cell.base.devices import DeviceWrapper
+from cell.base.errors import DeviceFaultError, DeviceNotConnectedError, DeviceTimeoutError
+from cell.base.hal import ArmMode, ArmStatus, CameraStatus, Intrinsics, Pose, RegulatorStatus, RGBDFrame
 from sim_backend import truth
-from sim_backend.devices import SimArm, SimCamera, SimRegulator
-from sim_backend.world import SimWorld
+
+if TYPE_CHECKING:
+    from sim_backend.devices import SimArm, SimCamera, SimRegulator
+    from sim_backend.world import SimWorld
 
 logger = logging.getLogger(__name__)
 
@@ -166,7 +169,7 @@ class FaultInjector:
             self._restore = None
 
 
-class FaultyArm:
+class FaultyArm(DeviceWrapper):
     """A SimArm with slips, drops at pick, protective stops and connection losses mid-move."""
 
     def __init__(self, inner: SimArm, faults: FaultInjector) -> None:
@@ -266,7 +269,7 @@ class FaultyArm:
         self.inner.unlock_protective_stop()
 
 
-class FaultyRegulator:
+class FaultyRegulator(DeviceWrapper):
     """A SimRegulator whose link times out or answers with an exception, or whose output drifts."""
 
     def __init__(self, inner: SimRegulator, faults: FaultInjector) -> None:
@@ -324,7 +327,7 @@ class FaultyRegulator:
         return replace(st, fault=fault)
 
 
-class FaultyCamera:
+class FaultyCamera(DeviceWrapper):
     """A SimCamera that drops frames, returns depth with holes and noise, and hosts the bin- and
     tray-level faults that show at a capture (empty bin, tray overflow)."""
 
@@ -338,9 +341,6 @@ class FaultyCamera:
     def connect(self) -> None:
         self._timeouts_left = 0
         self.inner.connect()
-
-    def close(self) -> None:
-        self.inner.close()
 
     def intrinsics(self) -> Intrinsics:
         return self.inner.intrinsics()
@@ -378,16 +378,3 @@ class FaultyCamera:
             holes[v : v + side, u : u + side] = True
         out[holes | (depth_m <= 0)] = 0.0
         return out.astype(np.float32)
-
-
-def wrap_devices(devices: dict[str, Any], world: SimWorld, config: FaultsConfig) -> FaultInjector:
-    """Replace the sim devices in `devices` (by name) with their faulty wrappers, in place."""
-    faults = FaultInjector(config, world)
-    for name, dev in list(devices.items()):
-        if isinstance(dev, SimArm):
-            devices[name] = FaultyArm(dev, faults)
-        elif isinstance(dev, SimRegulator):
-            devices[name] = FaultyRegulator(dev, faults)
-        elif isinstance(dev, SimCamera):
-            devices[name] = FaultyCamera(dev, faults)
-    return faults

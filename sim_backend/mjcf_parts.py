@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from cell.parts import PartSpec
+from cell.base.parts import PartSpec
 
 
 def _fmt(values: Sequence[float]) -> str:

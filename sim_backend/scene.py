@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cell.config import CellConfig, Container
-from cell.geometry import rot_z
-from cell.parts import PartSpec
+from cell.base.config import CellConfig, Container
+from cell.base.geometry import rot_z
+from cell.base.parts import PartSpec
 from sim_backend.mjcf_parts import _fmt, part_assets, part_body
 
 PARK_Z_M = -2.0
@@ -214,8 +214,8 @@ def build_mjcf(
     config: CellConfig, library: dict[str, PartSpec], pool: dict[str, int]
 ) -> tuple[str, SceneLayout]:
     """The whole cell as an MJCF string, with `pool[type]` parked bodies per part type."""
-    from cell.geometry import yaw_of_pose
-    from cell.hal import Pose
+    from cell.base.geometry import yaw_of_pose
+    from cell.base.hal import Pose
 
     phys = config.sim.physics
     geo = config.geometry

@@ -45,8 +45,9 @@ import mujoco
 import numpy as np
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from cell.errors import ConfigError
-from cell.parts import (
+from cell.app.workers import exit_with_parent
+from cell.base.errors import ConfigError
+from cell.base.parts import (
     MM,
     PartSpec,
     Primitive,
@@ -56,7 +57,6 @@ from cell.parts import (
     ring_mesh,
     round_outline_radius,
 )
-from cell.workers import exit_with_parent
 from perception.density import RANDOM_SHAPE, SIGMA_PER_SIZE, splat_gaussians
 from sim_backend.mjcf_parts import COLLISION_ONLY_GROUP, part_assets, part_body, physical_part_dynamics
 from sim_backend.scene import part_frame_extents_m
@@ -109,7 +109,7 @@ def random_shape(
     """A random generic shape, 5–20 mm, of one of `families`: box, rod/disc, capsule, ball, hex
     prism, flat plate, a 2–3-body compound, or a headed rod.
 
-    None is built from the bolt or washer parameterisations of `cell.parts`, so the held-out
+    None is built from the bolt or washer parameterisations of `cell.base.parts`, so the held-out
     library types stay unseen as part types. The flat plates (discs, squares, hexagons 5–20 % as
     thick as they are long) exist because flat parts lie overlapping like scales, a look no
     thicker shape gives: without them the washer, the library's one flat part, was under-counted
@@ -245,7 +245,7 @@ def use_physical_part_dynamics(model: mujoco.MjModel, data: mujoco.MjData, body_
     real bin shows. With `mjcf_parts.physical_part_dynamics` (and the compiler's derived constants
     recomputed) 61–65 % lie flat and layered.
     """
-    from cell.config import SimPhysics
+    from cell.base.config import SimPhysics
 
     damping, armature = physical_part_dynamics(
         model.body_inertia[body_ids], SimPhysics().part_rotation_damping_tau_s

@@ -13,8 +13,8 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from cell.config import Container
-from cell.geometry import project_points
+from cell.base.config import Container
+from cell.base.geometry import project_points
 
 if TYPE_CHECKING:
     from sim_backend.world import SimWorld

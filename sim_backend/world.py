@@ -20,11 +20,11 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from cell.config import CellConfig
-from cell.errors import ConfigError
-from cell.geometry import pose_from_xyz_yaw, wrap_angle, yaw_of_pose
-from cell.hal import Pose
-from cell.parts import PartSpec, part_from_library
+from cell.base.config import CellConfig
+from cell.base.errors import ConfigError
+from cell.base.geometry import pose_from_xyz_yaw, wrap_angle, yaw_of_pose
+from cell.base.hal import Pose
+from cell.base.parts import PartSpec, part_from_library
 from sim_backend import truth
 from sim_backend.mjcf_parts import PART_ARMATURE, PART_DAMPING, physical_part_dynamics
 from sim_backend.scene import SceneLayout, build_mjcf, flat_rotation, part_frame_extents_m, quat_from_matrix

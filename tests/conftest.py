@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cell.hal import Intrinsics
+from cell.base.hal import Intrinsics
 from perception.views import ContainerView
 
 

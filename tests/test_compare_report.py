@@ -12,9 +12,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cell.config import load_config
-from cell.errors import CellError, CheckpointError
-from cell.experiments.compare import (
+from cell.app.experiments.compare import (
     Protocol,
     TrialRecord,
     aggregate,
@@ -26,7 +24,9 @@ from cell.experiments.compare import (
     summarise,
     trial_specs,
 )
-from cell.report import CompareResult, find_inputs, load_compare, targets_table
+from cell.app.report import CompareResult, find_inputs, load_compare, targets_table
+from cell.base.errors import CellError, CheckpointError
+from cell.runtime.config_loading import load_config
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -296,8 +296,8 @@ def _synthetic_results(root: Path) -> None:
 def report_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """`cell report` (through the CLI) on a synthetic two-speed result folder, built once: the
     figures take tens of seconds on a loaded machine."""
-    import cell.commands.report  # noqa: F401
-    from cell.cli import app
+    import cell.app.commands.report  # noqa: F401
+    from cell.app.cli import app
 
     tmp = tmp_path_factory.mktemp("report")
     _synthetic_results(tmp / "compare")
@@ -387,16 +387,16 @@ def test_report_rejects_a_folder_without_results(tmp_path: Path):
 
 
 def test_cli_registers_compare():
-    import cell.commands.compare  # noqa: F401
-    from cell.cli import app
+    import cell.app.commands.compare  # noqa: F401
+    from cell.app.cli import app
 
     assert "--jobs" in CliRunner().invoke(app, ["experiment", "compare", "--help"]).output
 
 
 @pytest.mark.slow
 def test_quick_compare_end_to_end(tmp_path: Path):
-    import cell.commands.compare  # noqa: F401
-    from cell.cli import app
+    import cell.app.commands.compare  # noqa: F401
+    from cell.app.cli import app
 
     out = tmp_path / "quick"
     result = CliRunner().invoke(

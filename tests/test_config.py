@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import yaml
 
-from cell.config import load_config
-from cell.errors import ConfigError
-from cell.parts import load_library
+from cell.base.errors import ConfigError
+from cell.base.parts import load_library
+from cell.runtime.config_loading import load_config
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
 
@@ -111,7 +111,7 @@ def test_part_with_unknown_shape(cfg_dir: Path) -> None:
 
 def test_rough_estimator_is_one_config_line(cfg_dir: Path) -> None:
     """`--rough auto` runs task.rough_estimator: the U-Net as shipped, the depth heuristic on request."""
-    from cell.runner import CellRun, RunOptions
+    from cell.app.runner import CellRun, RunOptions
     from perception.rough_density import DensityRoughEstimator
     from perception.rough_depth import DepthPeakEstimator
 

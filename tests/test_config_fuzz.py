@@ -14,9 +14,10 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cell.config import _deep_merge, load_config, read_yaml
-from cell.errors import ConfigError
-from cell.parts import load_library
+from cell.base.errors import ConfigError
+from cell.base.parts import load_library
+from cell.base.yaml_files import deep_merge, read_yaml
+from cell.runtime.config_loading import load_config
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
 FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -26,7 +27,7 @@ def _valid_config() -> dict[str, Any]:
     """sim.yaml merged with cell.yaml into one file's content, the part library by absolute path."""
     top = read_yaml(CONFIG_DIR / "sim.yaml")
     top.pop("include")
-    data = _deep_merge(read_yaml(CONFIG_DIR / "cell.yaml"), top)
+    data = deep_merge(read_yaml(CONFIG_DIR / "cell.yaml"), top)
     data["parts_dir"] = str(CONFIG_DIR / "parts")
     data["sim"]["faults"] = {
         "seed": 1,

@@ -16,9 +16,9 @@ import pytest
 import torch
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from cell.errors import CheckpointError, PerceptionError
-from cell.hal import RGBDFrame
-from cell.parts import load_library
+from cell.base.errors import CheckpointError, PerceptionError
+from cell.base.hal import RGBDFrame
+from cell.base.parts import load_library
 from perception.count_calibration import (
     MIN_SCENES,
     CountFeatures,
@@ -99,7 +99,7 @@ def test_calibrate_command_stores_the_correction_and_eval_applies_it(
 ) -> None:
     before = hashlib.sha256(MODEL.read_bytes()).hexdigest()
     out = tmp_path / "calibrated.pt"
-    cmd = [sys.executable, "-m", "cell.cli", "calibrate", "density", "--model", str(MODEL)]
+    cmd = [sys.executable, "-m", "cell", "calibrate", "density", "--model", str(MODEL)]
     cmd += ["--data", str(nut_scenes), "--out", str(out), "--json"]
     run = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=300)
     assert run.returncode == 0, run.stderr

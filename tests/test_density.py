@@ -16,9 +16,9 @@ import pytest
 import torch
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from cell.errors import CheckpointError, ConfigError, PerceptionError
-from cell.hal import RGBDFrame
-from cell.parts import load_library
+from cell.base.errors import CheckpointError, ConfigError, PerceptionError
+from cell.base.hal import RGBDFrame
+from cell.base.parts import load_library
 from perception.density import (
     DENSITY_SCALE,
     SIGMA_PER_SIZE,
@@ -480,7 +480,7 @@ def _blob_result(
     scale = TARGET_PART_PX / part_px_at_floor(part, view)
     u0, v0, u1, v1 = container_roi(view, int(math.ceil(ROI_MARGIN_PX / scale)))
     h, w = round((v1 - v0) * scale), round((u1 - u0) * scale)
-    from cell.geometry import project_points
+    from cell.base.geometry import project_points
 
     dens = np.zeros((h, w), np.float32)
     for (x, y), n in zip(centres_m, counts, strict=True):
@@ -750,7 +750,7 @@ def test_training_on_two_folders_validates_on_both(
     assert meta["data_manifest_sha256_16"] not in (digest, read_manifest(tiny_set)[1])
 
     bad = subprocess.run(  # what the operator sees: the error names the bad family and the choices
-        [sys.executable, "-m", "cell.cli", "synth", "density", "--out", str(headed / "x"), "--scenes", "1",
+        [sys.executable, "-m", "cell", "synth", "density", "--out", str(headed / "x"), "--scenes", "1",
          "--random-families", "headed,torus"],
         capture_output=True, text=True, cwd=REPO, timeout=120,
     )  # fmt: skip
@@ -762,7 +762,7 @@ def test_synth_parts_per_scene_range(tmp_path: Path) -> None:
     """`cell synth density --min-parts A --max-parts B` drops A…B parts per scene and records the
     range in the manifest; a range given backwards is refused before anything is rendered."""
     out = tmp_path / "sparse"
-    cmd = [sys.executable, "-m", "cell.cli", "synth", "density", "--out", str(out), "--scenes", "2",
+    cmd = [sys.executable, "-m", "cell", "synth", "density", "--out", str(out), "--scenes", "2",
            "--random-shapes", "1", "--random-families", "box", "--workers", "1"]  # fmt: skip
     small = [*cmd, "--min-parts", "12", "--max-parts", "15"]
     done = subprocess.run(small, capture_output=True, text=True, cwd=REPO, timeout=300)

@@ -5,6 +5,7 @@ safe-stop with a message naming the fault; the parts stay accounted for."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from typing import Any
 
@@ -13,10 +14,16 @@ import py_trees
 import pytest
 from py_trees.common import Status
 
-from cell.config import FaultsConfig, load_config
-from cell.errors import DeviceFaultError, DeviceNotConnectedError, DeviceTimeoutError, ProtectiveStopError
-from cell.hal import Pose
-from cell.runner import CellRun, RunOptions
+from cell.app.runner import CellRun, RunOptions
+from cell.base.config import FaultsConfig
+from cell.base.errors import (
+    DeviceFaultError,
+    DeviceNotConnectedError,
+    DeviceTimeoutError,
+    ProtectiveStopError,
+)
+from cell.base.hal import Pose
+from cell.runtime.config_loading import load_config
 from sim_backend.faults import FaultInjector
 from trees import behaviours as b
 from trees import keys, recovery
@@ -29,7 +36,7 @@ def run() -> Iterator[CellRun]:
     loaded = load_config("config/sim.yaml")
     data = loaded.config.model_dump(mode="json")
     data["sim"]["faults"] = {"seed": 0}
-    loaded.config = type(loaded.config).model_validate(data)
+    loaded = dataclasses.replace(loaded, config=type(loaded.config).model_validate(data))
     runner = CellRun(loaded, RunOptions(cycles=1, seed=0, bin_count=40, rough="depth"))
     runner.cell.connect()
     runner.tree.setup(ctx=runner.ctx)
@@ -39,7 +46,7 @@ def run() -> Iterator[CellRun]:
 
 def inject(run: CellRun, **faults: Any) -> FaultInjector:
     """Configure these faults (and nothing else), reconnect, fresh cycle keys, arm unlocked."""
-    injector = run.cell.faults
+    injector = run.cell.sim.faults
     assert isinstance(injector, FaultInjector)
     injector.reconfigure(FaultsConfig(seed=0, **faults))
     run.cell.connect()
@@ -61,7 +68,7 @@ def tick(run: CellRun, root: py_trees.behaviour.Behaviour, max_sim_s: float = 20
 
 
 def counts(run: CellRun) -> dict[str, int]:
-    world = run.cell.world
+    world = run.cell.sim.world
     assert world is not None
     return {c: world.count_in(c) for c in CONTAINERS}
 
@@ -192,7 +199,7 @@ def test_tray_overflow_pours_bin_parts_and_the_tree_reflows(run: CellRun) -> Non
 
 def test_unattended_empty_bin_safe_stops_the_cycle(run: CellRun) -> None:
     injector = inject(run, empty_bin={"at": [0]})
-    run.cell.world.clear_tray()  # leftovers of earlier tests would serve the cycle without the bin
+    run.cell.sim.world.clear_tray()  # leftovers of earlier tests would serve the cycle without the bin
     record = run.run_cycle(0)
     assert record.outcome == "safe-stopped" and "empty bin" in record.message
     assert injector.fired("empty_bin") and record.rough_grabs == 0
@@ -204,7 +211,7 @@ def test_fault_matrix_command_json() -> None:
 
     from typer.testing import CliRunner
 
-    from cell.cli import _register_commands, app
+    from cell.app.cli import _register_commands, app
 
     _register_commands()
     result = CliRunner().invoke(

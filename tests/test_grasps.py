@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from cell.config import SafetyLimits, read_yaml
+from cell.base.config import SafetyLimits
+from cell.base.yaml_files import read_yaml
 from perception.grasps import best_feasible, detect_grasps, tray_setup_from_config
 from perception.part_types import synthetic_tray_frame
 from perception.segmentation import segment
@@ -25,14 +26,14 @@ def _frame_with(view, draw, height_m: float = 0.004):
     draw(mask)
     floor = view.floor_depth_m()
     depth = np.where(mask > 0, floor - height_m, floor).astype(np.float32)
-    from cell.hal import RGBDFrame
+    from cell.base.hal import RGBDFrame
 
     frame = RGBDFrame(np.zeros(depth.shape + (3,), np.uint8), depth, view.intrinsics, 0.0, "tray_camera")
     return frame, mask.astype(bool)
 
 
 def _tray_centre_px(view):
-    from cell.geometry import project_points
+    from cell.base.geometry import project_points
 
     uv = project_points(np.array([view.floor_center_m]), view.intrinsics, view.t_base_cam)[0]
     return float(uv[0]), float(uv[1])
@@ -255,7 +256,7 @@ def test_leaning_part_is_not_feasible(setup) -> None:
     u = np.arange(floor.shape[1])[None, :] - _tray_centre_px(view)[0]
     rise = np.tan(math.radians(20.0)) * (u * view.metres_per_pixel() + 0.006)
     depth = np.where(on_part, frame.depth_m - rise, floor).astype(np.float32)
-    from cell.hal import RGBDFrame
+    from cell.base.hal import RGBDFrame
 
     leaning = RGBDFrame(frame.color, depth, frame.intrinsics, 0.0)
     seg = segment(leaning, view, library)
@@ -265,7 +266,7 @@ def test_leaning_part_is_not_feasible(setup) -> None:
 
 
 def test_pose_from_xyz_yaw_closed_form_matches_the_generic_rotation() -> None:
-    from cell.geometry import matrix_to_rotvec, pose_from_xyz_yaw, rot_z, yaw_of_pose
+    from cell.base.geometry import matrix_to_rotvec, pose_from_xyz_yaw, rot_z, yaw_of_pose
 
     for yaw in np.linspace(-4.0, 4.0, 161):
         pose = pose_from_xyz_yaw(0.1, 0.2, 0.3, float(yaw))
@@ -295,7 +296,7 @@ def test_frame_obstacle_map_crops_equal_the_per_instance_crops(setup) -> None:
 def test_grasp_eval_scores_masks_against_footprints_with_the_bore_filled() -> None:
     """The sim draws a washer as a ring; its footprint (what the segmentation reports, bores
     filled) is the disc, and a part seen through the bore stays that part's."""
-    from cell.experiments.grasp_eval import _footprint
+    from cell.app.experiments.grasp_eval import _footprint
 
     gt = np.full((60, 60), -1, np.int32)
     cv2.circle(gt, (30, 30), 20, 0, thickness=-1)

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from cell.config import _deep_merge, read_yaml
-from cell.runner import read_cycle_log
+from cell.app.runner import read_cycle_log
+from cell.base.yaml_files import deep_merge, read_yaml
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "config"
 CELL = [sys.executable, "-m", "cell"]  # cell/__main__.py, as the console script runs it
@@ -26,7 +26,7 @@ def _small_config(tmp_path: Path) -> Path:
     """config/sim.yaml as one file: a small pile and a short task, so a cycle is quick."""
     top = read_yaml(CONFIG_DIR / "sim.yaml")
     top.pop("include")
-    data = _deep_merge(read_yaml(CONFIG_DIR / "cell.yaml"), top)
+    data = deep_merge(read_yaml(CONFIG_DIR / "cell.yaml"), top)
     data["parts_dir"] = str(CONFIG_DIR / "parts")
     data["task"] = {"singulation_budget": 1, "max_rough_grabs": 1, "max_fine_attempts": 1}
     path = tmp_path / "small.yaml"

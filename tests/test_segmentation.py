@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from cell.hal import RGBDFrame
+from cell.base.hal import RGBDFrame
 from perception.grasps import tray_setup_from_config
 from perception.part_types import PartClassifier, synthetic_tray_frame
 from perception.segmentation import segment

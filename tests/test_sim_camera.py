@@ -8,11 +8,13 @@ import numpy as np
 import pytest
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from cell.config import CellConfig, IntrinsicsConfig, load_config
-from cell.factory import BuildContext
-from cell.geometry import deproject_pixels, project_points
-from cell.parts import load_library
+from cell.base.config import CellConfig, IntrinsicsConfig
+from cell.base.geometry import deproject_pixels, project_points
+from cell.base.parts import load_library
+from cell.runtime.config_loading import load_config
+from cell.runtime.factory import device_context, with_scene
 from sim_backend.devices import SimCamera
+from sim_backend.simulator import Simulator
 from sim_backend.world import SimWorld
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
@@ -92,10 +94,10 @@ def test_a_washer_is_seen_with_its_hole(loaded) -> None:
 
 def test_capture_depth_of_the_tray_floor_deprojects_to_its_height(loaded) -> None:
     config = loaded.config
-    ctx = BuildContext(loaded, load_library(loaded.resolve(config.parts_dir)), 0, "m5_nut", 0)
+    ctx = device_context(with_scene(loaded, seed=0, bin_part="m5_nut", bin_count=0))
     cam = SimCamera.create("tray_camera", SimCamera.Options(), ctx)
     cam.connect()
-    world = ctx.world()
+    world = Simulator.of(ctx).world
     world.step_for(0.1)
     frame = cam.capture()
     intr = cam.intrinsics()

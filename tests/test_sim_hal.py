@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from cell.config import load_config
-from cell.errors import DeviceNotConnectedError, ProtectiveStopError, SafetyLimitError
-from cell.factory import Cell, build_cell
-from cell.geometry import pose_from_xyz_yaw, yaw_of_pose
-from cell.hal import ArmMode, Pose
+from cell.base.errors import DeviceNotConnectedError, ProtectiveStopError, SafetyLimitError
+from cell.base.geometry import pose_from_xyz_yaw, yaw_of_pose
+from cell.base.hal import ArmMode, Pose
+from cell.runtime.config_loading import load_config
+from cell.runtime.factory import Cell, build_cell
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
 
@@ -28,10 +28,10 @@ def cell() -> Cell:
 @pytest.fixture()
 def fresh(cell: Cell) -> Cell:
     """The module's cell, restored to its start state after each test."""
-    assert cell.world is not None
-    state = cell.world.save_state()
+    assert cell.sim is not None
+    state = cell.sim.world.save_state()
     yield cell
-    cell.world.restore_state(state)
+    cell.sim.world.restore_state(state)
 
 
 def _wait(cell: Cell, extra_s: float = 0.0, limit_s: float = 5.0) -> None:
@@ -54,7 +54,7 @@ def test_devices_refuse_before_connect() -> None:
 
 
 def test_scripted_pick_lifts_one_isolated_part(fresh: Cell) -> None:
-    world, arm, gripper = fresh.world, fresh.arm, fresh.gripper
+    world, arm, gripper = fresh.sim.world, fresh.arm, fresh.gripper
     assert world is not None
     spec = fresh.library["m5_nut"]
     tray_z = fresh.config.geometry.manipulation_tray.floor_center_m[2]
@@ -94,7 +94,7 @@ def test_regulator_lag_is_first_order_with_the_configured_tau(fresh: Cell) -> No
 
 
 def test_fingers_follow_the_true_calibration_and_open_rapidly(fresh: Cell) -> None:
-    world, reg, clock = fresh.world, fresh.regulator, fresh.clock
+    world, reg, clock = fresh.sim.world, fresh.regulator, fresh.clock
     assert world is not None
     cal = fresh.config.sim.gripper.calibration or fresh.config.gripper.calibration
     reg.set_pressure(-60.0)

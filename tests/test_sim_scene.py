@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
-from cell.config import load_config
-from cell.errors import ConfigError
-from cell.parts import load_library
+from cell.base.errors import ConfigError
+from cell.base.parts import load_library
+from cell.runtime.config_loading import load_config
 from sim_backend.world import SimWorld
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"

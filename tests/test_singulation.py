@@ -10,7 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cell.config import Container, GripperConfig, read_yaml
+from cell.base.config import Container, GripperConfig
+from cell.base.yaml_files import read_yaml
 from perception.singulation import (
     AVOID_ANGLE_RAD,
     METHODS,
@@ -363,8 +364,8 @@ def test_sim_outsweep_separates_a_touching_pair() -> None:
     """One short sim trial: two touching M6 nuts, one outsweep, and both become graspable."""
     # sim_backend first: it picks MuJoCo's headless GL backend before mujoco is imported.
     pytest.importorskip("sim_backend.world", reason="the sim world is not importable")
-    from cell.experiments.singulation import SingulationBench, feasible_grasp
-    from cell.motions import singulation_steps
+    from cell.app.experiments.singulation import SingulationBench, feasible_grasp
+    from cell.runtime.motions import singulation_steps
 
     bench = SingulationBench(ROOT / "config" / "sim.yaml")
     # Corner to corner along x (yaw 0 puts the across-flats along y): touching, not graspable.
@@ -389,8 +390,8 @@ def test_sensing_counts_a_rolled_pin_as_lying_flat() -> None:
     """Pushed pins roll about their axis; they still lie flat and can be grasped (the first
     check, on the part frame's up axis, left rolled pins as "stuck" on an empty tray)."""
     pytest.importorskip("sim_backend.world", reason="the sim world is not importable")
-    from cell.experiments.singulation import SingulationBench, feasible_grasp
-    from cell.geometry import rot_z
+    from cell.app.experiments.singulation import SingulationBench, feasible_grasp
+    from cell.base.geometry import rot_z
     from sim_backend.scene import flat_rotation, quat_from_matrix
 
     bench = SingulationBench(ROOT / "config" / "sim.yaml")

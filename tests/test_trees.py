@@ -3,6 +3,7 @@ interrupt, the tree dumps and the replay of a run's log."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -10,10 +11,10 @@ import py_trees
 import pydot
 import pytest
 
-from cell.commands.run import render_tree
-from cell.config import load_config
-from cell.runner import OUTCOMES, CellRun, RunInterrupted, RunOptions
-from cell.ticklog import load_tick_log, replay
+from cell.app.commands.run import render_tree
+from cell.app.runner import OUTCOMES, CellRun, RunInterrupted, RunOptions
+from cell.runtime.config_loading import load_config
+from cell.runtime.ticklog import load_tick_log, replay
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "sim.yaml"
 
@@ -46,7 +47,7 @@ def test_two_stage_cycle_succeeds(tmp_path: Path) -> None:
 def test_leftovers_on_the_tray_start_the_next_cycle(tmp_path: Path, keep: bool) -> None:
     loaded = load_config(CONFIG)
     task = loaded.config.task.model_copy(update={"keep_tray_leftovers": keep})
-    loaded.config = loaded.config.model_copy(update={"task": task})
+    loaded = dataclasses.replace(loaded, config=loaded.config.model_copy(update={"task": task}))
     opts = RunOptions(
         log_dir=tmp_path / "logs", bin_count=60, rough="depth", strategy="two-stage", cycles=3, seed=0
     )

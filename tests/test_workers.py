@@ -18,7 +18,7 @@ PARENT = """
 import os, sys, time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
-from cell.workers import exit_with_parent
+from cell.app.workers import exit_with_parent
 
 def pid():
     return os.getpid()

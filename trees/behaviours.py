@@ -15,10 +15,10 @@ import numpy as np
 import py_trees
 from py_trees.common import Access, Status
 
-from cell.errors import CellError, DeviceFaultError, DeviceTimeoutError
-from cell.geometry import project_points, yaw_of_pose
-from cell.hal import Pose
-from cell.motions import (
+from cell.base.errors import CellError, DeviceFaultError, DeviceTimeoutError
+from cell.base.geometry import project_points, yaw_of_pose
+from cell.base.hal import Pose
+from cell.runtime.motions import (
     MotionRunner,
     RunState,
     Step,

@@ -6,9 +6,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cell.factory import Cell
-from cell.motions import Speeds
-from cell.parts import PartSpec
+from cell.base.parts import PartSpec
+from cell.runtime.factory import Cell
+from cell.runtime.motions import Speeds
 from perception.rough import RoughGraspEstimator
 from perception.views import ContainerView, view_of
 

@@ -7,7 +7,7 @@ from collections.abc import Callable
 import py_trees
 from py_trees.common import Status
 
-from cell.clock import Clock
+from cell.base.clock import Clock
 
 
 class SimTimeout(py_trees.decorators.Decorator):

@@ -22,7 +22,7 @@ import numpy as np
 import py_trees
 from py_trees.common import Access, Status
 
-from cell.errors import (
+from cell.base.errors import (
     CellError,
     DeviceError,
     DeviceFaultError,
@@ -30,8 +30,8 @@ from cell.errors import (
     DeviceTimeoutError,
     ProtectiveStopError,
 )
-from cell.hal import RGBDFrame
-from cell.motions import MotionRunner
+from cell.base.hal import RGBDFrame
+from cell.runtime.motions import MotionRunner
 from trees import keys
 
 MAX_CAPTURE_TRIES = 3

@@ -11,11 +11,11 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-import cell.commands.devices  # noqa: F401  (registers check / recover on the app)
-from cell.cli import app
-from cell.config import load_config
-from cell.errors import ConfigError
-from drivers.check import check_devices
+import cell.app.commands.devices  # noqa: F401  (registers check / recover on the app)
+from cell.app.cli import app
+from cell.base.errors import ConfigError
+from cell.runtime.config_loading import load_config
+from cell.runtime.device_check import check_devices
 from tests.drivers.conftest import REPO, UR_PORTS, FakeUR, port_listening, wait_until
 from tests.drivers.regulator_emulator import EmulatorServer, RegulatorModel, free_tcp_port
 from tests.drivers.synthetic_realsense import record, step_scene

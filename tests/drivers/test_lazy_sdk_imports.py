@@ -8,7 +8,7 @@ from typing import Any
 
 import pytest
 
-from cell.errors import ConfigError
+from cell.base.errors import ConfigError
 from drivers.modbus_regulator import ModbusRegulator
 from drivers.realsense_camera import RealSenseCamera
 from drivers.ur_arm import URArm
@@ -42,7 +42,7 @@ def test_hil_config_loads_without_any_sdk() -> None:
 
     code = (
         "import sys; sys.modules.update(dict.fromkeys(['rtde_control', 'rtde_receive', 'pyrealsense2']));"
-        "from cell.config import load_config; import drivers.check;"
+        "from cell.runtime.config_loading import load_config; import cell.runtime.device_check;"
         "loaded = load_config('config/hil.yaml'); print(loaded.config.devices.arm.backend)"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)

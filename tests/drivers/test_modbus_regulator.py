@@ -11,9 +11,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import ValidationError
 
-from cell.config import SafetyLimits
-from cell.errors import DeviceFaultError, DeviceNotConnectedError, DeviceTimeoutError, SafetyLimitError
-from cell.safety import SafeRegulator
+from cell.base.config import SafetyLimits
+from cell.base.errors import DeviceFaultError, DeviceNotConnectedError, DeviceTimeoutError, SafetyLimitError
+from cell.runtime.safety import SafeRegulator
 from drivers.modbus_regulator import ModbusRegulator
 from drivers.register_maps import FESTO_PGVA, GENERIC_DECI_KPA, Register, RegisterMap
 from tests.drivers.regulator_emulator import EmulatorServer, RegulatorModel, free_tcp_port

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cell.errors import DeviceNotConnectedError, DeviceTimeoutError
+from cell.base.errors import DeviceNotConnectedError, DeviceTimeoutError
 from drivers.realsense_camera import RealSenseCamera
 from tests.drivers.synthetic_realsense import DEPTH_UNITS_M, record, step_scene
 

@@ -13,10 +13,15 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from cell.config import SafetyLimits
-from cell.errors import DeviceNotConnectedError, DeviceTimeoutError, ProtectiveStopError, SafetyLimitError
-from cell.hal import ArmMode, Pose
-from cell.safety import SafeArm
+from cell.base.config import SafetyLimits
+from cell.base.errors import (
+    DeviceNotConnectedError,
+    DeviceTimeoutError,
+    ProtectiveStopError,
+    SafetyLimitError,
+)
+from cell.base.hal import ArmMode, Pose
+from cell.runtime.safety import SafeArm
 from drivers.ur_arm import URArm
 from tests.drivers.conftest import UR_PORTS, FakeUR, port_listening, wait_until
 

@@ -1,0 +1,66 @@
+"""`cell experiment faults`: the fault × outcome matrix with part conservation."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from cell.app.cli import console, experiment_app
+from cell.app.experiments.faults import CLASSES, SCENARIOS, FaultRun, run_matrix
+from cell.runtime.config_loading import load_config
+
+
+def _run_line(r: FaultRun) -> str:
+    colour = {"recovered": "green", "safe-stopped": "yellow"}.get(r.outcome, "red")
+    why = r.message or r.error or r.cycle_outcome
+    return f"{r.fault:<20} seed {r.seed}: [{colour}]{r.outcome}[/] ({why})  wall {r.wall_s:.0f} s"
+
+
+@experiment_app.command("faults")
+def faults(
+    config: Annotated[Path, typer.Option("--config", "-c", help="a sim config")] = Path("config/sim.yaml"),
+    cycles_per_fault: Annotated[int, typer.Option(min=1, max=50, help="runs (one cycle each) per fault")] = 1,
+    seed: Annotated[int, typer.Option(help="seed of the first run's pile; run k uses seed + k")] = 0,
+    bin_count: Annotated[int, typer.Option(min=1, max=400, help="parts in the bin")] = 40,
+    fault: Annotated[
+        list[str] | None, typer.Option("--fault", help=f"only these faults (of {', '.join(SCENARIOS)})")
+    ] = None,
+    baseline: Annotated[bool, typer.Option(help="also run each seed without a fault, to compare")] = True,
+    json_out: Annotated[bool, typer.Option("--json", help="print one JSON object on stdout")] = False,
+    out: Annotated[Path | None, typer.Option(help="write faults.json here")] = None,
+) -> None:
+    """Inject each fault into a sim cycle: recovered, safe-stopped or crashed; every part counted."""
+    result = run_matrix(
+        load_config(config),
+        faults=fault,
+        cycles_per_fault=cycles_per_fault,
+        seed=seed,
+        bin_count=bin_count,
+        baseline=baseline,
+        on_run=lambda r: console.print(_run_line(r), highlight=False),
+    )
+    table = Table(title="fault × outcome")
+    table.add_column("fault")
+    for c in CLASSES:
+        table.add_column(c, justify="right")
+    for name, row in result["matrix"].items():
+        table.add_row(name, *(str(row[c]) for c in CLASSES))
+    console.print(table)
+    t = result["totals"]
+    verdict = "[green]targets met[/]" if result["targets_met"] else "[red]targets missed[/]"
+    console.print(
+        f"{verdict}: {t['crashes']} crashes, {t['unaccounted_parts']} unaccounted parts, "
+        f"{t['dropped_reported']} dropped (reported), {len(t['safe_stops_not_naming_the_fault'])} "
+        f"safe stops not naming the fault, {t['not_fired']} not fired; wall {result['wall_s']:.0f} s"
+    )
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "faults.json").write_text(json.dumps(result, indent=2))
+        console.print(f"wrote {out / 'faults.json'}")
+    if json_out:
+        sys.stdout.write(json.dumps(result) + "\n")

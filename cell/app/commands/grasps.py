@@ -1,0 +1,134 @@
+"""`cell eval grasps` and `cell bench perception`: the fine stage, measured."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from cell.app.cli import bench_app, console, eval_app
+from cell.base.errors import CellError
+
+log = logging.getLogger(__name__)
+_SIM_CONFIG = Path("config/sim.yaml")
+
+
+@eval_app.command("grasps")
+def eval_grasps(
+    scenes: int = typer.Option(20, min=1, help="number of tray scenes (kinds cycle: isolated, touching, …)"),
+    seed: int = typer.Option(0, help="seed of the scene generator and the sim world"),
+    json_out: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
+    config: Annotated[Path, typer.Option(help="a cell config with every device on sim")] = _SIM_CONFIG,
+) -> None:
+    """Render tray scenes, segment, detect grasps, execute the best one in sim, score against truth."""
+    from cell.app.experiments.grasp_eval import run_grasp_eval
+
+    if json_out:
+        summary = run_grasp_eval(config, scenes=scenes, seed=seed)
+        typer.echo(json.dumps(summary, indent=2))
+        return
+    progress = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+    )
+    with progress:
+        task = progress.add_task("tray scenes", total=scenes)
+
+        def on_scene(i: int, record: dict[str, Any]) -> None:
+            progress.update(
+                task, advance=1, description=f"scene {i} ({record['kind']}, {record['parts']} parts)"
+            )
+
+        summary = run_grasp_eval(config, scenes=scenes, seed=seed, on_scene=on_scene)
+    for key in (
+        "instance_count_accuracy",
+        "mask_iou_mean",
+        "type_accuracy",
+        "feasible_precision",
+        "feasible_recall",
+    ):
+        value = summary[key]
+        console.print(f"{key:>26}: " + ("n/a" if value is None else f"{value:.3f}"))
+    console.print(f"{'counts':>26}: {summary['counts']}")
+    console.print(f"{'wall':>26}: {summary['wall_s']} s")
+
+
+@bench_app.command("perception")
+def bench_perception(
+    json_out: bool = typer.Option(False, "--json", help="print the figures as JSON on stdout"),
+    parts: int = typer.Option(20, min=1, max=60, help="parts on the tray frame"),
+    repeats: int = typer.Option(30, min=1, help="timed repetitions (after one warm-up)"),
+    sim_frame: bool = typer.Option(
+        False, "--sim-frame", help="time a frame rendered by the sim world instead of a synthetic one"
+    ),
+    config: Annotated[Path, typer.Option(help="cell config (for --sim-frame)")] = _SIM_CONFIG,
+) -> None:
+    """Fine-stage latency (segmentation + grasp detection) and, if present, the density model's."""
+    from perception.grasps import bench_fine_detect_ms
+
+    if sim_frame:
+        figures: dict[str, Any] = _bench_on_sim_frame(config, parts, repeats)
+    else:
+        figures = dict(bench_fine_detect_ms(parts, repeats))
+    try:
+        from perception.density import bench_density_ms
+    except ImportError:
+        log.info("perception.density.bench_density_ms is not available: density_ms skipped")
+    else:
+        try:
+            figures.update(bench_density_ms())
+        except CellError as exc:
+            figures["density_ms"] = None
+            figures["density_skipped"] = str(exc)
+    if json_out:
+        typer.echo(json.dumps(figures, indent=2))
+    else:
+        for key, value in figures.items():
+            text = f"{value:.2f}" if isinstance(value, float) else str(value)
+            console.print(f"{key:>22}: {text}")
+
+
+def _bench_on_sim_frame(config: Path, parts: int, repeats: int) -> dict[str, Any]:
+    import numpy as np
+
+    from cell.app.experiments.grasp_eval import TRAY_CAMERA, SceneMaker
+    from cell.runtime.config_loading import load_config
+    from cell.runtime.factory import build_cell
+    from perception.grasps import bench_fine_detect_ms
+    from perception.views import view_of
+
+    loaded = load_config(config)
+    cfg = loaded.config
+    cell = build_cell(loaded, bin_count=0)
+    assert cell.sim is not None
+    cell.connect()
+    try:
+        maker = SceneMaker(cell.library, cfg.geometry.manipulation_tray, cell.sim.world.pool)
+        cell.sim.world.place_on_tray(maker.make(np.random.default_rng(0), "mixed", parts))
+        frame = cell.cameras[TRAY_CAMERA].capture()
+        cam = cfg.cameras[TRAY_CAMERA]
+        view = view_of(cam.intrinsics.to_intrinsics(), cam.t_base_cam, cfg.geometry.manipulation_tray)
+        figures = dict(
+            bench_fine_detect_ms(
+                parts,
+                repeats,
+                frame=frame,
+                view=view,
+                library=cell.library,
+                gripper=cell.gripper,
+                gripper_config=cfg.gripper,
+            )
+        )
+        figures["frame"] = (
+            f"{frame.depth_m.shape[1]}x{frame.depth_m.shape[0]} rendered by the sim ({parts} parts placed)"
+        )
+        return figures
+    finally:
+        cell.close()

@@ -1,0 +1,390 @@
+"""The run loop: the composition root that builds the cell, the tree and perception, then ticks.
+
+Each cycle: clear the `/cycle` blackboard, tick the tree and advance the clock by one tick
+period until the root finishes (or the cycle's sim-time limit), classify the outcome (from
+ground truth in simulation, from the tree's camera count on hardware), write the cycle log.
+Ctrl-C stops the tree, runs SafeState to completion, keeps the logs, and raises RunInterrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import py_trees
+from py_trees.common import Status
+
+from cell.base.config import LoadedConfig
+from cell.base.errors import CellError, CheckpointError
+from cell.runtime.factory import Cell, build_cell
+from cell.runtime.motions import Speeds
+from cell.runtime.ticklog import JsonlWriter, TickLog
+from perception.rough import RoughGraspEstimator
+from perception.rough_depth import DepthPeakEstimator
+from trees import keys
+from trees.builders import build_tree, safe_state_tree
+from trees.context import CycleContext, container_views
+
+logger = logging.getLogger(__name__)
+
+OUTCOMES = ("success", "multi-pick", "nothing", "dropped", "gave up", "fault", "safe-stopped")
+
+
+@dataclass
+class CycleRecord:
+    cycle: int
+    outcome: str
+    sim_s: float
+    wall_s: float
+    singulations: int
+    rough_grabs: int
+    fine_picks: int
+    placed_camera: int
+    placed_truth: int | None
+    fault: str
+    gave_up: str
+    strategy: str
+    part: str
+    seed: int
+    stage_s: dict[str, float] = field(default_factory=dict)
+    message: str = ""  # a safe stop's reason: the fault and what to check
+    dropped_truth: int | None = None  # parts that reached the floor this cycle (ground truth)
+
+
+@dataclass
+class RunSummary:
+    cycles: list[CycleRecord]
+    wall_s: float
+    interrupted: bool = False
+
+    @property
+    def stopped(self) -> str:
+        """The safe-stop message that ended the run early ("" when it ran all its cycles)."""
+        last = self.cycles[-1] if self.cycles else None
+        return last.message if last is not None and last.outcome == "safe-stopped" else ""
+
+    @property
+    def success_rate(self) -> float:
+        return sum(c.outcome == "success" for c in self.cycles) / len(self.cycles) if self.cycles else 0.0
+
+    @property
+    def mean_cycle_s(self) -> float:
+        return float(np.mean([c.sim_s for c in self.cycles])) if self.cycles else 0.0
+
+    @property
+    def picks_per_hour(self) -> float:
+        total = sum(c.sim_s for c in self.cycles)
+        good = sum(c.outcome == "success" for c in self.cycles)
+        return 3600.0 * good / total if total > 0 else 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "cycles": [asdict(c) for c in self.cycles],
+            "success_rate": self.success_rate,
+            "mean_cycle_s": self.mean_cycle_s,
+            "picks_per_hour": self.picks_per_hour,
+            "wall_s": self.wall_s,
+            "interrupted": self.interrupted,
+            "stopped": self.stopped,
+        }
+
+
+def read_cycle_log(path: Path) -> list[CycleRecord]:
+    """The cycles already recorded in a cycle log (a line cut short by a kill is dropped)."""
+    if not path.exists():
+        return []
+    records = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            logger.warning("%s: dropping a cut-short line (the cycle in flight when the run died)", path)
+            continue
+        rec.pop("type", None)
+        records.append(CycleRecord(**rec))
+    return records
+
+
+def drop_cut_short_tail(path: Path) -> None:
+    """Cut a log back to its last complete line: what a kill left half-written would otherwise
+    glue itself to the first record the resumed run appends."""
+    if not path.exists():
+        return
+    with path.open("rb+") as fh:
+        data = fh.read()
+        if data and not data.endswith(b"\n"):
+            fh.truncate(data.rfind(b"\n") + 1)
+
+
+def resume_options(log_dir: Path, cycles: int | None = None) -> tuple[Path, RunOptions]:
+    """The config path and options of the run recorded in `log_dir` (run.json), to continue it."""
+    meta_path = log_dir / "run.json"
+    if not meta_path.exists():
+        raise CellError(f"{log_dir}: no run.json; is this a --log-dir of `cell run`?")
+    meta = json.loads(meta_path.read_text())
+    config = Path(meta.pop("config"))
+    meta.pop("rough_estimator", None)
+    meta["log_dir"] = log_dir
+    meta["resume"] = True
+    opts = RunOptions(**meta)
+    if cycles is not None:
+        opts.cycles = cycles
+    return config, opts
+
+
+class RunInterrupted(CellError):
+    def __init__(self, summary: RunSummary) -> None:
+        super().__init__("interrupted by the operator: SafeState ran, logs written")
+        self.summary = summary
+
+
+def make_rough_estimator(cell: Cell, name: str) -> RoughGraspEstimator:
+    """'density' (the U-Net, default when a checkpoint is configured) or 'depth' (heuristic)."""
+    g = cell.config.gripper
+    if name == "depth":
+        return DepthPeakEstimator(finger_thickness_m=g.finger_thickness_m, finger_width_m=g.finger_width_m)
+    if name == "density":
+        ckpt = cell.config.models.get("density")
+        if ckpt is None:
+            raise CheckpointError(
+                "no density model configured (models.density in the config); or use --rough depth"
+            )
+        from perception.rough_density import DensityRoughEstimator
+
+        return DensityRoughEstimator.from_checkpoint(
+            cell.loaded.resolve(ckpt),
+            finger_thickness_m=g.finger_thickness_m,
+            finger_width_m=g.finger_width_m,
+            body_footprint_m=g.body_footprint_m,
+            half_turn_average=cell.config.task.density_half_turn,
+        )
+    raise CellError(f"unknown rough estimator '{name}'; choose density or depth")
+
+
+@dataclass
+class RunOptions:
+    strategy: str = "two-stage"
+    cycles: int = 1
+    seed: int = 0
+    part: str | None = None
+    bin_count: int | None = None
+    speed: float = 1.0
+    rough: str = "auto"
+    log_dir: Path | None = None
+    cycle_timeout_s: float = 240.0
+    resume: bool = False
+
+
+class CellRun:
+    """One run of N cycles on one cell. `on_tick(stage, cycle)` and `on_cycle(record)` report progress."""
+
+    def __init__(self, loaded: LoadedConfig, options: RunOptions, *, cell: Cell | None = None) -> None:
+        """`cell`: drive this already-built cell (e.g. one whose world the caller reset with
+        `world.reset_bin`) instead of building a new one; its bin must hold `options.part`."""
+        self.loaded = loaded
+        self.options = options
+        cfg = loaded.config
+        self.previous: list[CycleRecord] = []
+        if options.log_dir is not None and (options.log_dir / "cycles.jsonl").exists():
+            if not options.resume:
+                raise CellError(
+                    f"{options.log_dir} already holds a run: continue it with "
+                    f"`cell run --resume {options.log_dir}` or choose another --log-dir"
+                )
+            self.previous = read_cycle_log(options.log_dir / "cycles.jsonl")
+            for name in ("cycles.jsonl", "ticks.jsonl"):
+                drop_cut_short_tail(options.log_dir / name)
+        self.cell = (
+            cell
+            if cell is not None
+            else build_cell(loaded, seed=options.seed, bin_part=options.part, bin_count=options.bin_count)
+        )
+        part_name = options.part or cfg.sim.bin_part
+        rough = options.rough
+        if rough == "auto":
+            rough = cfg.task.rough_estimator
+        self.rough_name = rough
+        self.ctx = CycleContext(
+            cell=self.cell,
+            speeds=Speeds.from_cell(self.cell, options.speed),
+            part=self.cell.library[part_name],
+            rough=make_rough_estimator(self.cell, rough),
+            views=container_views(self.cell),
+            rng=np.random.default_rng(options.seed),
+            target_count=cfg.task.target_count,
+        )
+        self.root = build_tree(
+            options.strategy,
+            target_count=cfg.task.target_count,
+            max_rough_grabs=cfg.task.max_rough_grabs,
+            singulation_budget=cfg.task.singulation_budget,
+            max_fine_attempts=cfg.task.max_fine_attempts,
+            keep_tray_leftovers=cfg.task.keep_tray_leftovers,
+            cycle_timeout_s=options.cycle_timeout_s,
+        )
+        self.tree = py_trees.trees.BehaviourTree(self.root)
+        self.blackboard = py_trees.blackboard.Client(name="runner")
+        for key in keys.ALL:
+            self.blackboard.register_key(key=key, access=py_trees.common.Access.WRITE)
+        self.on_operator: Callable[[str], bool] | None = None
+        self.tick_log: TickLog | None = None
+        self.cycle_log: JsonlWriter | None = None
+        if options.log_dir is not None:
+            options.log_dir.mkdir(parents=True, exist_ok=True)
+            self.tick_log = TickLog(options.log_dir / "ticks.jsonl", self.root)
+            self.tree.visitors.append(self.tick_log.recorder)
+            self.cycle_log = JsonlWriter(options.log_dir / "cycles.jsonl")
+            meta = {**asdict(options), "log_dir": str(options.log_dir), "config": str(loaded.path)}
+            (options.log_dir / "run.json").write_text(
+                json.dumps({**meta, "rough_estimator": rough}, indent=2)
+            )
+
+    def _reset_cycle(self) -> None:
+        for key, value in keys.INITIAL.items():
+            self.blackboard.set(key, value, overwrite=True)
+
+    def _tick(self, cycle: int) -> None:
+        t0 = time.perf_counter()
+        self.tree.tick()
+        if self.tick_log is not None:
+            self.tick_log.tick_done(
+                cycle=cycle, time_s=self.cell.clock.now_s(), duration_s=time.perf_counter() - t0
+            )
+        self.cell.clock.advance(self.cell.config.sim.tick_s)
+
+    def _outcome(
+        self, placed_camera: int, placed_truth: int | None, floor_before: int, saw_parts: bool
+    ) -> str:
+        if self.blackboard.get(keys.SAFE_STOP):
+            return "safe-stopped"
+        target = self.ctx.target_count
+        placed = placed_truth if placed_truth is not None else placed_camera
+        if placed == target:
+            return "success"
+        if placed > target:
+            return "multi-pick"
+        world = self.cell.sim.world if self.cell.sim is not None else None
+        if world is not None and world.count_in("floor") > floor_before:
+            return "dropped"
+        if not saw_parts:
+            return "nothing"
+        return "gave up"
+
+    def run_cycle(self, cycle: int, on_tick: Callable[[str, int], None] | None = None) -> CycleRecord:
+        world = self.cell.sim.world if self.cell.sim is not None else None
+        if world is not None:
+            world.clear_placing_tray()
+        floor_before = world.count_in("floor") if world is not None else 0
+        self._reset_cycle()
+        self.tree.root.stop(Status.INVALID)
+        t_sim0, t_wall0 = self.cell.clock.now_s(), time.perf_counter()
+        saw_parts = False
+        stage_s: dict[str, float] = {}
+        while True:
+            t_before = self.cell.clock.now_s()
+            self._tick(cycle)
+            stage = str(self.blackboard.get(keys.STAGE))
+            stage_s[stage] = stage_s.get(stage, 0.0) + self.cell.clock.now_s() - t_before
+            saw_parts = saw_parts or int(self.blackboard.get(keys.TRAY_COUNT)) > 0
+            if on_tick is not None:
+                on_tick(stage, cycle)
+            self._answer_operator()
+            if self.root.status in (Status.SUCCESS, Status.FAILURE):
+                break
+        placed_camera = int(self.blackboard.get(keys.PLACED_COUNT))
+        placed_truth = world.count_in("placing_tray") if world is not None else None
+        fault = str(self.blackboard.get(keys.FAULT))
+        outcome = self._outcome(placed_camera, placed_truth, floor_before, saw_parts)
+        record = CycleRecord(
+            cycle=cycle,
+            outcome=outcome,
+            sim_s=round(self.cell.clock.now_s() - t_sim0, 3),
+            wall_s=round(time.perf_counter() - t_wall0, 3),
+            singulations=int(self.blackboard.get(keys.SINGULATIONS)),
+            rough_grabs=int(self.blackboard.get(keys.ROUGH_GRABS)),
+            fine_picks=int(self.blackboard.get(keys.FINE_PICKS)),
+            placed_camera=placed_camera,
+            placed_truth=placed_truth,
+            fault=fault,
+            gave_up=str(self.blackboard.get(keys.GAVE_UP)),
+            strategy=self.options.strategy,
+            part=self.ctx.part.name,
+            seed=self.options.seed,
+            stage_s={k: round(v, 3) for k, v in stage_s.items()},
+            message=str(self.blackboard.get(keys.SAFE_STOP)),
+            dropped_truth=world.count_in("floor") - floor_before if world is not None else None,
+        )
+        if self.cycle_log is not None:
+            self.cycle_log.write({"type": "cycle", **asdict(record)})
+        return record
+
+    def _answer_operator(self) -> None:
+        """Answer the tree's request to the operator: `on_operator(request)` (the CLI prompts) says
+        whether it was done; without one (an unattended run) the tree safe-stops."""
+        request = str(self.blackboard.get(keys.OPERATOR_REQUEST))
+        if not request or self.blackboard.get(keys.OPERATOR_REPLY):
+            return
+        done = self.on_operator is not None and self.on_operator(request)
+        if done and self.cell.sim is not None and self.cell.sim.faults is not None:
+            self.cell.sim.faults.refill_bin()  # in simulation the injected empty bin gets its parts back
+        self.blackboard.set(keys.OPERATOR_REPLY, "done" if done else "unattended", overwrite=True)
+        if self.tick_log is not None:
+            self.tick_log.note(event="operator", request=request, reply="done" if done else "unattended")
+
+    def safe_state(self) -> None:
+        """Stop whatever runs, then run SafeState (vent, retreat) to completion on the cell's clock."""
+        self.tree.root.stop(Status.INVALID)
+        safe = safe_state_tree()
+        safe.setup(ctx=self.ctx)
+        deadline = self.cell.clock.now_s() + 30.0
+        while safe.status not in (Status.SUCCESS, Status.FAILURE) and self.cell.clock.now_s() < deadline:
+            safe.tick_once()
+            self.cell.clock.advance(self.cell.config.sim.tick_s)
+        if self.tick_log is not None:
+            self.tick_log.note(event="safe_state", status=safe.status.value, feedback=safe.feedback_message)
+
+    def run(
+        self,
+        on_tick: Callable[[str, int], None] | None = None,
+        on_cycle: Callable[[CycleRecord], None] | None = None,
+        on_operator: Callable[[str], bool] | None = None,
+    ) -> RunSummary:
+        """Run the remaining cycles. `on_operator(request)`: ask the operator (True when done);
+        None for an unattended run, where a request to the operator safe-stops the cycle."""
+        t0 = time.perf_counter()
+        self.on_operator = on_operator
+        records = list(self.previous)
+        self.cell.connect()
+        try:
+            self.tree.setup(ctx=self.ctx)
+            for cycle in range(len(self.previous), self.options.cycles):
+                self.ctx.rng = np.random.default_rng([self.options.seed, cycle])
+                record = self.run_cycle(cycle, on_tick)
+                records.append(record)
+                if on_cycle is not None:
+                    on_cycle(record)
+                if record.outcome == "safe-stopped":
+                    # The cell waits for the operator (the message says what to check); running on
+                    # would only repeat the stop.
+                    break
+        except KeyboardInterrupt:
+            self.safe_state()
+            raise RunInterrupted(RunSummary(records, time.perf_counter() - t0, interrupted=True)) from None
+        finally:
+            self.close()
+        return RunSummary(records, time.perf_counter() - t0)
+
+    def close(self) -> None:
+        for log in (self.tick_log, self.cycle_log):
+            if log is not None:
+                log.close()
+        try:
+            self.cell.close()
+        except CellError as exc:
+            logger.error("%s", exc)

@@ -1,0 +1,305 @@
+"""The cell's configuration as pydantic models: geometry, cameras, motion, safety, gripper,
+devices, simulation and task, plus `LoadedConfig` (a validated config and the files it came from).
+
+Only the models live here; reading files, `include:` and the device check are the runtime's
+(`cell.runtime.config_loading`). Every model forbids unknown keys, so a typo is an error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from cell.base.geometry import pose_matrix
+from cell.base.hal import Intrinsics, Pose
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Container(_Model):
+    """An open box (bin or tray): centre of its floor's top surface, inner size, walls."""
+
+    floor_center_m: tuple[float, float, float]
+    inner_size_m: tuple[float, float] = Field(description="inner length along x, y")
+    wall_height_m: float = Field(gt=0.0, le=0.5)
+    wall_thickness_m: float = Field(default=0.005, gt=0.0, le=0.05)
+
+    @field_validator("inner_size_m")
+    @classmethod
+    def _positive_size(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if min(v) <= 0.01 or max(v) > 2.0:
+            raise ValueError("each inner size must be in (0.01, 2.0] m")
+        return v
+
+    def contains_xy(self, x: float, y: float, margin_m: float = 0.0) -> bool:
+        cx, cy, _ = self.floor_center_m
+        hx, hy = self.inner_size_m[0] / 2 - margin_m, self.inner_size_m[1] / 2 - margin_m
+        return abs(x - cx) <= hx and abs(y - cy) <= hy
+
+
+class Geometry(_Model):
+    bin: Container
+    manipulation_tray: Container
+    placing_tray: Container
+    home_pose: tuple[float, float, float, float, float, float] = Field(
+        description="TCP pose [x, y, z, rx, ry, rz] the arm retreats to"
+    )
+
+
+class IntrinsicsConfig(_Model):
+    width: int = Field(gt=0, le=4096)
+    height: int = Field(gt=0, le=4096)
+    fx: float = Field(gt=0.0)
+    fy: float = Field(gt=0.0)
+    cx: float
+    cy: float
+
+    def to_intrinsics(self) -> Intrinsics:
+        return Intrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
+
+
+class CameraConfig(_Model):
+    """An RGB-D camera: intrinsics of the colour stream, extrinsics as the optical frame's pose."""
+
+    intrinsics: IntrinsicsConfig
+    pose_in_base: tuple[float, float, float, float, float, float] = Field(
+        description="optical frame (OpenCV: z forward, y down) in the base frame [x, y, z, rx, ry, rz]"
+    )
+    depth_range_m: tuple[float, float] = (0.1, 2.0)
+    clear_pose_in_base: tuple[float, float, float, float, float, float] | None = Field(
+        default=None,
+        description="TCP pose out of this camera's view, used when the arm is in the way (default: home)",
+    )
+
+    @property
+    def t_base_cam(self) -> np.ndarray:
+        return pose_matrix(Pose.from_list(self.pose_in_base))
+
+
+class MotionConfig(_Model):
+    """Nominal speeds at 100 % (scaled by the run's speed fraction) and clearances."""
+
+    speed_mps: float = Field(gt=0.0, le=3.0)
+    accel_mps2: float = Field(gt=0.0, le=20.0)
+    approach_speed_mps: float = Field(gt=0.0, le=1.0, description="final descent / lift speed")
+    push_speed_mps: float = Field(gt=0.0, le=1.0)
+    approach_height_m: float = Field(gt=0.0, le=0.5, description="height above a surface to start descents")
+    transfer_height_m: float = Field(gt=0.0, le=1.0, description="TCP height for moves between stations")
+    settle_s: float = Field(default=0.05, ge=0.0, le=2.0, description="dwell after a move before acting")
+
+
+class SafetyLimits(_Model):
+    workspace_min_m: tuple[float, float, float]
+    workspace_max_m: tuple[float, float, float]
+    max_speed_mps: float = Field(gt=0.0, le=3.0)
+    max_accel_mps2: float = Field(gt=0.0, le=20.0)
+    max_joint_speed_radps: float = Field(default=3.14, gt=0.0, le=6.3)
+    max_tilt_deg: float = Field(default=5.0, ge=0.0, le=180.0)
+    pressure_min_kpa: float = Field(ge=-100.0, le=0.0)
+    pressure_max_kpa: float = Field(ge=0.0, le=200.0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SafetyLimits:
+        if any(lo >= hi for lo, hi in zip(self.workspace_min_m, self.workspace_max_m, strict=True)):
+            raise ValueError("workspace_min_m must be below workspace_max_m on every axis")
+        return self
+
+
+class GripperConfig(_Model):
+    """The soft gripper as the controller believes it: calibration and finger geometry."""
+
+    calibration: list[tuple[float, float]] = Field(
+        description="pairs [pressure_kpa, aperture_mm], aperture decreasing as pressure rises"
+    )
+    finger_thickness_m: float = Field(gt=0.0, le=0.02, description="finger size along the closing axis")
+    finger_width_m: float = Field(gt=0.0, le=0.05, description="finger size across the closing axis")
+    finger_length_m: float = Field(gt=0.0, le=0.1)
+    body_footprint_m: tuple[float, float] = Field(
+        default=(0.048, 0.024),
+        description="the gripper body above the fingers, seen from above: [length along the closing"
+        " axis, width across it]; it must clear a container's walls when the fingers reach in",
+    )
+    squeeze_m: float = Field(
+        default=0.004, ge=0.0, le=0.02, description="closing target below the part width"
+    )
+    settle_tolerance_kpa: float = Field(default=3.0, gt=0.0, le=50.0)
+    tcp_to_tip_m: float = Field(default=0.0, ge=0.0, le=0.3, description="TCP above the fingertips")
+
+    @field_validator("calibration")
+    @classmethod
+    def _monotonic(cls, v: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        if len(v) < 2:
+            raise ValueError("needs at least 2 [pressure_kpa, aperture_mm] pairs")
+        p = [a for a, _ in v]
+        w = [b for _, b in v]
+        if any(b <= a for a, b in zip(p, p[1:], strict=False)):
+            raise ValueError("pressures must increase strictly down the table")
+        if any(b >= a for a, b in zip(w, w[1:], strict=False)):
+            raise ValueError("apertures must decrease strictly as pressure rises")
+        return v
+
+
+class DeviceConfig(BaseModel):
+    """One device: `backend` picks the implementation, the other keys are its options."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+    backend: str
+
+    @property
+    def options(self) -> dict[str, Any]:
+        return dict(self.model_extra or {})
+
+
+class Devices(_Model):
+    arm: DeviceConfig
+    regulator: DeviceConfig
+    bin_camera: DeviceConfig
+    tray_camera: DeviceConfig
+
+
+class SimPhysics(_Model):
+    timestep_s: float = Field(default=0.002, gt=0.0, le=0.002, description="≤ 2 ms: larger is unstable")
+    iterations: int = Field(default=50, ge=1, le=200)
+    ls_iterations: int = Field(default=20, ge=1, le=100)
+    noslip_iterations: int = Field(default=5, ge=0, le=50)
+    sleep_tolerance: float = Field(default=1e-2, gt=0.0, le=1.0)
+    settle_max_s: float = Field(default=3.0, gt=0.0, le=30.0)
+    part_rotation_damping_tau_s: float = Field(
+        default=0.02,
+        gt=0.0,
+        le=10.0,
+        description="time constant of a part's spin damping on the trays (SimWorld._update_part_damping)",
+    )
+
+
+class SimGripperTruth(_Model):
+    """What the simulated gripper really does (may differ from the controller's calibration)."""
+
+    calibration: list[tuple[float, float]] | None = Field(
+        default=None, description="pairs [pressure_kpa, aperture_mm]; default: the gripper's calibration"
+    )
+    lag_tau_s: float = Field(default=0.1, gt=0.0, le=5.0, description="first-order pneumatic lag")
+    finger_kp_npm: float = Field(default=400.0, gt=0.0)
+    finger_damping_nspm: float = Field(default=10.0, gt=0.0)
+
+
+class FaultSpec(_Model):
+    """When one injected fault fires: at the listed opportunities (0-based: the Nth time its hook
+    is reached), and/or with `probability` at each opportunity (seeded)."""
+
+    probability: float = Field(default=0.0, ge=0.0, le=1.0)
+    at: list[int] = Field(default_factory=list, description="opportunity indices at which it fires")
+    repeat: int = Field(
+        default=1, ge=1, le=1000, description="device calls that fail once fired (timeouts, exceptions)"
+    )
+
+    @field_validator("at")
+    @classmethod
+    def _non_negative(cls, v: list[int]) -> list[int]:
+        if any(i < 0 for i in v):
+            raise ValueError("opportunity indices must be >= 0")
+        return v
+
+
+class FaultsConfig(_Model):
+    """Fault injection in the sim backends (`sim_backend.faults`); a fault left out never fires."""
+
+    seed: int = 0
+    slip: FaultSpec | None = None
+    drop_at_pick: FaultSpec | None = None
+    empty_bin: FaultSpec | None = None
+    tray_overflow: FaultSpec | None = None
+    camera_timeout: FaultSpec | None = None
+    depth_corruption: FaultSpec | None = None
+    regulator_timeout: FaultSpec | None = None
+    regulator_exception: FaultSpec | None = None
+    pressure_drift: FaultSpec | None = None
+    protective_stop: FaultSpec | None = None
+    arm_disconnect: FaultSpec | None = None
+    overflow_parts: int = Field(default=25, ge=1, le=200, description="parts tray_overflow pours on")
+    depth_hole_fraction: float = Field(default=0.3, gt=0.0, le=1.0)
+    depth_noise_m: float = Field(default=0.002, ge=0.0, le=0.05)
+    drift_kpa: float = Field(default=12.0, gt=0.0, le=100.0, description="regulator output offset")
+
+
+class SimConfig(_Model):
+    seed: int = 0
+    bin_part: str = "m5_nut"
+    bin_count: int = Field(default=150, ge=0, le=400)
+    physics: SimPhysics = SimPhysics()
+    gripper: SimGripperTruth = SimGripperTruth()
+    tick_s: float = Field(default=0.02, gt=0.0, le=0.5, description="sim time advanced per tree tick")
+    render_depth_noise_m: float = Field(default=0.0, ge=0.0, le=0.01)
+    sensing_latency_s: float = Field(default=0.1, ge=0.0, le=2.0, description="sim time a capture takes")
+    faults: FaultsConfig | None = None
+
+
+class TaskConfig(_Model):
+    target_count: int = Field(default=1, ge=1, le=20, description="parts to place per cycle")
+    max_rough_grabs: int = Field(default=3, ge=1, le=20)
+    singulation_budget: int = Field(default=8, ge=0, le=100)
+    max_fine_attempts: int = Field(default=4, ge=1, le=50)
+    rough_estimator: Literal["depth", "density"] = Field(
+        default="depth",
+        description="rough-grasp estimator that `--rough auto` runs: the depth heuristic or the"
+        " density U-Net named by models.density (config/cell.yaml picks density; a config that"
+        " names none gets depth, which needs no model file)",
+    )
+    density_half_turn: bool = Field(
+        default=False,
+        description="the density U-Net averages each bin frame's prediction with that of the frame"
+        " turned by 180°: unseen-type count error 6.3 -> 5.9 %, but rough grabs in the sim came up"
+        " empty 7.25 % of the time against 4.25 %, and twice the network time; off as shipped"
+        " (docs/density.md, Half-turn averaging)",
+    )
+    keep_tray_leftovers: bool = Field(
+        default=False,
+        description="after a pick, leave the other parts on the manipulation tray for the next"
+        " cycle (which starts there) instead of reflowing them into the bin, as the paper does",
+    )
+
+
+class CellConfig(_Model):
+    geometry: Geometry
+    cameras: dict[Literal["bin_camera", "tray_camera"], CameraConfig]
+    motion: MotionConfig
+    safety: SafetyLimits
+    gripper: GripperConfig
+    devices: Devices
+    parts_dir: str = "parts"
+    sim: SimConfig = SimConfig()
+    task: TaskConfig = TaskConfig()
+    models: dict[str, str] = Field(default_factory=dict, description="model checkpoints, e.g. density")
+
+    @model_validator(mode="after")
+    def _cameras_present(self) -> CellConfig:
+        missing = {"bin_camera", "tray_camera"} - set(self.cameras)
+        if missing:
+            raise ValueError(f"cameras: missing {sorted(missing)}")
+        return self
+
+
+@dataclass(frozen=True)
+class LoadedConfig:
+    """A validated config and where it came from (to resolve relative paths).
+
+    Attributes:
+        config: the validated models.
+        path: the top config file.
+        sources: for each top-level key, the file that set it (for error messages).
+    """
+
+    config: CellConfig
+    path: Path
+    sources: dict[str, Path]
+
+    def resolve(self, relative: str) -> Path:
+        """A path named in the config, relative to the file that named it (or the top file)."""
+        p = Path(relative)
+        return p if p.is_absolute() else (self.path.parent / p).resolve()

@@ -1,1 +1,0 @@
-"""CLI command groups. Each module registers its commands on the apps of `cell.cli`."""

@@ -1,0 +1,44 @@
+"""Loading a cell config: read the file, merge its `include:`, validate the models, check every
+device's backend and options against the registry.
+
+A top-level file (e.g. `config/sim.yaml`) may `include:` a base file (`cell.yaml`); the two are
+deep-merged, the including file winning. Every error names the file, the dotted key, and what
+is allowed, as a `ConfigError`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from cell.base.config import CellConfig, LoadedConfig
+from cell.base.errors import ConfigError
+from cell.base.yaml_files import deep_merge, format_validation_error, read_yaml
+from cell.runtime.registry import validate_devices
+
+
+def load_config(path: str | Path) -> LoadedConfig:
+    """Load, merge (`include:`) and validate a cell config. Raises ConfigError."""
+    path = Path(path)
+    data = read_yaml(path)
+    sources: dict[str, Path] = {}
+    include = data.pop("include", None)
+    if include is not None:
+        if not isinstance(include, str):
+            raise ConfigError(f"{path}: include: must be a file name, got {include!r}")
+        base_path = (path.parent / include).resolve()
+        base = read_yaml(base_path)
+        if "include" in base:
+            raise ConfigError(f"{base_path}: include: nested includes are not supported")
+        sources.update({k: base_path for k in base})
+        data = deep_merge(base, data)
+    sources.update({k: path for k in data if k not in sources or k in read_yaml(path)})
+    try:
+        config = CellConfig.model_validate(data)
+    except ValidationError as exc:
+        raise format_validation_error(exc, CellConfig, sources) from None
+    loaded = LoadedConfig(config, path.resolve(), sources)
+    # Backend names and options are checked at load time too, not when the device opens.
+    validate_devices(loaded)
+    return loaded

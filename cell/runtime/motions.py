@@ -1,0 +1,362 @@
+"""Motion primitives: short, non-blocking sequences of arm moves and gripper commands.
+
+A `MotionRunner` executes a list of steps one after another without blocking: `start()` begins
+the first step, `poll()` advances as far as it can and returns at once, `cancel()` stops the arm.
+Behaviours start a runner in `initialise()`, poll it in `update()` and cancel it in
+`terminate(INVALID)`. Builders below turn a plan (pick here, place there, push along this line)
+into steps, with speeds scaled by the run's speed fraction.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+from cell.base.config import Container
+from cell.base.errors import CellError, DeviceTimeoutError
+from cell.base.geometry import pose_from_xyz_yaw
+from cell.base.hal import Pose
+from cell.runtime.factory import Cell
+from perception.rough import RoughGrasp
+from perception.singulation import PushPlan
+
+
+@dataclass(frozen=True)
+class MoveL:
+    pose: Pose
+    speed_mps: float
+    accel_mps2: float
+    label: str = "move"
+
+
+@dataclass(frozen=True)
+class SetPressure:
+    """Send a regulator setpoint; with `wait`, hold the sequence until the gripper settles."""
+
+    pressure_kpa: float
+    wait: bool = True
+    timeout_s: float = 2.0
+    label: str = "gripper"
+
+
+@dataclass(frozen=True)
+class Dwell:
+    duration_s: float
+    label: str = "dwell"
+
+
+Step = MoveL | SetPressure | Dwell
+
+
+class RunState(enum.Enum):
+    RUNNING = "running"
+    DONE = "done"
+
+
+@dataclass
+class MotionRunner:
+    """Runs `steps` on `cell` without blocking. Errors from devices propagate from `poll()`."""
+
+    cell: Cell
+    steps: Sequence[Step]
+    name: str = "motion"
+    _index: int = -1
+    _step_started_s: float = 0.0
+    _started: bool = field(default=False, repr=False)
+
+    @property
+    def current(self) -> Step | None:
+        return self.steps[self._index] if 0 <= self._index < len(self.steps) else None
+
+    def start(self) -> None:
+        self._index = -1
+        self._started = True
+        self._next()
+
+    def _next(self) -> None:
+        self._index += 1
+        step = self.current
+        self._step_started_s = self.cell.clock.now_s()
+        if isinstance(step, MoveL):
+            self.cell.arm.move_linear(step.pose, step.speed_mps, step.accel_mps2)
+        elif isinstance(step, SetPressure):
+            self.cell.gripper.set_pressure(step.pressure_kpa)
+
+    def _step_done(self, step: Step) -> bool:
+        elapsed = self.cell.clock.now_s() - self._step_started_s
+        if isinstance(step, MoveL):
+            return not self.cell.arm.is_moving()
+        if isinstance(step, SetPressure):
+            if not step.wait or self.cell.gripper.settled():
+                return True
+            if elapsed > step.timeout_s:
+                raise DeviceTimeoutError(
+                    f"pressure did not reach {step.pressure_kpa:.1f} kPa within {step.timeout_s} s "
+                    f"(measured {self.cell.regulator.pressure():.1f} kPa): check the air supply",
+                    device="regulator",
+                )
+            return False
+        return elapsed >= step.duration_s
+
+    def poll(self) -> RunState:
+        if not self._started:
+            raise CellError(f"{self.name}: poll() before start()")
+        while (step := self.current) is not None:
+            if not self._step_done(step):
+                return RunState.RUNNING
+            self._next()
+        return RunState.DONE
+
+    @property
+    def feedback(self) -> str:
+        step = self.current
+        if step is None:
+            return f"{self.name}: done"
+        return f"{self.name}: step {self._index + 1}/{len(self.steps)} {step.label}"
+
+    def cancel(self) -> None:
+        if self._started and self.current is not None:
+            self.cell.arm.stop()
+        self._index = len(self.steps)
+
+
+@dataclass(frozen=True)
+class Speeds:
+    """Speeds for one run: the config's nominal values scaled by `fraction` (0 < f ≤ 1)."""
+
+    travel_mps: float
+    accel_mps2: float
+    approach_mps: float
+    push_mps: float
+
+    @classmethod
+    def from_cell(cls, cell: Cell, fraction: float) -> Speeds:
+        if not 0.0 < fraction <= 1.0:
+            raise CellError(f"speed fraction {fraction} must be in (0, 1]")
+        m = cell.config.motion
+        return cls(
+            travel_mps=m.speed_mps * fraction,
+            accel_mps2=m.accel_mps2 * fraction,
+            approach_mps=m.approach_speed_mps * fraction,
+            push_mps=m.push_speed_mps,
+        )
+
+
+def _at(x: float, y: float, z: float, yaw: float) -> Pose:
+    return pose_from_xyz_yaw(x, y, z, yaw)
+
+
+def transfer_to(cell: Cell, x: float, y: float, yaw: float, speeds: Speeds) -> list[Step]:
+    """Rise to transfer height where we are, travel over (x, y), keeping the tool down."""
+    here = cell.arm.tcp_pose()
+    z_t = cell.config.motion.transfer_height_m
+    steps: list[Step] = []
+    if here.z < z_t - 1e-3:
+        steps.append(
+            MoveL(
+                Pose(here.x, here.y, z_t, here.rx, here.ry, here.rz),
+                speeds.approach_mps * 2,
+                speeds.accel_mps2,
+                "rise",
+            )
+        )
+    steps.append(MoveL(_at(x, y, z_t, yaw), speeds.travel_mps, speeds.accel_mps2, "transfer"))
+    return steps
+
+
+def grasp_steps(
+    cell: Cell,
+    x: float,
+    y: float,
+    yaw: float,
+    *,
+    grasp_z_m: float,
+    open_pressure_kpa: float,
+    close_pressure_kpa: float,
+    speeds: Speeds,
+    label: str = "grasp",
+    approach_height_m: float | None = None,
+) -> list[Step]:
+    """Travel over (x, y), open, descend to `grasp_z_m` (fingertip height), close, lift.
+
+    The slow descent starts `approach_height_m` (default: the config's) above the grasp height."""
+    m = cell.config.motion
+    z_a = grasp_z_m + (m.approach_height_m if approach_height_m is None else approach_height_m)
+    return [
+        *transfer_to(cell, x, y, yaw, speeds),
+        SetPressure(open_pressure_kpa, wait=False, label=f"{label}: open"),
+        MoveL(_at(x, y, z_a, yaw), speeds.travel_mps, speeds.accel_mps2, f"{label}: approach"),
+        SetPressure(open_pressure_kpa, wait=True, label=f"{label}: wait open"),
+        MoveL(_at(x, y, grasp_z_m, yaw), speeds.approach_mps, speeds.accel_mps2, f"{label}: descend"),
+        Dwell(m.settle_s, f"{label}: settle"),
+        SetPressure(close_pressure_kpa, wait=True, label=f"{label}: close"),
+        Dwell(m.settle_s, f"{label}: hold"),
+        # Break free slowly: a part hooked under its neighbours then slips out of the soft fingers
+        # instead of loading the arm to a protective stop.
+        MoveL(
+            _at(x, y, grasp_z_m + 0.02, yaw),
+            speeds.approach_mps / 2,
+            speeds.accel_mps2,
+            f"{label}: break free",
+        ),
+        MoveL(
+            _at(x, y, m.transfer_height_m, yaw), speeds.approach_mps * 2, speeds.accel_mps2, f"{label}: lift"
+        ),
+    ]
+
+
+def rough_grab_steps(
+    cell: Cell,
+    grasp: RoughGrasp,
+    *,
+    part_size_m: float,
+    speeds: Speeds,
+) -> list[Step]:
+    """A rough grab: open fully, descend into the pile at `grasp`, close fully, lift.
+
+    The slow descent starts three part lengths higher than a fine pick's: the open fingers' landing
+    zones may sit over taller parts of the heap than the grasp point itself."""
+    g = cell.gripper
+    return grasp_steps(
+        cell,
+        grasp.x_m,
+        grasp.y_m,
+        grasp.yaw_rad,
+        grasp_z_m=grasp.tip_z_m,
+        open_pressure_kpa=g.pressure_for_aperture(g.max_aperture_m),
+        close_pressure_kpa=g.pressure_for_aperture(g.min_aperture_m),
+        speeds=speeds,
+        label="rough",
+        approach_height_m=cell.config.motion.approach_height_m + part_size_m * 3,
+    )
+
+
+def release_steps(
+    cell: Cell,
+    container: Container,
+    *,
+    speeds: Speeds,
+    drop_height_m: float = 0.03,
+    yaw: float = 0.0,
+    x: float | None = None,
+    y: float | None = None,
+    open_pressure_kpa: float | None = None,
+    label: str = "release",
+) -> list[Step]:
+    """Travel over a container (its centre unless x, y are given), lower, open, rise."""
+    cx, cy, floor_z = container.floor_center_m
+    x = cx if x is None else x
+    y = cy if y is None else y
+    open_kpa = (
+        cell.gripper.pressure_for_aperture(cell.gripper.max_aperture_m)
+        if open_pressure_kpa is None
+        else open_pressure_kpa
+    )
+    z_drop = floor_z + drop_height_m
+    return [
+        *transfer_to(cell, x, y, yaw, speeds),
+        MoveL(_at(x, y, z_drop, yaw), speeds.travel_mps, speeds.accel_mps2, f"{label}: lower"),
+        SetPressure(open_kpa, wait=True, label=f"{label}: open"),
+        Dwell(cell.config.motion.settle_s * 2, f"{label}: let fall"),
+        MoveL(
+            _at(x, y, cell.config.motion.transfer_height_m, yaw),
+            speeds.travel_mps,
+            speeds.accel_mps2,
+            f"{label}: rise",
+        ),
+    ]
+
+
+def push_steps(
+    cell: Cell,
+    start_xy: tuple[float, float],
+    end_xy: tuple[float, float],
+    *,
+    tip_z_m: float,
+    yaw: float,
+    speeds: Speeds,
+    pressure_kpa: float,
+    end_pressure_kpa: float | None = None,
+    label: str = "push",
+) -> list[Step]:
+    """Lower at `start_xy`, move in a straight line to `end_xy` at push speed with the gripper at
+    `pressure_kpa`, optionally change pressure at the end (outsweep opens rapidly), rise."""
+    m = cell.config.motion
+    (x0, y0), (x1, y1) = start_xy, end_xy
+    steps: list[Step] = [
+        *transfer_to(cell, x0, y0, yaw, speeds),
+        SetPressure(pressure_kpa, wait=False, label=f"{label}: shape fingers"),
+        MoveL(
+            _at(x0, y0, tip_z_m + m.approach_height_m, yaw),
+            speeds.travel_mps,
+            speeds.accel_mps2,
+            f"{label}: approach",
+        ),
+        SetPressure(pressure_kpa, wait=True, label=f"{label}: wait fingers"),
+        MoveL(_at(x0, y0, tip_z_m, yaw), speeds.approach_mps, speeds.accel_mps2, f"{label}: lower"),
+        MoveL(_at(x1, y1, tip_z_m, yaw), speeds.push_mps, speeds.accel_mps2 * 2, f"{label}: stroke"),
+    ]
+    if end_pressure_kpa is not None:
+        steps.append(SetPressure(end_pressure_kpa, wait=False, label=f"{label}: spread"))
+        steps.append(Dwell(0.25, f"{label}: spread"))
+    steps.append(
+        MoveL(
+            _at(x1, y1, m.transfer_height_m, yaw),
+            speeds.approach_mps * 2,
+            speeds.accel_mps2,
+            f"{label}: rise",
+        )
+    )
+    return steps
+
+
+def retreat_steps(cell: Cell, speeds: Speeds) -> list[Step]:
+    home = Pose.from_list(cell.config.geometry.home_pose)
+    here = cell.arm.tcp_pose()
+    steps: list[Step] = []
+    z_t = max(cell.config.motion.transfer_height_m, here.z)
+    if here.z < z_t - 1e-3:
+        steps.append(
+            MoveL(
+                Pose(here.x, here.y, z_t, here.rx, here.ry, here.rz),
+                speeds.approach_mps * 2,
+                speeds.accel_mps2,
+                "retreat: rise",
+            )
+        )
+    steps.append(MoveL(home, speeds.travel_mps, speeds.accel_mps2, "retreat: home"))
+    return steps
+
+
+def yaw_towards(start_xy: tuple[float, float], end_xy: tuple[float, float]) -> float:
+    return math.atan2(end_xy[1] - start_xy[1], end_xy[0] - start_xy[0])
+
+
+def singulation_steps(cell: Cell, plan: PushPlan, *, speeds: Speeds) -> list[Step]:
+    """Steps that execute a singulation `PushPlan` (outsweep, break-off or baseline push).
+
+    The fingers are shaped to `aperture_start_m` before the descent and stroke at push speed with
+    the tips at `plan.tip_z_m` (the fingers' vertical compliance lets them ride on the tray).
+    Outsweep ends with a pressure step to `aperture_end_m`: the setpoint jumps at once, so the
+    fingers open as fast as the pneumatic lag allows and spread the pair apart.
+    """
+    tip_z = plan.tip_z_m + cell.config.gripper.tcp_to_tip_m
+    pressure = cell.gripper.pressure_for_aperture(plan.aperture_start_m)
+    end_pressure = (
+        cell.gripper.pressure_for_aperture(plan.aperture_end_m)
+        if abs(plan.aperture_end_m - plan.aperture_start_m) > 1e-6
+        else None
+    )
+    return push_steps(
+        cell,
+        plan.start_xy_m,
+        plan.end_xy_m,
+        tip_z_m=tip_z,
+        yaw=plan.yaw_rad,
+        speeds=speeds,
+        pressure_kpa=pressure,
+        end_pressure_kpa=end_pressure,
+        label=plan.method,
+    )
