@@ -1,9 +1,9 @@
 """Per-part count calibration from the depth frame: the teach-in's last step.
 
-The density U-Net counts a part type it never saw within about 6 % (docs/density.md), and how it
-errs depends on the pile: for the held-out M4 bolt it over-counts a sparse single layer by ~8 % and
-under-counts a deep pile by ~3 %, for the M6 washer nearly the other way round. Three numbers the
-cell has for every bin frame follow that regime:
+The density U-Net counts a part type it never saw within a few per cent (docs/density.md), and
+how it errs depends on the pile: for one part type it may over-count a sparse single layer and
+under-count a deep pile, for another nearly the other way round. Three numbers the cell has for
+every bin frame follow that regime:
 
 - `cover`: the fraction of the bin floor's pixels whose height, smoothed over 7 × 7 pixels and taken
   above the frame's own floor reference (its 1st percentile inside the floor region, so a floor
@@ -36,10 +36,9 @@ COVER_HEIGHT_M = 0.003
 """A floor pixel is covered where its smoothed height is this far above the floor reference."""
 COVER_SMOOTH_PX = 7
 """Box filter over valid floor pixels before the threshold (frame pixels; ~4 mm at the bin floor).
-Chosen on the first version (cover and fill only): with 5 px and 2 mm the calibrated counts were
-0.4 points better on clean depth, but depth noise the calibration had not seen (3 mm) cost up to
-3 points on the held-out types and 12 on the seen ones; 7 px and 3 mm lost at most 0.9 and 2.8
-(docs/density.md, *Count calibration per part*)."""
+A smaller filter and threshold (5 px, 2 mm) calibrate clean depth slightly better, but depth noise
+the calibration has not seen costs them several times more than this pair (docs/density.md,
+*Count calibration per part*)."""
 FLOOR_PERCENTILE = 1.0
 """The floor reference: this percentile of the smoothed heights inside the floor region."""
 MIN_FLOOR_PX = 200

@@ -12,17 +12,19 @@ its weight, so the integral is the (visible) part count: σ = `NET_SIGMA_PER_SIZ
 `TARGET_PART_PX` = 0.4 × 12 = 4.8 px at the network's
 resolution (a smoother target than the full-resolution maps `sim_backend.synth_density` saves
 with σ = `SIGMA_PER_SIZE` × part size = 0.25 × size; the counts are identical).
+
+This module is the inference side: the network's inputs (`shape_features`, `height_feature`,
+`size_scale`, `container_roi`, `container_mask`), the ground-truth splat, and `DensityModel`,
+which turns a frame into a `DensityResult`. The network itself is `perception.density_net`, its
+files `perception.density_checkpoint`.
 """
 
 from __future__ import annotations
 
-import copy
 import logging
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -30,9 +32,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from cell.base.errors import CheckpointError, PerceptionError
+from cell.base.errors import PerceptionError
 from cell.base.geometry import project_points
 from perception.count_calibration import CountFeatures, PartCalibration, StaleCalibrationError, count_features
+from perception.density_net import DensityUNet, fold_batchnorm
 from perception.views import ContainerView
 
 log = logging.getLogger(__name__)
@@ -43,211 +46,9 @@ TARGET_PART_PX = 12.0
 DENSITY_SCALE = 100.0
 SIGMA_PER_SIZE = 0.25
 NET_SIGMA_PER_SIZE = 0.4
-CHECKPOINT_FORMAT = "twostage-density/2"
-"""/2: BatchNorm, whole-image inference, shape inputs, count calibration (/1: GroupNorm, tiled)."""
 ROI_MARGIN_PX = 16
-HEAD_GAIN = 3.0
-"""Fixed gain on the head: scaled densities reach ~3 per pixel in a pile, and Adam moves a weight
-by ~lr per step, so without it the output needs thousands of steps just to reach the right scale."""
 MAKE_ONE = "make one with `cell train density --data DIR --out models/density.pt` (see docs/density.md)"
 _MEAN, _STD = 0.5, 0.25
-
-
-def _block(c_in: int, c_out: int) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv2d(c_in, c_out, 3, padding=1, bias=False),
-        nn.BatchNorm2d(c_out),
-        nn.ReLU(inplace=True),
-        nn.Conv2d(c_out, c_out, 3, padding=1, bias=False),
-        nn.BatchNorm2d(c_out),
-        nn.ReLU(inplace=True),
-    )
-
-
-BLOCKS = ("enc1", "enc2", "enc3", "bottom", "dec3", "dec2", "dec1")
-"""The U-Net's blocks in order; `DensityUNet.widths` gives each one's output channels."""
-
-
-def check_widths(widths: Sequence[int | str]) -> tuple[int, ...]:
-    """`widths` as a tuple of ints, one positive channel count per block of `BLOCKS`.
-
-    Raises:
-        ValueError: the wrong number of widths, one below 1 or not a number (names the format).
-    """
-    try:
-        w = tuple(int(c) for c in widths)
-    except (TypeError, ValueError):
-        w = ()
-    if len(w) != len(BLOCKS) or min(w, default=0) < 1:
-        raise ValueError(
-            f"give {len(BLOCKS)} positive channel counts, one per block"
-            f" ({','.join(BLOCKS)}), e.g. 8,16,48,64,24,8,8"
-        )
-    return w
-
-
-def default_widths(base: int) -> tuple[int, ...]:
-    """Block widths (`BLOCKS` order) of a U-Net of width `base`: base, 2, 4, 4, 2, 1, 1 × base."""
-    return tuple(m * base for m in (1, 2, 4, 4, 2, 1, 1))
-
-
-class DensityUNet(nn.Module):
-    """U-Net with three downsamplings and BatchNorm; block widths `widths` (`BLOCKS` order),
-    by default base, 2·base, 4·base, 4·base on the way down and 2·base, base, base up.
-
-    BatchNorm at inference is a fixed affine map, so a network trained on crops runs unchanged on
-    the whole bin in one pass. (The first models used GroupNorm, whose per-image statistics differ
-    between a crop and a whole bin with its walls and background: one full-image pass over-counted
-    by 15 %, so they ran in overlapping tiles, which cost 3× the time and left seams.)
-    """
-
-    def __init__(
-        self,
-        base: int = 8,
-        head_gain: float = HEAD_GAIN,
-        shape_inputs: int = 0,
-        widths: Sequence[int] | None = None,
-        depth_input: bool = False,
-    ) -> None:
-        super().__init__()
-        w = check_widths(default_widths(base) if widths is None else widths)
-        self.base, self.head_gain, self.shape_inputs, self.widths = w[0], head_gain, shape_inputs, w
-        self.depth_input = bool(depth_input)
-        self.image_channels = 3 + int(self.depth_input)
-        self.enc1 = _block(self.image_channels + shape_inputs, w[0])
-        self.enc2 = _block(w[0], w[1])
-        self.enc3 = _block(w[1], w[2])
-        self.bottom = _block(w[2], w[3])
-        self.dec3 = _block(w[3] + w[2], w[4])
-        self.dec2 = _block(w[4] + w[1], w[5])
-        self.dec1 = _block(w[5] + w[0], w[6])
-        self.head = nn.Conv2d(w[6], 1, 1)
-        self.pool = nn.MaxPool2d(2)
-
-    def input_segments(self, block: str) -> tuple[int, ...]:
-        """Widths of the tensors concatenated into `block`'s first convolution, in order."""
-        w = dict(zip(BLOCKS, self.widths, strict=True))
-        return {
-            "enc1": (self.image_channels + self.shape_inputs,),
-            "enc2": (w["enc1"],),
-            "enc3": (w["enc2"],),
-            "bottom": (w["enc3"],),
-            "dec3": (w["bottom"], w["enc3"]),
-            "dec2": (w["dec3"], w["enc2"]),
-            "dec1": (w["dec2"], w["enc1"]),
-            "head": (w["dec1"],),
-        }[block]
-
-    @staticmethod
-    def _up(x: torch.Tensor) -> torch.Tensor:
-        return nn.functional.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
-
-    def forward(self, x: torch.Tensor, shape: torch.Tensor | None = None) -> torch.Tensor:
-        """x: N×3×H×W normalised RGB (N×4×H×W with `depth_input`: RGB, then `height_feature`),
-        H and W multiples of 8 → N×1×H×W scaled density.
-
-        shape: N×`shape_inputs` part-shape features (`shape_features`), fed as constant planes.
-        """
-        if x.shape[1] != self.image_channels:
-            raise ValueError(f"this network needs {self.image_channels} image channels, got {x.shape[1]}")
-        if self.shape_inputs:
-            if shape is None or shape.shape != (x.shape[0], self.shape_inputs):
-                raise ValueError(f"this network needs N×{self.shape_inputs} shape features")
-            planes = shape[:, :, None, None].to(x.dtype).expand(-1, -1, x.shape[2], x.shape[3])
-            x = torch.cat([x, planes], 1)
-        e1 = self.enc1(x)
-        e2 = self.enc2(self.pool(e1))
-        e3 = self.enc3(self.pool(e2))
-        m = self.bottom(self.pool(e3))
-        d3 = self.dec3(torch.cat([self._up(m), e3], 1))
-        d2 = self.dec2(torch.cat([self._up(d3), e2], 1))
-        d1 = self.dec1(torch.cat([self._up(d2), e1], 1))
-        return self.head(d1) * self.head_gain
-
-
-def _old_to_new(old_segments: Sequence[int], new_segments: Sequence[int]) -> list[int]:
-    """Index in the new concatenated input of each old input channel (segments in order)."""
-    index, start = [], 0
-    for o, n in zip(old_segments, new_segments, strict=True):
-        index += range(start, start + o)
-        start += n
-    return index
-
-
-@torch.no_grad()
-def grow_into(new: DensityUNet, old: DensityUNet) -> None:
-    """Copy `old`'s weights into the wider `new` so that `new` computes exactly what `old` does.
-
-    Each old channel keeps its weights; the added channels keep `new`'s random initialisation for
-    what they read, and every weight that reads an added channel is set to zero, so they change
-    nothing until training moves those weights (their gradients are not zero: the added channels'
-    activations are not). Used by `cell train density --init` with wider `--widths`, and to add the
-    depth input (`--depth`) to an RGB network: the height channel starts read by zero weights too.
-
-    Raises:
-        ValueError: `new` is narrower than `old` anywhere, drops `old`'s depth input, or their shape
-            inputs differ.
-    """
-    if (
-        new.shape_inputs != old.shape_inputs
-        or (old.depth_input and not new.depth_input)
-        or any(n < o for n, o in zip(new.widths, old.widths, strict=True))
-    ):
-        raise ValueError(
-            f"cannot grow widths {old.widths} ({old.shape_inputs} shape inputs, depth"
-            f" {old.depth_input}) into {new.widths} ({new.shape_inputs}, depth {new.depth_input}):"
-            " every width must stay or grow, the shape inputs must match, a depth input must stay"
-        )
-    new.head_gain = old.head_gain
-    for block in (*BLOCKS, "head"):
-        nb, ob = getattr(new, block), getattr(old, block)
-        convs_n = [m for m in nb.modules() if isinstance(m, nn.Conv2d)]
-        convs_o = [m for m in ob.modules() if isinstance(m, nn.Conv2d)]
-        bns_n = [m for m in nb.modules() if isinstance(m, nn.BatchNorm2d)]
-        bns_o = [m for m in ob.modules() if isinstance(m, nn.BatchNorm2d)]
-        if block == "enc1":  # RGB, [height], shape planes: the old channels in the new layout
-            in_index = [
-                *range(old.image_channels),
-                *range(new.image_channels, new.image_channels + new.shape_inputs),
-            ]
-        else:
-            in_index = _old_to_new(old.input_segments(block), new.input_segments(block))
-        for cn, co in zip(convs_n, convs_o, strict=True):
-            out_old = co.out_channels
-            cn.weight[:out_old] = 0.0  # old outputs read nothing from added inputs
-            cn.weight[:out_old, in_index] = co.weight
-            if co.bias is not None:
-                cn.bias[:out_old] = co.bias
-            in_index = list(range(out_old))  # the block's second conv reads the first's output
-        for bn_n, bn_o in zip(bns_n, bns_o, strict=True):
-            c = bn_o.num_features
-            for name in ("weight", "bias", "running_mean", "running_var"):
-                getattr(bn_n, name)[:c] = getattr(bn_o, name)
-            bn_n.num_batches_tracked.copy_(bn_o.num_batches_tracked)
-
-
-def fold_batchnorm(net: nn.Module) -> nn.Module:
-    """A copy of `net` for inference with each BatchNorm folded into the convolution before it.
-
-    At inference BatchNorm is a fixed affine map per channel, so it can live in the convolution's
-    weights and bias: the same output (to float rounding) with one pass less over every feature
-    map (`bench_density_ms`, alternating rounds in one process: 21.5 against 23.5 ms, ~9 %).
-    """
-    folded = copy.deepcopy(net).eval()
-    for seq in [m for m in folded.modules() if isinstance(m, nn.Sequential)]:
-        for i in range(len(seq) - 1):
-            conv, bn = seq[i], seq[i + 1]
-            if not (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)):
-                continue
-            scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-            fused = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, padding=conv.padding)
-            with torch.no_grad():
-                fused.weight.copy_(conv.weight * scale[:, None, None, None])
-                bias = conv.bias if conv.bias is not None else torch.zeros_like(scale)
-                fused.bias.copy_((bias - bn.running_mean) * scale + bn.bias)
-            seq[i], seq[i + 1] = fused, nn.Identity()
-    return folded
-
 
 SHAPE_FEATURES = 2
 
@@ -441,9 +242,8 @@ class DensityModel:
         if dtype is None:
             dtype = torch.bfloat16 if device == "cpu" and cpu_runs_bfloat16() else torch.float32
         self.dtype = dtype
-        """What inference computes in: bfloat16 on a CPU that has it (about 60 % of float32's time
-        on this project's machine, counts +0.2 % on average: docs/density.md *Half-turn averaging
-        and bfloat16 inference*), else float32."""
+        """What inference computes in: bfloat16 on a CPU that has it (clearly faster than float32
+        there, at a count change well below the model's error), else float32."""
         self._infer = fold_batchnorm(self.net).to(dtype=dtype, memory_format=torch.channels_last)  # what runs
         self.meta = meta
         self.part_calibrations: dict[str, PartCalibration] = {}
@@ -455,10 +255,9 @@ class DensityModel:
                 log.warning("the count calibration for %s: %s", part, exc)
         self.device = device
         self.half_turn_average = half_turn_average
-        """Average each prediction with that of the image turned by 180° (a second pass): the
-        committed model's unseen-type count error 6.3 → 5.9 %, but its rough grabs came up empty
-        more often (7.25 % against 4.25 % of 400), so off by default (docs/density.md, *Half-turn
-        averaging*)."""
+        """Average each prediction with that of the image turned by 180° (a second pass). It lowers
+        the count error on unseen part types a little but made rough grabs come up empty more
+        often, so it is off by default."""
 
     @property
     def target_part_px(self) -> float:
@@ -467,7 +266,7 @@ class DensityModel:
     @property
     def count_calibration(self) -> float:
         """Factor on the network's output, fit at the end of training on the validation scenes
-        (`perception.train_density.fit_count_calibration`); 1 for checkpoints without one."""
+        (`perception.density_calibration.fit_count_calibration`); 1 for checkpoints without one."""
         return float(self.meta.get("count_calibration", 1.0))
 
     @property
@@ -580,165 +379,3 @@ class DensityModel:
             calibration_factor=factor,
             count_features=features,
         )
-
-
-def save_checkpoint(path: Path, net: DensityUNet, meta: dict[str, Any]) -> None:
-    """Write the weights (fp16, to keep the committed file small) and metadata."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {
-        k: v.detach().cpu().half() if v.is_floating_point() else v.cpu() for k, v in net.state_dict().items()
-    }
-    payload = {
-        "format": CHECKPOINT_FORMAT,
-        "arch": {
-            "base": net.base,
-            "widths": list(net.widths),
-            "head_gain": net.head_gain,
-            "shape_inputs": net.shape_inputs,
-            "depth_input": net.depth_input,
-        },
-        "state_dict": state,
-        "meta": {
-            "target_part_px": TARGET_PART_PX,
-            "density_scale": DENSITY_SCALE,
-            "sigma_per_size": SIGMA_PER_SIZE,
-            "net_sigma_per_size": NET_SIGMA_PER_SIZE,
-            **meta,
-        },
-    }
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(path)
-
-
-def write_part_calibrations(src: Path, dst: Path, calibrations: dict[str, PartCalibration]) -> None:
-    """Copy checkpoint `src` to `dst` (may be the same file) with these parts' count calibrations
-    added or replaced; the weights and other metadata are copied as they are."""
-    load_checkpoint(src)  # the same checks and errors as for any use of it
-    payload = torch.load(src, map_location="cpu", weights_only=True)
-    meta = payload["meta"]
-    stored = dict(meta.get("part_count_calibration", {}))
-    stored.update({part: c.to_meta() for part, c in calibrations.items()})
-    meta["part_count_calibration"] = dict(sorted(stored.items()))
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_suffix(dst.suffix + ".tmp")
-    torch.save(payload, tmp)
-    tmp.replace(dst)
-
-
-def load_checkpoint(path: Path | str, device: str = "cpu", half_turn_average: bool = False) -> DensityModel:
-    """Load a checkpoint written by `save_checkpoint` (`half_turn_average`: see `DensityModel`).
-
-    Raises:
-        CheckpointError: the file is missing, unreadable, not a density checkpoint, or its weights
-            do not fit the architecture it names. The message names the command that makes one.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no density checkpoint there; {MAKE_ONE}")
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a damaged file
-        raise CheckpointError(f"{path}: unreadable ({type(exc).__name__}); {MAKE_ONE}") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-        raise CheckpointError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint (found {found!r}); {MAKE_ONE}")
-    meta = payload.get("meta", {})
-    if float(meta.get("density_scale", -1)) != DENSITY_SCALE:
-        raise CheckpointError(
-            f"{path}: density scale {meta.get('density_scale')} differs from this code's"
-            f" {DENSITY_SCALE}; {MAKE_ONE}"
-        )
-    try:
-        arch = payload["arch"]
-        gain = float(arch.get("head_gain", HEAD_GAIN))
-        widths = arch.get("widths")  # checkpoints before widths were configurable: from base
-        net = DensityUNet(
-            base=int(arch["base"]),
-            head_gain=gain,
-            shape_inputs=int(arch["shape_inputs"]),
-            widths=None if widths is None else [int(c) for c in widths],
-            depth_input=bool(arch.get("depth_input", False)),
-        )
-        net.load_state_dict(
-            {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
-        )
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: weights do not match the network ({exc}); {MAKE_ONE}") from None
-    try:
-        return DensityModel(net, meta, device, half_turn_average)
-    except (PerceptionError, KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(
-            f"{path}: its part count calibrations are unreadable ({exc}); run `cell calibrate density` again"
-        ) from None
-
-
-def nominal_bin_view() -> ContainerView:
-    """The bin as seen by the bin camera of `config/cell.yaml` (for benchmarks and defaults)."""
-    from cell.runtime.config_loading import load_config
-
-    repo = Path(__file__).resolve().parents[1]
-    cfg = load_config(repo / "config" / "sim.yaml").config
-    cam = cfg.cameras["bin_camera"]
-    b = cfg.geometry.bin
-    return ContainerView(
-        intrinsics=cam.intrinsics.to_intrinsics(),
-        t_base_cam=cam.t_base_cam,
-        floor_center_m=tuple(b.floor_center_m),
-        inner_size_m=tuple(b.inner_size_m),
-        wall_height_m=b.wall_height_m,
-    )
-
-
-def bench_density_ms(
-    model: DensityModel | None = None,
-    *,
-    part_extents_m: Sequence[float] | None = None,
-    repeats: int = 20,
-    threads: int = 1,
-    view: ContainerView | None = None,
-) -> dict[str, float | bool]:
-    """Wall time of `DensityModel.predict` on a 640×480 frame: crop, rescale, network, read-back
-    (and, for a depth model, the depth frame's heights; where the model holds a count calibration
-    for the default part, the calibration's reading of the depth frame).
-
-    The default part is the library's smallest (`config/parts`: the M3 nut, 6.35 mm), whose rescale
-    makes the network's input largest: the worst case. One thread by default: on a busy 2-core machine
-    two OpenMP threads thrash (measured 810 ms against 109 ms with one, load average 10).
-
-    Returns:
-        {"density_ms": median, "density_p90_ms": 90th percentile, "density_half_turn_average": the
-        model's setting (twice the network time when on), "input_px": W×H of the network input,
-        "count_calibrated": whether the calibration ran}.
-    """
-    torch.set_num_threads(threads)
-    if model is None:
-        repo = Path(__file__).resolve().parents[1]
-        model = load_checkpoint(repo / "models" / "density.pt")
-    view = view or nominal_bin_view()
-    part_name = None
-    if part_extents_m is None:
-        from cell.base.parts import load_library
-
-        library = load_library(Path(__file__).resolve().parents[1] / "config" / "parts")
-        smallest = min(library.values(), key=lambda p: p.size_m)
-        part_extents_m, part_name = smallest.extents_m, smallest.name
-    rng = np.random.default_rng(0)
-    frame = rng.integers(0, 255, (view.intrinsics.height, view.intrinsics.width, 3), dtype=np.uint8)
-    depth_m = view.floor_depth_m() - rng.uniform(0.0, 0.02, frame.shape[:2]).astype(np.float32)
-    size_m = max(part_extents_m)
-    for _ in range(3):
-        res = model.predict(frame, view, size_m, part_extents_m, depth_m, part_name)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        res = model.predict(frame, view, size_m, part_extents_m, depth_m, part_name)
-        times.append((time.perf_counter() - t0) * 1000.0)
-    return {
-        "density_ms": float(np.median(times)),
-        "density_p90_ms": float(np.percentile(times, 90)),
-        "density_half_turn_average": model.half_turn_average,
-        "input_px": float(res.density.shape[0] * res.density.shape[1]),
-        "threads": float(threads),
-        "count_calibrated": res.count_features is not None,
-    }

@@ -43,9 +43,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
-import statistics
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -272,6 +269,64 @@ def _grasp_instance(
     library: dict[str, PartSpec] | None,
     params: GraspParams,
 ) -> Grasp:
+    """The grasp of one instance: the module docstring's steps 1–6 in order."""
+    rel, p, aspect, along_p = _orientation(inst)
+    length_px = float(along_p.max() - along_p.min() + 1.0)
+    scale = _FingerScale.at(inst, view, cam_above_floor_m, gcfg, params)
+    base_reason = _shape_reason(inst, labels, gcfg, library, params, scale.m_per_px)
+    dirs, offsets, turns = _candidates(p, aspect, inst, length_px, params)
+    # The obstacle map around the part, padded for the widest opening and the isolation ring.
+    max_reach_px = params.open_clearance_m / scale.m_per_px + scale.thickness_px
+    pad_px = int(math.ceil(max_reach_px + scale.iso_px + scale.half_w_px + 3.0))
+    crop = obstacles.crop(inst, pad_px) if obstacles is not None else None
+    if crop is None:
+        crop = _obstacle_crop(inst, labels, height, region, pad_px=pad_px, params=params)
+    cand = _Fingers(rel, p, np.array(inst.centroid_px), dirs, offsets, scale, crop)
+    k = cand.search(base_reason, gripper.max_aperture_m, params)
+    m_per_px = scale.m_per_px
+    band_m_k = (cand.band_hi[k] - cand.band_lo[k]) * m_per_px
+    clearance_k = max(float(cand.clearance_m[k]), 0.0)
+    reach = clearance_k / m_per_px + scale.thickness_px
+    # The search drew candidate k with this reach when it tested it last.
+    tried = cand.tried
+    fingers = tried[1] if tried is not None and tried[0] == k else cand.fingers_at(k, reach, 0.0)
+    reason = _footprint_reason(cand, k, base_reason, band_m_k, fingers, inst, labels, gripper, params)
+    s1, s2, theta, zeta, chord_px = _contact_chord(cand, k)
+    width_m = chord_px * m_per_px
+    open_aperture_m, open_kpa, close_kpa, limit = _actuation(gripper, gcfg, band_m_k, clearance_k, width_m)
+    if limit is not None:
+        reason = limit
+    yaw, pose = _grasp_pose(zeta, theta, inst, view, gcfg, params)
+    half_len = max(1.0, float(np.abs(along_p).max()))
+    score = math.cos(turns[k]) if aspect >= params.round_aspect else 1.0
+    score += -0.1 * abs(offsets[k]) / half_len + 0.2 * inst.type_confidence
+    # Nothing within the isolation margin of the fingers' footprints (only a feasible grasp's
+    # score ranks it against others).
+    if reason == "ok" and not cand.under(cand.fingers_at(k, reach, scale.iso_px)) & 1:
+        score += 0.3
+    fingers_px = np.array(fingers)
+    return Grasp(
+        instance=inst.index,
+        center_px=(float(zeta[0]), float(zeta[1])),
+        theta_img_rad=theta,
+        contacts_px=((float(s1[0]), float(s1[1])), (float(s2[0]), float(s2[1]))),
+        width_m=width_m,
+        yaw_rad=yaw,
+        pose=pose,
+        open_aperture_m=open_aperture_m,
+        open_pressure_kpa=open_kpa,
+        close_pressure_kpa=close_kpa,
+        feasible=reason == "ok",
+        reason=reason,
+        score=score,
+        part_type=inst.part_type,
+        fingers_px=(fingers_px[0], fingers_px[1]),
+    )
+
+
+def _orientation(inst: Instance) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """Step 1: the mask's pixels as (u, v) offsets from the centroid (N×2), the principal axis p,
+    the eigenvalue ratio, and each pixel's coordinate along p."""
     x0, y0, _, _ = inst.bbox_px
     ys, xs = np.nonzero(inst.mask)
     centroid = np.array(inst.centroid_px)
@@ -282,40 +337,99 @@ def _grasp_instance(
     np.add(xs, x0 - centroid[0], out=rel[:, 0])
     np.add(ys, y0 - centroid[1], out=rel[:, 1])
     p, aspect = _principal_axes(inst.mask, inst.central_moments_px)
-    along_p = rel @ p
-    length_px = float(along_p.max() - along_p.min() + 1.0)
-    m_per_px = (cam_above_floor_m - inst.height_m / 2.0) / view.intrinsics.fx
-    half_finger_px = gcfg.finger_width_m / 2.0 / m_per_px
-    half_w_px = half_finger_px + params.lateral_margin_m / m_per_px
-    thickness_px = gcfg.finger_thickness_m / m_per_px
-    iso_px = params.isolation_margin_m / m_per_px
+    return rel, p, aspect, rel @ p
 
-    base_reason = "ok"
+
+@dataclass(frozen=True)
+class _FingerScale:
+    """Metres per pixel at the part's mid-height, and the fingers' sizes in those pixels."""
+
+    m_per_px: float
+    half_finger_px: float
+    half_w_px: float
+    """Half the finger's width plus the lateral margin."""
+    thickness_px: float
+    iso_px: float
+
+    @classmethod
+    def at(
+        cls,
+        inst: Instance,
+        view: ContainerView,
+        cam_above_floor_m: float,
+        gcfg: GripperConfig,
+        params: GraspParams,
+    ) -> _FingerScale:
+        m_per_px = (cam_above_floor_m - inst.height_m / 2.0) / view.intrinsics.fx
+        half_finger_px = gcfg.finger_width_m / 2.0 / m_per_px
+        return cls(
+            m_per_px,
+            half_finger_px,
+            half_finger_px + params.lateral_margin_m / m_per_px,
+            gcfg.finger_thickness_m / m_per_px,
+            params.isolation_margin_m / m_per_px,
+        )
+
+
+def _shape_reason(
+    inst: Instance,
+    labels: np.ndarray,
+    gcfg: GripperConfig,
+    library: dict[str, PartSpec] | None,
+    params: GraspParams,
+    m_per_px: float,
+) -> str:
+    """Why the part is not graspable whatever the fingers do ("ok" if nothing rules it out): no or
+    a loose library match, a tilted flat top, a neighbour too close, taller than the fingers."""
     if library is not None and inst.part_type is None:
-        base_reason = "shape matches no library part (several parts merged, or stacked)"
-    elif library is not None and inst.match_distance2 > params.max_match_d2:
-        base_reason = (
+        return "shape matches no library part (several parts merged, or stacked)"
+    if library is not None and inst.match_distance2 > params.max_match_d2:
+        return (
             f"shape fits {inst.part_type} only loosely (d² {inst.match_distance2:.1f}): may be several parts"
         )
-    elif inst.flat_top and inst.tilt_rad > math.radians(params.max_tilt_deg):
-        base_reason = f"part tilted {math.degrees(inst.tilt_rad):.0f}°: leaning on another part"
-    elif (near := _near_neighbour(inst, labels, params.min_gap_m / m_per_px)) is not None:
-        base_reason = f"part {near} touches it or lies within {params.min_gap_m * 1e3:.0f} mm (not isolated)"
-    elif inst.height_m > gcfg.finger_length_m:
-        base_reason = f"part {inst.height_m * 1e3:.1f} mm tall: taller than the fingers"
+    if inst.flat_top and inst.tilt_rad > math.radians(params.max_tilt_deg):
+        return f"part tilted {math.degrees(inst.tilt_rad):.0f}°: leaning on another part"
+    if (near := _near_neighbour(inst, labels, params.min_gap_m / m_per_px)) is not None:
+        return f"part {near} touches it or lies within {params.min_gap_m * 1e3:.0f} mm (not isolated)"
+    if inst.height_m > gcfg.finger_length_m:
+        return f"part {inst.height_m * 1e3:.1f} mm tall: taller than the fingers"
+    return "ok"
 
-    dirs, offsets, turns = _candidates(p, aspect, inst, length_px, params)
-    normals = dirs[:, ::-1] * _TO_NORMAL  # (−v, u)
-    origins = centroid[None, :] + offsets[:, None] * p[None, :]
-    n_cand = len(turns)
-    t1, t2 = np.zeros(n_cand), np.zeros(n_cand)
-    band_lo, band_hi = np.zeros(n_cand), np.zeros(n_cand)
 
-    def contacts(sel: np.ndarray) -> None:
+class _Fingers:
+    """Steps 2–4 for one part: the contacts and finger bands of its candidate closing axes, their
+    swept finger footprints, and the test of those against the obstacle map around the part."""
+
+    def __init__(
+        self,
+        rel: np.ndarray,
+        p: np.ndarray,
+        centroid: np.ndarray,
+        dirs: np.ndarray,
+        offsets: np.ndarray,
+        scale: _FingerScale,
+        crop: tuple[np.ndarray, int, int],
+    ) -> None:
+        self.rel, self.p, self.dirs, self.offsets, self.scale = rel, p, dirs, offsets, scale
+        self.normals = dirs[:, ::-1] * _TO_NORMAL  # (−v, u)
+        self.origins = centroid[None, :] + offsets[:, None] * p[None, :]
+        n_cand = len(offsets)
+        self.t1, self.t2 = np.zeros(n_cand), np.zeros(n_cand)
+        self.band_lo, self.band_hi = np.zeros(n_cand), np.zeros(n_cand)
+        self.clearance_m = np.zeros(n_cand)
+        self.bits = np.full(n_cand, 3)
+        """Per candidate: the obstacle map's bits under its footprints (3 where not tested)."""
+        self.tried: tuple[int, list[list[tuple[float, float]]]] | None = None
+        """The last candidate tested and its footprints."""
+        self.codes, self.ox, self.oy = crop
+        self.canvas = np.zeros(self.codes.shape, np.uint8)
+
+    def contacts(self, sel: np.ndarray) -> None:
         """s1, s2 (t1, t2 along the closing axis) and the fingers' band edges for `sel`."""
         if sel.size == 1:
-            contact_one(int(sel[0]))
+            self.contact_one(int(sel[0]))
             return
+        rel, dirs, normals, offsets, p = self.rel, self.dirs, self.normals, self.offsets, self.p
         # k×N (along, across) rows, copied contiguous for fast reductions along them.
         t = np.ascontiguousarray((rel @ dirs[sel].T).T)
         off = np.ascontiguousarray((rel @ normals[sel].T).T)
@@ -325,45 +439,38 @@ def _grasp_instance(
         off = np.abs(off, out=off)
         # A shifted line may pass between pixel centres of a thin part: take the nearest row.
         on_line = off <= np.maximum(0.5, off.min(axis=1, keepdims=True) + 0.5)
-        t1[sel] = np.where(on_line, t, np.inf).min(axis=1) - 0.5
-        t2[sel] = np.where(on_line, t, -np.inf).max(axis=1) + 0.5
-        in_band = off <= half_finger_px
-        band_lo[sel] = np.where(in_band, t, np.inf).min(axis=1) - 0.5
-        band_hi[sel] = np.where(in_band, t, -np.inf).max(axis=1) + 0.5
+        self.t1[sel] = np.where(on_line, t, np.inf).min(axis=1) - 0.5
+        self.t2[sel] = np.where(on_line, t, -np.inf).max(axis=1) + 0.5
+        in_band = off <= self.scale.half_finger_px
+        self.band_lo[sel] = np.where(in_band, t, np.inf).min(axis=1) - 0.5
+        self.band_hi[sel] = np.where(in_band, t, -np.inf).max(axis=1) + 0.5
 
-    def contact_one(j: int) -> None:
+    def contact_one(self, j: int) -> None:
         """`contacts` of the one candidate j, on 1-D rows (fewer, cheaper calls)."""
+        rel, dirs, normals, offsets, p = self.rel, self.dirs, self.normals, self.offsets, self.p
         t, off = (rel @ dirs[j : j + 1].T)[:, 0], (rel @ normals[j : j + 1].T)[:, 0]
         if offsets[j] != 0.0:
             t -= offsets[j] * (dirs[j] @ p)
             off -= offsets[j] * (normals[j] @ p)
         off = np.abs(off, out=off)
         on_line = t[off <= max(0.5, float(off.min()) + 0.5)]
-        t1[j], t2[j] = float(on_line.min()) - 0.5, float(on_line.max()) + 0.5
-        in_band = t[off <= half_finger_px]
+        self.t1[j], self.t2[j] = float(on_line.min()) - 0.5, float(on_line.max()) + 0.5
+        in_band = t[off <= self.scale.half_finger_px]
         if in_band.size:
-            band_lo[j], band_hi[j] = float(in_band.min()) - 0.5, float(in_band.max()) + 0.5
+            self.band_lo[j], self.band_hi[j] = float(in_band.min()) - 0.5, float(in_band.max()) + 0.5
         else:  # as the where-min of no pixels
-            band_lo[j], band_hi[j] = math.inf, -math.inf
+            self.band_lo[j], self.band_hi[j] = math.inf, -math.inf
 
-    # The obstacle map around the part, padded for the widest opening and the isolation ring.
-    max_reach_px = params.open_clearance_m / m_per_px + thickness_px
-    pad_px = int(math.ceil(max_reach_px + iso_px + half_w_px + 3.0))
-    crop = obstacles.crop(inst, pad_px) if obstacles is not None else None
-    if crop is None:
-        crop = _obstacle_crop(inst, labels, height, region, pad_px=pad_px, params=params)
-    codes, ox, oy = crop
-    canvas = np.zeros(codes.shape, np.uint8)
-
-    def fingers_at(k: int, reach_px: float, extra_px: float) -> list[list[tuple[float, float]]]:
+    def fingers_at(self, k: int, reach_px: float, extra_px: float) -> list[list[tuple[float, float]]]:
         """Corners (u, v) of both fingers' swept footprints for candidate k (2 × 4 points), grown
         by `extra_px` sideways and outwards. Python floats: per-call numpy costs more here."""
+        dirs, normals, origins = self.dirs, self.normals, self.origins
         du, dv = float(dirs[k, 0]), float(dirs[k, 1])
         nu, nv = float(normals[k, 0]), float(normals[k, 1])
         cu, cv_ = float(origins[k, 0]), float(origins[k, 1])
-        w = half_w_px + extra_px
+        w = self.scale.half_w_px + extra_px
         corners = []
-        for sign, edge in ((-1.0, float(band_lo[k])), (1.0, float(band_hi[k]))):
+        for sign, edge in ((-1.0, float(self.band_lo[k])), (1.0, float(self.band_hi[k]))):
             near, far = edge, edge + sign * (reach_px + extra_px)
             corners.append(
                 [
@@ -373,10 +480,11 @@ def _grasp_instance(
             )
         return corners
 
-    def under(fingers: list[list[tuple[float, float]]], whole: bool = False) -> int:
+    def under(self, fingers: list[list[tuple[float, float]]], whole: bool = False) -> int:
         """The map's bits (1 blocked, 2 off the floor) under the footprints, or-ed together.
         Drawn in the footprints' bounding box only (a shift by whole pixels rasterises the
         same), unless `whole`: then the canvas holds exactly the footprints afterwards."""
+        codes, canvas, ox, oy = self.codes, self.canvas, self.ox, self.oy
         # round() rounds half to even, as np.rint.
         us = [round((u - ox) * _SUBPIXEL) for f in fingers for u, _ in f]
         vs = [round((v - oy) * _SUBPIXEL) for f in fingers for _, v in f]
@@ -399,61 +507,70 @@ def _grasp_instance(
         cv2.fillPoly(sub, pts, 1, cv2.LINE_8, _SUBPIXEL_BITS, offset)
         return int(np.bitwise_or.reduce(codes[by0:by1, bx0:bx1][sub.view(bool)], initial=0))
 
-    clearance_m = np.zeros(n_cand)
-    bits = np.full(n_cand, 3)
-    # Most parts take their first candidate: test it alone, then a few more, then the rest.
-    chunks = ((0, 1),) if base_reason != "ok" else ((0, 1), (1, 5), (5, n_cand))
-    max_aperture_m = gripper.max_aperture_m
-    k = 0
-    tried: tuple[int, list[list[tuple[float, float]]]] | None = None
-    for start, stop in chunks:
-        stop = min(stop, n_cand)
-        if stop <= start:
-            break
-        if stop - start == 1:  # Python floats for one candidate: the same arithmetic
-            contact_one(start)
-            band_1 = (float(band_hi[start]) - float(band_lo[start])) * m_per_px
-            clearance_m[start] = min(params.open_clearance_m, (max_aperture_m - band_1) / 2.0)
-        else:
-            sel = np.arange(start, stop)
-            contacts(sel)
-            band_m = (band_hi[sel] - band_lo[sel]) * m_per_px
-            clearance_m[sel] = np.minimum(params.open_clearance_m, (max_aperture_m - band_m) / 2.0)
-        found = False
-        for j in range(start, stop):
-            clear_j = float(clearance_m[j])
-            if clear_j < params.min_open_clearance_m:
-                continue
-            tried = (j, fingers_at(j, max(clear_j, 0.0) / m_per_px + thickness_px, 0.0))
-            bits[j] = under(tried[1])
-            if bits[j] == 0:
-                k, found = j, True
+    def search(self, base_reason: str, max_aperture_m: float, params: GraspParams) -> int:
+        """Step 4: the first candidate whose footprints are clear, else the first one (index)."""
+        n_cand = len(self.offsets)
+        m_per_px, thickness_px = self.scale.m_per_px, self.scale.thickness_px
+        clearance_m, bits = self.clearance_m, self.bits
+        # Most parts take their first candidate: test it alone, then a few more, then the rest.
+        chunks = ((0, 1),) if base_reason != "ok" else ((0, 1), (1, 5), (5, n_cand))
+        for start, stop in chunks:
+            stop = min(stop, n_cand)
+            if stop <= start:
                 break
-        if found:
-            break
+            if stop - start == 1:  # Python floats for one candidate: the same arithmetic
+                self.contact_one(start)
+                band_1 = (float(self.band_hi[start]) - float(self.band_lo[start])) * m_per_px
+                clearance_m[start] = min(params.open_clearance_m, (max_aperture_m - band_1) / 2.0)
+            else:
+                sel = np.arange(start, stop)
+                self.contacts(sel)
+                band_m = (self.band_hi[sel] - self.band_lo[sel]) * m_per_px
+                clearance_m[sel] = np.minimum(params.open_clearance_m, (max_aperture_m - band_m) / 2.0)
+            for j in range(start, stop):
+                clear_j = float(clearance_m[j])
+                if clear_j < params.min_open_clearance_m:
+                    continue
+                self.tried = (j, self.fingers_at(j, max(clear_j, 0.0) / m_per_px + thickness_px, 0.0))
+                bits[j] = self.under(self.tried[1])
+                if bits[j] == 0:
+                    return j
+        return 0
 
-    band_m_k = (band_hi[k] - band_lo[k]) * m_per_px
-    clearance_k = max(float(clearance_m[k]), 0.0)
-    reach = clearance_k / m_per_px + thickness_px
-    # The loop drew candidate k with this reach when it tested it last.
-    fingers = tried[1] if tried is not None and tried[0] == k else fingers_at(k, reach, 0.0)
-    fingers_px = np.array(fingers)
+
+def _footprint_reason(
+    cand: _Fingers,
+    k: int,
+    base_reason: str,
+    band_m_k: float,
+    fingers: list[list[tuple[float, float]]],
+    inst: Instance,
+    labels: np.ndarray,
+    gripper: GripperModel,
+    params: GraspParams,
+) -> str:
+    """Why candidate k is not graspable ("ok" if it is): the shape's reason, else the gripper's
+    opening, else what its finger footprints land on."""
     if base_reason != "ok":
-        reason = base_reason
-    elif clearance_m[k] < params.min_open_clearance_m:
+        return base_reason
+    if cand.clearance_m[k] < params.min_open_clearance_m:
         opens_mm = gripper.max_aperture_m * 1e3
-        reason = f"part {band_m_k * 1e3:.1f} mm wide: the gripper opens only {opens_mm:.0f} mm"
-    elif bits[k] & 2:
-        reason = "a finger would land outside the tray floor"
-    elif bits[k] & 1:
-        under(fingers, whole=True)  # leaves candidate k's footprint on the canvas
-        reason = f"a finger collides with {_blocker_names(inst, labels, canvas, ox, oy)}"
-    else:
-        reason = "ok"
+        return f"part {band_m_k * 1e3:.1f} mm wide: the gripper opens only {opens_mm:.0f} mm"
+    if cand.bits[k] & 2:
+        return "a finger would land outside the tray floor"
+    if cand.bits[k] & 1:
+        cand.under(fingers, whole=True)  # leaves candidate k's footprint on the canvas
+        return f"a finger collides with {_blocker_names(inst, labels, cand.canvas, cand.ox, cand.oy)}"
+    return "ok"
 
-    du, dv = float(dirs[k, 0]), float(dirs[k, 1])
-    ou, ov = float(origins[k, 0]), float(origins[k, 1])
-    a1, a2 = float(t1[k]), float(t2[k])
+
+def _contact_chord(
+    cand: _Fingers, k: int
+) -> tuple[tuple[float, float], tuple[float, float], float, tuple[float, float], float]:
+    """Step 2's contacts of candidate k: (s1, s2 ordered so s1s2 points towards +v, θ, ζ, |s1s2|)."""
+    du, dv = float(cand.dirs[k, 0]), float(cand.dirs[k, 1])
+    ou, ov = float(cand.origins[k, 0]), float(cand.origins[k, 1])
+    a1, a2 = float(cand.t1[k]), float(cand.t2[k])
     s1, s2 = (ou + a1 * du, ov + a1 * dv), (ou + a2 * du, ov + a2 * dv)
     if s2[1] < s1[1] or (s2[1] == s1[1] and s2[0] < s1[0]):
         s1, s2 = s2, s1
@@ -463,16 +580,32 @@ def _grasp_instance(
     if theta >= math.pi - 1e-12:
         theta = 0.0
     zeta = ((s1[0] + s2[0]) / 2.0, (s1[1] + s2[1]) / 2.0)
-    width_m = chord_px * m_per_px
-    open_aperture_m = min(max(band_m_k + 2 * clearance_k, gripper.min_aperture_m), gripper.max_aperture_m)
+    return s1, s2, theta, zeta, chord_px
+
+
+def _actuation(
+    gripper: GripperModel, gcfg: GripperConfig, band_m: float, clearance_m: float, width_m: float
+) -> tuple[float, float, float, str | None]:
+    """Step 5: (open aperture, open and close pressures, the calibration's refusal or None)."""
+    open_aperture_m = min(max(band_m + 2 * clearance_m, gripper.min_aperture_m), gripper.max_aperture_m)
     close_aperture_m = max(width_m - gcfg.squeeze_m, gripper.min_aperture_m)
     try:
         open_kpa = gripper.pressure_for_aperture(open_aperture_m)
         close_kpa = gripper.pressure_for_aperture(close_aperture_m)
     except SafetyLimitError as exc:
-        open_kpa = close_kpa = 0.0
-        reason = str(exc)
+        return open_aperture_m, 0.0, 0.0, str(exc)
+    return open_aperture_m, open_kpa, close_kpa, None
 
+
+def _grasp_pose(
+    zeta: tuple[float, float],
+    theta: float,
+    inst: Instance,
+    view: ContainerView,
+    gcfg: GripperConfig,
+    params: GraspParams,
+) -> tuple[float, Pose]:
+    """Step 6: the base yaw (in (−π/2, π/2]) and the TCP pose of a grasp at ζ, θ."""
     centre = pixel_to_plane(
         float(zeta[0]), float(zeta[1]), view.floor_z_m + inst.height_m / 2.0, view.intrinsics, view.t_base_cam
     )
@@ -481,31 +614,7 @@ def _grasp_instance(
     if yaw <= -math.pi / 2 + 1e-12:
         yaw += math.pi
     tip_z = view.floor_z_m - params.tip_below_floor_m
-    pose = pose_from_xyz_yaw(float(centre[0]), float(centre[1]), tip_z + gcfg.tcp_to_tip_m, yaw)
-    half_len = max(1.0, float(np.abs(along_p).max()))
-    score = math.cos(turns[k]) if aspect >= params.round_aspect else 1.0
-    score += -0.1 * abs(offsets[k]) / half_len + 0.2 * inst.type_confidence
-    # Nothing within the isolation margin of the fingers' footprints (only a feasible grasp's
-    # score ranks it against others).
-    if reason == "ok" and not under(fingers_at(k, reach, iso_px)) & 1:
-        score += 0.3
-    return Grasp(
-        instance=inst.index,
-        center_px=(float(zeta[0]), float(zeta[1])),
-        theta_img_rad=theta,
-        contacts_px=((float(s1[0]), float(s1[1])), (float(s2[0]), float(s2[1]))),
-        width_m=width_m,
-        yaw_rad=yaw,
-        pose=pose,
-        open_aperture_m=open_aperture_m,
-        open_pressure_kpa=open_kpa,
-        close_pressure_kpa=close_kpa,
-        feasible=reason == "ok",
-        reason=reason,
-        score=score,
-        part_type=inst.part_type,
-        fingers_px=(fingers_px[0], fingers_px[1]),
-    )
+    return yaw, pose_from_xyz_yaw(float(centre[0]), float(centre[1]), tip_z + gcfg.tcp_to_tip_m, yaw)
 
 
 def _near_neighbour(inst: Instance, labels: np.ndarray, gap_px: float) -> int | None:
@@ -608,117 +717,3 @@ def _blocker_names(inst: Instance, labels: np.ndarray, footprint: np.ndarray, ox
     found = np.unique(labels[ys[inside], xs[inside]])
     parts = [f"part {x}" for x in found.tolist() if x >= 0 and x != inst.index]
     return ", ".join(parts) if parts else "an unlabelled obstacle"
-
-
-def bench_fine_detect_ms(
-    n_parts: int = 20,
-    repeats: int = 30,
-    *,
-    frame: RGBDFrame | None = None,
-    view: ContainerView | None = None,
-    library: dict[str, PartSpec] | None = None,
-    gripper: GripperModel | None = None,
-    gripper_config: GripperConfig | None = None,
-    seed: int = 0,
-) -> dict[str, float | int | str]:
-    """Latency of segmentation + grasp detection on one tray frame.
-
-    Without `frame`, draws a synthetic 640×480 depth frame (`perception.part_types.
-    synthetic_tray_frame`) of `n_parts` library parts scattered on the tray of
-    `config/cell.yaml`. Reports the wall-clock median (and best, p90) over `repeats` after one
-    warm-up, the median CPU time of this process, and the machine's load average (on a shared
-    machine wall time grows with the load; CPU time much less).
-    """
-    from perception.part_types import PartClassifier, synthetic_tray_frame
-    from perception.segmentation import segment
-
-    source = "given frame"
-    if frame is None or view is None or library is None or gripper is None or gripper_config is None:
-        view, library, gripper, gripper_config = tray_setup_from_config()
-        frame = None
-    if frame is None:
-        frame, _ = synthetic_tray_frame(view, _scatter(view, library, n_parts, seed))
-        source = "synthetic depth frame (drawn from the part library, no sim)"
-    classifier = PartClassifier(library)
-    seg_ms: list[float] = []
-    total_ms: list[float] = []
-    cpu_ms: list[float] = []
-    n_inst = n_feasible = 0
-    load_before = os.getloadavg()[0]
-    for k in range(repeats + 1):
-        c0 = time.process_time()
-        t0 = time.perf_counter()
-        seg = segment(frame, view, library, classifier=classifier)
-        t1 = time.perf_counter()
-        grasps = detect_grasps(frame, view, seg, gripper, gripper_config, library)
-        t2 = time.perf_counter()
-        c2 = time.process_time()
-        if k == 0:
-            n_inst = len(seg.instances)
-            n_feasible = sum(g.feasible for g in grasps)
-            continue
-        seg_ms.append((t1 - t0) * 1e3)
-        total_ms.append((t2 - t0) * 1e3)
-        cpu_ms.append((c2 - c0) * 1e3)
-    ordered = sorted(total_ms)
-    return {
-        "fine_detect_ms": statistics.median(total_ms),
-        "fine_detect_best_ms": ordered[0],
-        "fine_detect_p90_ms": ordered[int(0.9 * (len(ordered) - 1))],
-        "segment_ms": statistics.median(seg_ms),
-        "grasps_ms": statistics.median(t - s for t, s in zip(total_ms, seg_ms, strict=True)),
-        # CPU time of this process: what the code costs when the machine's cores are shared.
-        "fine_detect_cpu_ms": statistics.median(cpu_ms),
-        "load_average_1min": round(max(load_before, os.getloadavg()[0]), 2),
-        "cpus": os.cpu_count() or 0,
-        "n_parts": n_parts,
-        "instances": n_inst,
-        "feasible": n_feasible,
-        "frame": f"{frame.depth_m.shape[1]}x{frame.depth_m.shape[0]} {source}",
-        "repeats": repeats,
-    }
-
-
-def tray_setup_from_config() -> tuple[ContainerView, dict[str, PartSpec], GripperModel, GripperConfig]:
-    """The tray view, part library and gripper of `config/cell.yaml` (for the benchmark).
-
-    Reads the sections it needs directly, so no device backend is imported.
-    """
-    from pathlib import Path
-
-    from cell.base.config import CameraConfig, Container
-    from cell.base.parts import load_library
-    from cell.base.yaml_files import read_yaml
-    from cell.runtime.gripper import SoftGripper
-    from perception.views import view_of
-
-    config_dir = Path(__file__).resolve().parents[1] / "config"
-    data = read_yaml(config_dir / "cell.yaml")
-    cam = CameraConfig.model_validate(data["cameras"]["tray_camera"])
-    tray = Container.model_validate(data["geometry"]["manipulation_tray"])
-    gripper_config = GripperConfig.model_validate(data["gripper"])
-    view = view_of(cam.intrinsics.to_intrinsics(), cam.t_base_cam, tray)
-    library = load_library(config_dir / data.get("parts_dir", "parts"))
-    # Only the calibration is used: no setpoint is ever sent.
-    gripper = SoftGripper(None, gripper_config)  # type: ignore[arg-type]
-    return view, library, gripper, gripper_config
-
-
-def _scatter(
-    view: ContainerView, library: dict[str, PartSpec], n_parts: int, seed: int
-) -> list[tuple[PartSpec, float, float, float]]:
-    """`n_parts` random library parts at random non-overlapping places on the tray floor."""
-    rng = np.random.default_rng(seed)
-    names = sorted(library)
-    cx, cy, _ = view.floor_center_m
-    hx, hy = view.inner_size_m[0] / 2 - 0.012, view.inner_size_m[1] / 2 - 0.012
-    placed: list[tuple[PartSpec, float, float, float]] = []
-    for _ in range(n_parts * 200):
-        if len(placed) == n_parts:
-            break
-        spec = library[names[int(rng.integers(len(names)))]]
-        x, y = cx + rng.uniform(-hx, hx), cy + rng.uniform(-hy, hy)
-        r = spec.size_m / 2
-        if all(math.hypot(x - px, y - py) > r + q.size_m / 2 + 0.001 for q, px, py, _ in placed):
-            placed.append((spec, x, y, float(rng.uniform(0, math.pi))))
-    return placed

@@ -12,9 +12,9 @@ Only points whose whole footprint stays `wall_clearance_m` inside the bin walls 
 fingertips descend 0.7 part size below the local top of the pile (from depth; the 90th
 percentile of the height within one part size of the grasp centre), never closer to the floor
 than `min_tip_above_floor_m`, and with `land_on_top` never below what lies under the landing
-zones (+ 0.5 mm). Measured in the sim cell (`cell eval density-grabs`: 100 grabs, 150 M5 nuts),
-once the gripper's body is kept off the walls: half a part size held 2.05 parts, 7 % empty;
-0.7 held 2.6, 2 % empty; neither stopped. See docs/density.md for the figures.
+zones (+ 0.5 mm). 0.7 part size rather than half of one: in the sim cell (`cell eval
+density-grabs`) the deeper descent holds more parts per grab and comes up empty less often,
+without stopping the arm; docs/density.md has the figures.
 """
 
 from __future__ import annotations
@@ -32,7 +32,8 @@ import numpy as np
 from cell.base.geometry import image_angle_to_base_yaw
 from cell.base.hal import RGBDFrame
 from perception.count_calibration import DepthUnusableError
-from perception.density import DensityModel, DensityResult, load_checkpoint
+from perception.density import DensityModel, DensityResult
+from perception.density_checkpoint import load_checkpoint
 from perception.rough import RoughGrasp
 from perception.views import ContainerView
 

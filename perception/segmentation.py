@@ -20,6 +20,9 @@ does not. Everything here works on the height above the tray floor:
 5. each instance gets descriptors (silhouette rectangle, area, height, tilt of its top) and a
    part type from `perception.part_types`.
 
+Steps 1–3 use depth alone and live in `perception.depth_instances`; this module adds the
+library's merges and splits (4) and the descriptors and types (5).
+
 Masks are stored as a crop (`Instance.mask`) at `Instance.bbox_px` = (x0, y0, width, height)
 in full-frame pixels; `Instance.full_mask(shape)` expands one; `Segmentation.labels` is the
 full-frame label image.
@@ -37,6 +40,7 @@ from scipy import ndimage
 from cell.base.geometry import pixel_to_plane
 from cell.base.hal import RGBDFrame
 from cell.base.parts import PartSpec
+from perception.depth_instances import DepthInstances, depth_instances, height_map_m, label_boxes, view_cache
 from perception.part_types import Descriptor, PartClassifier, TypeMatch
 from perception.views import ContainerView
 
@@ -50,12 +54,10 @@ _SPLIT_MAX_D2 = 4.0
 _OCCLUDER_ABOVE_M = 0.001
 _MIN_OCCLUDER_PX = 4
 # Pieces whose tops differ more than this are never merged into one part: the library's largest
-# step within one part is a bolt's head over its shank (1.5 mm propped level, ~2.1 mm measured
-# on a settled bolt, whose shank tilts down to the floor); a nut lying on a washer is two.
+# step within one part is a bolt's head over its shank (more than the head's own step on a settled
+# bolt, whose shank tilts down to the floor); a nut lying on a washer is two.
 _MAX_MERGE_STEP_M = 0.0025
 _SAME_TOP_M = 0.0008
-# Pixels this close to a wall see the wall's foot (half a pixel of it reads ~1 mm high).
-_RIM_M = 0.001
 
 
 @dataclass(frozen=True)
@@ -139,249 +141,6 @@ class Segmentation:
     roi_px: tuple[int, int, int, int] | None = None
 
 
-@dataclass(frozen=True)
-class _ViewCache:
-    slope: np.ndarray  # z_base = depth * slope + origin_z, per pixel
-    region: np.ndarray
-    inner: np.ndarray  # the region less `_RIM_M` along the walls, where parts are looked for
-    bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 of the region
-
-
-_CACHE: dict[tuple[object, ...], _ViewCache] = {}
-
-
-def _view_cache(view: ContainerView) -> _ViewCache:
-    key = (view.intrinsics, view.t_base_cam.tobytes(), view.floor_center_m, view.inner_size_m)
-    cached = _CACHE.get(key)
-    if cached is not None:
-        return cached
-    intr = view.intrinsics
-    u = (np.arange(intr.width, dtype=np.float32) - intr.cx) / intr.fx
-    v = (np.arange(intr.height, dtype=np.float32) - intr.cy) / intr.fy
-    rot = view.t_base_cam[:3, :3]
-    slope = (rot[2, 0] * u[None, :] + rot[2, 1] * v[:, None] + rot[2, 2]).astype(np.float32)
-    region = view.region_mask()
-    ys, xs = np.nonzero(region)
-    bbox = (
-        (0, 0, 0, 0) if xs.size == 0 else (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
-    )
-    if len(_CACHE) > 16:
-        _CACHE.clear()
-    cache = _ViewCache(slope, region, view.region_mask(_RIM_M), bbox)
-    _CACHE[key] = cache
-    return cache
-
-
-def height_map_m(depth_m: np.ndarray, view: ContainerView) -> np.ndarray:
-    """Height above the floor (float32 H×W) inside the bounding box of the container's floor,
-    0 outside it and where depth is invalid; `ContainerView.height_above_floor_m` there, with
-    the per-pixel rays cached."""
-    cache = _view_cache(view)
-    x0, y0, x1, y1 = cache.bbox
-    out = np.zeros(depth_m.shape, np.float32)
-    d = depth_m[y0:y1, x0:x1]
-    z = d * cache.slope[y0:y1, x0:x1] + np.float32(view.t_base_cam[2, 3] - view.floor_z_m)
-    out[y0:y1, x0:x1] = np.where(d > 0, z, 0.0)
-    return out
-
-
-def _fill_small_holes(fg: np.ndarray, max_hole_px: int) -> np.ndarray:
-    """Fill background components (4-connected) of at most `max_hole_px` pixels that do not
-    touch the image border. Label 1 (the first background pixel in raster order) is normally
-    the background around everything, touching the border: then only the pixels of the other
-    labels are counted and, when all of them are holes, filled with one comparison.
-    (`connectedComponentsWithStats` costs 5× `connectedComponents` here; a full-image bincount
-    and lookup more than the rest together.)"""
-    n, lab = cv2.connectedComponents((~fg).view(np.uint8), connectivity=4)
-    if n <= 2 and n > 1 and _touches_border(lab, 1):
-        return fg
-    border = np.zeros(n, bool)
-    border[lab[0]] = border[lab[-1]] = border[lab[:, 0]] = border[lab[:, -1]] = True
-    if n > 1 and border[1]:
-        rest = lab[lab > 1]
-        area = np.bincount(rest, minlength=n)
-        inner = (area <= max_hole_px) & ~border
-        inner[:2] = False
-        if inner[2:].all():
-            return fg | (lab > 1)
-    else:
-        area = np.bincount(lab.ravel(), minlength=n)
-        inner = (area <= max_hole_px) & ~border
-        inner[0] = False  # label 0 is the foreground itself
-    if not inner.any():
-        return fg
-    return fg | inner[lab]
-
-
-def _touches_border(lab: np.ndarray, label: int) -> bool:
-    return bool(
-        (lab[0] == label).any()
-        or (lab[-1] == label).any()
-        or (lab[:, 0] == label).any()
-        or (lab[:, -1] == label).any()
-    )
-
-
-def _steps_and_valleys(h: np.ndarray, fg: np.ndarray, step_m: float, valley_m: float) -> np.ndarray:
-    """Foreground pixels next to a foreground pixel more than `step_m` higher or lower (a height
-    step), or more than `valley_m` below the 5×5 closing of the heights (the bottom of a groove
-    narrower than ~2 mm)."""
-    masked = np.where(fg, h, np.float32(0.0)).astype(np.float32, copy=False)
-    kernel = np.ones((3, 3), np.uint8)
-    hi = cv2.dilate(masked, kernel)
-    lo = cv2.erode(np.where(fg, h, np.float32(1.0)).astype(np.float32, copy=False), kernel)
-    ellipse = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
-    closed = cv2.morphologyEx(masked, cv2.MORPH_CLOSE, ellipse)
-    # In place (float32 throughout, as the expressions `hi - h > step_m` etc. compute).
-    cut = np.subtract(hi, h, out=hi) > step_m
-    cut |= np.subtract(h, lo, out=lo) > step_m
-    cut |= np.subtract(closed, h, out=closed) > valley_m
-    cut &= fg
-    return cut
-
-
-class _UnionFind:
-    def __init__(self, n: int) -> None:
-        self.parent = list(range(n))
-
-    def find(self, i: int) -> int:
-        while self.parent[i] != i:
-            self.parent[i] = self.parent[self.parent[i]]
-            i = self.parent[i]
-        return i
-
-    def union(self, a: int, b: int) -> None:
-        self.parent[self.find(a)] = self.find(b)
-
-
-def _seed_markers(
-    dist: np.ndarray,
-    blobs: np.ndarray,
-    *,
-    min_peak_px: float,
-    max_pair_px: float,
-    saddle_fraction: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """int32 marker image: one positive id per part seed, 0 elsewhere; and the rows and columns
-    of its nonzero pixels (in `np.nonzero` order)."""
-    k = max(3, 2 * int(round(min_peak_px)) + 1)
-    local_max = cv2.dilate(dist, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    peaks = (dist >= local_max - 0.5) & (dist >= min_peak_px)
-    n, peak_lab = cv2.connectedComponents(
-        cv2.dilate(peaks.view(np.uint8), np.ones((3, 3), np.uint8)), connectivity=8
-    )
-    out = np.zeros(dist.shape, np.int32)
-    if n <= 1:
-        empty = np.zeros(0, np.intp)
-        return out, empty, empty
-    # The highest pixel of each peak plateau represents it (the peaks' own pixels only: a
-    # few hundred of the crop's).
-    ys, xs = np.nonzero(peaks)
-    ids = peak_lab[ys, xs]
-    vals = dist[ys, xs]
-    order = np.lexsort((-vals, ids))
-    first = np.r_[True, ids[order][1:] != ids[order][:-1]]
-    sel = order[first]
-    rep_id, rep_v = ids[sel], vals[sel]
-    rep_xy = np.stack([xs[sel], ys[sel]], axis=1).astype(float)
-    rep_blob = blobs[ys[sel], xs[sel]]
-    uf = _UnionFind(n)
-    by_blob: dict[int, list[int]] = {}
-    for r, blob in enumerate(rep_blob.tolist()):
-        by_blob.setdefault(blob, []).append(r)
-    pairs = [(a, b) for reps in by_blob.values() for i, a in enumerate(reps) for b in reps[i + 1 :]]
-    if pairs:
-        # All pairs at once: the distance sampled at ceil(gap) + 1 points along each joining
-        # line (`np.linspace(0, 1, steps)`'s values: i · 1/(steps − 1), the last exactly 1).
-        pa, pb = np.array(pairs).T
-        a_xy, b_xy = rep_xy[pa], rep_xy[pb]
-        gap = np.hypot(a_xy[:, 0] - b_xy[:, 0], a_xy[:, 1] - b_xy[:, 1])
-        near = np.nonzero(gap <= max_pair_px)[0]
-        if near.size:
-            steps = np.maximum(2, np.ceil(gap[near]).astype(int) + 1)
-            starts = np.r_[0, np.cumsum(steps)[:-1]]
-            group = np.repeat(np.arange(near.size), steps)
-            i = np.arange(group.size) - starts[group]
-            t = i * (1.0 / (steps - 1))[group]
-            t[starts + steps - 1] = 1.0
-            pts = a_xy[near][group] * (1 - t[:, None]) + b_xy[near][group] * t[:, None]
-            along = dist[np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)]
-            lowest = np.minimum.reduceat(along, starts)
-            lower = np.minimum(rep_v[pa[near]], rep_v[pb[near]])
-            for q in np.nonzero(lowest >= saddle_fraction * lower)[0].tolist():
-                uf.union(int(rep_id[pa[near[q]]]), int(rep_id[pb[near[q]]]))
-    remap = np.zeros(n, np.int32)
-    roots: dict[int, int] = {}
-    for i in rep_id:
-        r = uf.find(int(i))
-        remap[i] = roots.setdefault(r, len(roots) + 1)
-    out[ys, xs] = remap[ids]  # every id has a root: nonzero exactly at the peaks
-    return out, ys, xs
-
-
-def _flood(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray) -> np.ndarray:
-    """Marker-controlled watershed on the inverted distance, by flooding levels of 1 px.
-
-    Seeds grow into the foreground from the highest distance level down; where two seeds meet
-    at a neck the boundary follows the neck. (OpenCV's `watershed` ranks pixels by colour
-    difference, not by the relief, so it does not cut at the saddle of a distance map.)
-    """
-    lab = markers.astype(np.float32)
-    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-    top = int(math.ceil(float(dist.max())))
-    dist_fg = np.where(fg, dist, np.float32(-1.0))
-    for level in range(top, -1, -1):
-        allowed = (dist_fg >= level) & (lab == 0)
-        left = np.count_nonzero(allowed)
-        for _ in range(256):
-            if not left:
-                break
-            # Allowed pixels take their largest 4-neighbour label; those with none stay 0, so
-            # copying over all allowed pixels is the same as over the newly reached ones.
-            np.copyto(lab, cv2.dilate(lab, cross), where=allowed)
-            allowed &= lab == 0
-            now = np.count_nonzero(allowed)
-            if now == left:
-                break
-            left = now
-    return lab.astype(np.int32)
-
-
-def _assign(
-    markers: np.ndarray,
-    dist: np.ndarray,
-    fg: np.ndarray,
-    blobs: np.ndarray,
-    boxes: list[tuple[slice, slice] | None] | None = None,
-    seeded_at: tuple[np.ndarray, np.ndarray] | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Label every foreground pixel with a seed: a blob with one seed is that part, a blob with
-    several is flooded (in its own bounding box). `blobs` are the 8-connected components of
-    `fg` (0 exactly off the foreground); `seeded_at`, when known, `np.nonzero(markers)`.
-    Returns the labels and the blobs holding several seeds (ascending): the flood keeps every
-    seed, so exactly the blobs of several labels."""
-    n_blobs = int(blobs.max()) + 1
-    sy, sx = np.nonzero(markers) if seeded_at is None else seeded_at  # seeds are sparse
-    seed_ids = markers[sy, sx]
-    stride = int(seed_ids.max(initial=0)) + 1
-    keys = np.unique(blobs[sy, sx].astype(np.int64) * stride + seed_ids)
-    pairs = np.stack([keys // stride, keys % stride], axis=1)
-    seeds_per_blob = np.bincount(pairs[:, 0], minlength=n_blobs)
-    blob_to_seed = np.zeros(n_blobs, np.int32)
-    single = seeds_per_blob[pairs[:, 0]] == 1
-    blob_to_seed[pairs[single, 0]] = pairs[single, 1]
-    lab = blob_to_seed[blobs]  # blob 0 (off the foreground) maps to 0
-    multi = np.nonzero(seeds_per_blob > 1)[0]
-    if multi.size and boxes is None:
-        boxes = ndimage.find_objects(blobs)
-    for b in multi:
-        sl = boxes[b - 1]
-        inside = blobs[sl] == b
-        flooded = _flood(np.where(inside, markers[sl], 0), dist[sl], fg[sl] & inside)
-        lab[sl][inside] = flooded[inside]
-    return lab, multi
-
-
 def segment(
     frame: RGBDFrame,
     view: ContainerView,
@@ -411,7 +170,7 @@ def segment(
     Returns:
         The label image and the instances, indexed 0…n−1.
     """
-    cache = _view_cache(view)
+    cache = view_cache(view)
     full_h = height_map_m(frame.depth_m, view)
     shape = full_h.shape
     labels_full = np.full(shape, -1, np.int32)
@@ -424,77 +183,20 @@ def segment(
     mpp = view.metres_per_pixel()
     min_width_m = classifier.min_width_mm() * 1e-3 if classifier else _DEFAULT_MIN_WIDTH_M
     min_area_m2 = classifier.min_area_mm2() * 1e-6 if classifier else _DEFAULT_MIN_AREA_M2
-    # Largest bore to fill: 9 mm across (an M8 nut's is 8 mm; gaps between parts are rarely enclosed).
-    max_hole_px = int(math.pi / 4 * (0.009 / mpp) ** 2)
     min_area_px = max(8, int(0.35 * min_area_m2 / mpp**2))
-
-    h = full_h[y0:y1, x0:x1]
-    region = cache.inner[y0:y1, x0:x1]
-    # The median suppresses speckle for the foreground test; a groove between two rolled pins
-    # can be one pixel wide, which the median would erase, so cuts read the raw heights.
-    h_raw = h
-    h = cv2.medianBlur(h, 3)
-    full_h[y0:y1, x0:x1] = h
-    fg_raw = (h > min_height_m) & region
-    fg = _fill_small_holes(fg_raw, max_hole_px) & region
-    # Steps and grooves only cut inside a blob: at its rim they would just notch the core.
-    interior = cv2.erode(fg.view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
-    cuts = _steps_and_valleys(h_raw, fg_raw, step_m, valley_m) & interior
-    # A diagonal cut is only 8-connected: thicken it so a 4-connected flood cannot cross it.
-    cuts = cv2.dilate(cuts.view(np.uint8), cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))).view(bool)
-    core = fg & ~cuts
-    dist = cv2.distanceTransform(core.view(np.uint8), cv2.DIST_L2, 3)
-    n_blobs, blobs = cv2.connectedComponents(fg.view(np.uint8), connectivity=8)
-    min_peak_px = max(1.5, 0.35 * min_width_m / mpp)
-    markers, my, mx = _seed_markers(
-        dist, blobs, min_peak_px=min_peak_px, max_pair_px=0.045 / mpp, saddle_fraction=saddle_fraction
+    found = depth_instances(
+        full_h,
+        cache.inner,
+        cache.bbox,
+        mpp,
+        min_width_m,
+        min_height_m=min_height_m,
+        step_m=step_m,
+        valley_m=valley_m,
+        saddle_fraction=saddle_fraction,
     )
-    # Foreground blobs without a seed (thin slivers) seed themselves.
-    # Every blob label > 0 is foreground; those no seed lies in:
-    unseeded = np.nonzero(np.bincount(blobs[my, mx], minlength=n_blobs)[1:] == 0)[0] + 1
-    seeded_at: tuple[np.ndarray, np.ndarray] | None = (my, mx)
-    if unseeded.size:
-        seeded_at = None
-        extra = np.isin(blobs, unseeded) & fg
-        markers = np.where(extra, blobs + markers.max() + 1, markers).astype(np.int32)
-        _, markers = np.unique(markers, return_inverse=True)
-        markers = markers.reshape(fg.shape).astype(np.int32)
-
-    blob_boxes = ndimage.find_objects(blobs)
-    lab, multi_seed_blobs = _assign(markers, dist, fg, blobs, blob_boxes, seeded_at)
-
-    # What the merge measured of the final labels of the blobs it looked at (blob-box crops).
-    merged: dict[int, tuple[tuple[slice, slice], _Measure]] = {}
-    if classifier is not None:
-        _merge_by_library(lab, blobs, h, view, classifier, blob_boxes, multi_seed_blobs.tolist(), merged)
-
-    # Pieces first (an unrecognised blob may split into several), then the label image, then
-    # the instances: whether another part covers a piece's edge needs its neighbours' labels.
-    pieces: list[tuple[tuple[slice, slice], np.ndarray, _Measure]] = []
-    # The match without occlusion of each unsplit piece, which `_describe` reuses.
-    plain_matches: dict[int, TypeMatch | None] = {}
-    for seed, sl in enumerate(_label_boxes(lab, blobs, blob_boxes, multi_seed_blobs), start=1):
-        if sl is None:
-            continue
-        sub = lab[sl] == seed
-        area = int(sub.sum())
-        if area < min_area_px:
-            continue
-        known = merged.get(seed)
-        if known is None:
-            measure = _measure(sub, sl, h, view)
-        else:  # the same pixels, measured in the blob's box: only the contour's origin moves
-            blob_sl, measure = known
-            shift = (blob_sl[1].start - sl[1].start, blob_sl[0].start - sl[0].start)
-            measure = replace(measure, contour_px=measure.contour_px + np.array(shift, np.int32))
-        plain = classifier.classify(measure.desc) if classifier is not None else None
-        if plain is not None and plain.part_type is None and area >= 2 * min_area_px:
-            split = _split_by_library(sub, sl, h, view, classifier, min_area_px)
-            if split is not None:
-                pieces.extend(split)
-                continue
-        pieces.append((sl, sub, measure))
-        plain_matches[len(pieces) - 1] = plain
+    h = found.h
+    pieces, plain_matches = _pieces(found, view, classifier, min_area_px)
     crop_labels = labels_full[y0:y1, x0:x1]  # a view: filled in place
     for idx, (sl, sub, _) in enumerate(pieces):
         crop_labels[sl][sub] = idx
@@ -519,37 +221,46 @@ def segment(
     return Segmentation(labels_full, instances, full_h, cache.region, cache.bbox)
 
 
-def _label_boxes(
-    lab: np.ndarray, blobs: np.ndarray, blob_boxes: list[tuple[slice, slice] | None], multi: np.ndarray
-) -> list[tuple[slice, slice] | None]:
-    """`ndimage.find_objects(lab)` from the blobs' boxes: a blob of one seed is that label's
-    box; the labels of the blobs of several seeds are boxed in their blob's box only (`lab` is
-    `_assign`'s, merged in those blobs). Falls back to the full scan if a label is in two blobs."""
-    n = int(lab.max())
-    boxes: list[tuple[slice, slice] | None] = [None] * n
-    multi_set = set(multi.tolist())
-    for b, sl in enumerate(blob_boxes, start=1):
-        if sl is None or b in multi_set:
+def _pieces(
+    found: DepthInstances, view: ContainerView, classifier: PartClassifier | None, min_area_px: int
+) -> tuple[list[tuple[tuple[slice, slice], np.ndarray, _Measure]], dict[int, TypeMatch | None]]:
+    """Step 4: the library's merges and splits of the depth labels, as (box, mask, measure) pieces
+    in label order, and the match without occlusion of each unsplit piece (by piece index)."""
+    lab, blobs, blob_boxes, h = found.lab, found.blobs, found.blob_boxes, found.h
+    multi_seed_blobs = found.multi_seed_blobs
+    # What the merge measured of the final labels of the blobs it looked at (blob-box crops).
+    merged: dict[int, tuple[tuple[slice, slice], _Measure]] = {}
+    if classifier is not None:
+        _merge_by_library(lab, blobs, h, view, classifier, blob_boxes, multi_seed_blobs.tolist(), merged)
+
+    # Pieces first (an unrecognised blob may split into several), then (in `segment`) the label
+    # image, then the instances: whether another part covers a piece's edge needs its neighbours' labels.
+    pieces: list[tuple[tuple[slice, slice], np.ndarray, _Measure]] = []
+    # The match without occlusion of each unsplit piece, which `_describe` reuses.
+    plain_matches: dict[int, TypeMatch | None] = {}
+    for seed, sl in enumerate(label_boxes(lab, blobs, blob_boxes, multi_seed_blobs), start=1):
+        if sl is None:
             continue
-        label = int(lab[sl][blobs[sl] == b][0])
-        if label <= 0 or boxes[label - 1] is not None:
-            return ndimage.find_objects(lab, max_label=n)
-        boxes[label - 1] = sl
-    for b in multi_set:
-        sl = blob_boxes[b - 1]
-        assert sl is not None
-        inner = ndimage.find_objects(np.where(blobs[sl] == b, lab[sl], 0), max_label=n)
-        oy, ox = sl[0].start, sl[1].start
-        for i, box in enumerate(inner):
-            if box is None:
+        sub = lab[sl] == seed
+        area = int(sub.sum())
+        if area < min_area_px:
+            continue
+        known = merged.get(seed)
+        if known is None:
+            measure = _measure(sub, sl, h, view)
+        else:  # the same pixels, measured in the blob's box: only the contour's origin moves
+            blob_sl, measure = known
+            shift = (blob_sl[1].start - sl[1].start, blob_sl[0].start - sl[0].start)
+            measure = replace(measure, contour_px=measure.contour_px + np.array(shift, np.int32))
+        plain = classifier.classify(measure.desc) if classifier is not None else None
+        if plain is not None and plain.part_type is None and area >= 2 * min_area_px:
+            split = _split_by_library(sub, sl, h, view, classifier, min_area_px)
+            if split is not None:
+                pieces.extend(split)
                 continue
-            if boxes[i] is not None:
-                return ndimage.find_objects(lab, max_label=n)
-            boxes[i] = (
-                slice(box[0].start + oy, box[0].stop + oy),
-                slice(box[1].start + ox, box[1].stop + ox),
-            )
-    return boxes
+        pieces.append((sl, sub, measure))
+        plain_matches[len(pieces) - 1] = plain
+    return pieces, plain_matches
 
 
 def _merge_by_library(

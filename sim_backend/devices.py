@@ -140,7 +140,8 @@ class SimArm(_Device):
             connected=True,
             protective_stop=st.protective_stop,
             fault=st.fault,
-            detail={"blocked": st.blocked, "target": st.target.tolist()},
+            active=True,
+            blocked=st.blocked,
         )
 
 
@@ -177,7 +178,12 @@ class SimRegulator(_Device):
 
     def status(self) -> RegulatorStatus:
         st = self.world.pneumatics.state
-        return RegulatorStatus(self._connected, setpoint_kpa=st.setpoint_kpa, pressure_kpa=st.pressure_kpa)
+        return RegulatorStatus(
+            self._connected,
+            setpoint_kpa=st.setpoint_kpa,
+            pressure_kpa=st.pressure_kpa,
+            active=self._connected,
+        )
 
 
 class SimCamera(_Device):

@@ -39,3 +39,11 @@ class Simulator:
             return device
         wrapper = {"SimArm": FaultyArm, "SimRegulator": FaultyRegulator, "SimCamera": FaultyCamera}
         return wrapper[type(device).__name__](device, self.faults)
+
+    def close(self) -> None:
+        """Free the world's GL contexts now (a camera makes its own again when it next connects).
+
+        Left to the garbage collector, a dropped world frees its contexts at whatever moment a
+        collection runs, possibly between another world's render and its read-back, which then
+        reads an empty frame."""
+        self.world.close()

@@ -2,8 +2,12 @@
 
 `SimWorld.build` generates the MJCF from the cell config (see `scene.py`), drops a settled
 pile into the bin and returns the world. Between ticks the clock calls `step_for(dt)`; inside,
-every controller (carriage trajectory, pneumatic lag, finger actuators) updates once per
-physics step, so a run is deterministic for a seed.
+every controller (carriage trajectory in `carriage.py`, pneumatic lag in `pneumatics.py`,
+finger actuators) updates once per physics step, so a run is deterministic for a seed. The
+world also owns what changes the physics by situation (the solver by the size of the awake
+island, the parts' damping on and off the trays), the scene control the experiments and fault
+injection use (piles, tray layouts, parking parts), snapshots, and its cameras' renderers
+(`rendering.py`); ground truth is read through `truth.py`.
 
 Arm model: a carriage (a free body welded to a mocap target) that executes UR-style moves.
 The mocap target follows the commanded path exactly; the weld (solref 4 ms) makes the body
@@ -15,7 +19,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -26,8 +30,13 @@ from cell.base.geometry import pose_from_xyz_yaw, wrap_angle, yaw_of_pose
 from cell.base.hal import Pose
 from cell.base.parts import PartSpec, part_from_library
 from sim_backend import truth
+from sim_backend.carriage import CarriageController, CarriageState
 from sim_backend.mjcf_parts import PART_ARMATURE, PART_DAMPING, physical_part_dynamics
-from sim_backend.scene import SceneLayout, build_mjcf, flat_rotation, part_frame_extents_m, quat_from_matrix
+from sim_backend.model_ids import lookup_ids
+from sim_backend.placement import flat_pose, pile_drop_poses
+from sim_backend.pneumatics import PneumaticFingers, PneumaticState
+from sim_backend.rendering import CameraRenderer
+from sim_backend.scene import SceneLayout, build_mjcf
 
 log = logging.getLogger(__name__)
 
@@ -39,9 +48,9 @@ BLOCKED_AFTER_S = 0.25
 # here the force is the one the carriage weld exerts to hold the commanded path.
 PSTOP_FORCE_N = 150.0
 PSTOP_AFTER_S = 0.02
-# Solver switching by awake size (measured: a 300-nut heap woken by the gripper is one island of
-# ~1,800 dofs; Newton took ~740 ms/step there, CG ~30 ms; on a 20-part tray CG picked 0/4 M6
-# nuts where Newton picked all, SIM_NOTES). Hysteresis keeps the choice from flapping.
+# Solver switching by awake size: a large heap woken by the gripper is one island of many dofs,
+# where Newton's factorisation costs orders of magnitude more per step than CG, while on a small
+# tray CG lets grasps fail that Newton holds. Hysteresis keeps the choice from flapping.
 BIG_ISLAND_DOF = 180
 SMALL_ISLAND_DOF = 120
 BIG_ISLAND_ITERATIONS = 50
@@ -49,270 +58,6 @@ BIG_ISLAND_ITERATIONS = 50
 # (`SimWorld._update_part_damping`), checked every this many steps (10 ms).
 DAMPING_CHECK_STEPS = 5
 TRAY_PHYSICS_BAND_M = 0.05
-
-
-# --------------------------------------------------------------------------- trajectories
-
-
-@dataclass
-class Profile:
-    """A 1-D motion s(t) of piecewise-constant acceleration, from (t0, s0, v0)."""
-
-    t0_s: float
-    s0: float
-    v0: float
-    phases: list[tuple[float, float]]  # (duration_s, accel)
-
-    @property
-    def end_s(self) -> float:
-        return self.t0_s + sum(d for d, _ in self.phases)
-
-    def at(self, t_s: float) -> tuple[float, float]:
-        """(s, ds/dt) at time `t_s` (held at the end value after the last phase)."""
-        s, v, t = self.s0, self.v0, t_s - self.t0_s
-        if t <= 0.0:
-            return s, v
-        for dur, acc in self.phases:
-            if t <= dur:
-                return s + v * t + 0.5 * acc * t * t, v + acc * t
-            s += v * dur + 0.5 * acc * dur * dur
-            v += acc * dur
-            t -= dur
-        return s, 0.0
-
-    @classmethod
-    def trapezoid(cls, t0_s: float, speed: float, accel: float) -> Profile:
-        """Rest-to-rest over s ∈ [0, 1] with peak speed `speed` and acceleration `accel`."""
-        ta = speed / accel
-        if accel * ta * ta >= 1.0:
-            ta = math.sqrt(1.0 / accel)
-            return cls(t0_s, 0.0, 0.0, [(ta, accel), (ta, -accel)])
-        cruise = (1.0 - accel * ta * ta) / speed
-        return cls(t0_s, 0.0, 0.0, [(ta, accel), (cruise, 0.0), (ta, -accel)])
-
-
-@dataclass
-class Segment:
-    """A straight line in carriage space [x, y, z, yaw] between two points, timed by a profile."""
-
-    start: np.ndarray
-    end: np.ndarray
-    profile: Profile
-    kind: str  # "linear" | "joint" | "stop"
-
-    def point(self, t_s: float) -> tuple[np.ndarray, float]:
-        s, v = self.profile.at(t_s)
-        return self.start + s * (self.end - self.start), v
-
-
-@dataclass
-class CarriageState:
-    """The arm controller's state (copied by save_state)."""
-
-    target: np.ndarray  # commanded [x, y, z, yaw] right now
-    segment: Segment | None = None
-    traj_end_s: float = 0.0
-    settled: bool = True
-    blocked: bool = False
-    protective_stop: bool = False
-    pstop_since_s: float | None = None
-    fault: str = ""
-
-
-class CarriageController:
-    """UR-style moves for the carriage: moveL (straight TCP line + yaw), moveJ (per-axis
-    synchronised trapezoid), stop (decelerate along the path)."""
-
-    def __init__(self, start: np.ndarray, *, max_yaw_rate_radps: float, max_yaw_accel_radps2: float) -> None:
-        self.state = CarriageState(target=np.array(start, dtype=float))
-        self.max_yaw_rate_radps = max_yaw_rate_radps
-        self.max_yaw_accel_radps2 = max_yaw_accel_radps2
-
-    @property
-    def moving(self) -> bool:
-        return self.state.segment is not None or not self.state.settled
-
-    def move_linear(self, goal: np.ndarray, speed_mps: float, accel_mps2: float, now_s: float) -> None:
-        start = self.state.target.copy()
-        goal = np.array(goal, dtype=float)
-        goal[3] = start[3] + wrap_angle(goal[3] - start[3])
-        dist_m = float(np.linalg.norm(goal[:3] - start[:3]))
-        dyaw = abs(goal[3] - start[3])
-        # Normalised path speed: the tighter of the linear and the tool-rotation limits.
-        v_s, a_s = math.inf, math.inf
-        if dist_m > 1e-9:
-            v_s, a_s = speed_mps / dist_m, accel_mps2 / dist_m
-        if dyaw > 1e-9:
-            v_s = min(v_s, self.max_yaw_rate_radps / dyaw)
-            a_s = min(a_s, self.max_yaw_accel_radps2 / dyaw)
-        self._start(start, goal, v_s, a_s, "linear", now_s)
-
-    def move_joint(self, goal: np.ndarray, speed: float, accel: float, now_s: float) -> None:
-        start = self.state.target.copy()
-        goal = np.array(goal, dtype=float)
-        # The leading axis runs its own trapezoid at (speed, accel); the others are scaled to
-        # arrive together, as UR's moveJ does.
-        delta = float(np.max(np.abs(goal - start)))
-        v_s = speed / delta if delta > 1e-9 else math.inf
-        a_s = accel / delta if delta > 1e-9 else math.inf
-        self._start(start, goal, v_s, a_s, "joint", now_s)
-
-    def _start(
-        self, start: np.ndarray, goal: np.ndarray, v_s: float, a_s: float, kind: str, now_s: float
-    ) -> None:
-        st = self.state
-        st.blocked = False
-        if not math.isfinite(v_s):
-            st.target = goal
-            st.segment = None
-            st.settled = False
-            st.traj_end_s = now_s
-            return
-        seg = Segment(start, goal, Profile.trapezoid(now_s, v_s, a_s), kind)
-        st.segment = seg
-        st.settled = False
-        st.traj_end_s = seg.profile.end_s
-
-    def stop(self, decel: float, now_s: float) -> None:
-        """Decelerate along the current path at `decel` (m/s², or rad/s² for pure rotation)."""
-        st = self.state
-        seg = st.segment
-        if seg is None:
-            return
-        s, v = seg.profile.at(now_s)
-        span = seg.end - seg.start
-        dist_m = float(np.linalg.norm(span[:3]))
-        a_s = decel / dist_m if dist_m > 1e-9 else decel / max(abs(float(span[3])), 1e-9)
-        if v <= 1e-12:
-            st.segment = None
-            st.traj_end_s = now_s
-            return
-        seg.profile = Profile(now_s, s, v, [(v / a_s, -a_s)])
-        seg.kind = "stop"
-        st.traj_end_s = seg.profile.end_s
-
-    def hold(self, point: np.ndarray, now_s: float) -> None:
-        """Abandon any move and hold `point` (after a protective stop)."""
-        self.state.segment = None
-        self.state.target = np.array(point, dtype=float)
-        self.state.traj_end_s = now_s
-
-    def update(self, now_s: float) -> np.ndarray:
-        """The commanded carriage point at `now_s`."""
-        st = self.state
-        if st.segment is not None:
-            point, _ = st.segment.point(now_s)
-            st.target = point
-            if now_s >= st.traj_end_s:
-                st.segment = None
-        return st.target
-
-
-# --------------------------------------------------------------------------- pneumatics
-
-
-@dataclass
-class PneumaticState:
-    setpoint_kpa: float = 0.0
-    pressure_kpa: float = 0.0
-
-
-class PneumaticFingers:
-    """First-order pneumatic lag on the regulator's pressure, and the sim's *true* pressure →
-    aperture calibration driving the two finger position actuators."""
-
-    def __init__(
-        self, calibration: list[tuple[float, float]], lag_tau_s: float, neutral_aperture_m: float
-    ) -> None:
-        table = np.array(calibration, dtype=float)
-        self.cal_kpa = table[:, 0]
-        self.cal_aperture_m = table[:, 1] * 1e-3
-        self.lag_tau_s = lag_tau_s
-        self.neutral_aperture_m = neutral_aperture_m
-        self.state = PneumaticState()
-
-    def aperture_for(self, pressure_kpa: float) -> float:
-        return float(np.interp(pressure_kpa, self.cal_kpa, self.cal_aperture_m))
-
-    def update(self, dt_s: float) -> float:
-        """Advance the lag by `dt_s`; returns the finger actuator target (m, per finger)."""
-        st = self.state
-        st.pressure_kpa += (st.setpoint_kpa - st.pressure_kpa) * (1.0 - math.exp(-dt_s / self.lag_tau_s))
-        return (self.aperture_for(st.pressure_kpa) - self.neutral_aperture_m) / 2.0
-
-
-# --------------------------------------------------------------------------- rendering
-
-
-class CameraRenderer:
-    """One offscreen GL context per camera, reused for every frame (creating one is slow).
-
-    Colour and depth come from a single render pass (MuJoCo's `Renderer` renders twice for
-    the two); segmentation is a separate pass with MuJoCo's id colours."""
-
-    def __init__(self, model: mujoco.MjModel, camera_id: int, width: int, height: int) -> None:
-        self.model = model
-        self.width, self.height = width, height
-        self._gl = mujoco.GLContext(width, height)
-        self._gl.make_current()
-        self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
-        self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
-        self._scene = mujoco.MjvScene(model, maxgeom=max(1000, 2 * model.ngeom))
-        self._option = mujoco.MjvOption()
-        self._camera = mujoco.MjvCamera()
-        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
-        self._camera.fixedcamid = camera_id
-        self._rect = mujoco.MjrRect(0, 0, width, height)
-        self._rgb = np.empty((height, width, 3), dtype=np.uint8)
-        self._depth = np.empty((height, width), dtype=np.float32)
-        extent = model.stat.extent
-        near = np.float32(model.vis.map.znear * extent)
-        far = np.float32(model.vis.map.zfar * extent)
-        # Reverse-Z (mjDEPTH_ZEROFAR) back to metric z-depth, as mujoco.Renderer does it.
-        c = -(far + near) / (far - near)
-        d = -(np.float32(2) * far * near) / (far - near)
-        self._c = float(np.float32(-0.5) * c - np.float32(0.5))
-        self._d = float(np.float32(-0.5) * d)
-
-    def _render(self, data: mujoco.MjData, segmentation: bool) -> None:
-        self._gl.make_current()
-        mujoco.mjv_updateScene(
-            self.model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL, self._scene
-        )
-        self._scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = segmentation
-        self._scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = segmentation
-        mujoco.mjr_render(self._rect, self._scene, self._ctx)
-
-    def rgbd(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
-        """Colour (uint8 RGB) and z-depth (float32 m), from one pass."""
-        self._render(data, segmentation=False)
-        mujoco.mjr_readPixels(self._rgb, self._depth, self._rect, self._ctx)
-        depth = (self._d / (self._depth.astype(np.float64) + self._c)).astype(np.float32)
-        return np.flipud(self._rgb).copy(), np.flipud(depth).copy()
-
-    def segmentation(self, data: mujoco.MjData) -> np.ndarray:
-        """H×W×2 int32 (object id, object type); (-1, -1) for background."""
-        self._render(data, segmentation=True)
-        mujoco.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
-        img = self._rgb.astype(np.uint32)
-        segid = img[..., 0] + img[..., 1] * 256 + img[..., 2] * 65536
-        n = self._scene.ngeom
-        lut = np.full((n + 1, 2), -1, dtype=np.int32)
-        for g in self._scene.geoms[:n]:
-            if g.segid != -1:
-                lut[g.segid + 1] = (g.objid, g.objtype)
-        return np.flipud(lut[np.minimum(segid, n)]).copy()
-
-    def close(self) -> None:
-        if self._gl is not None:
-            self._gl.make_current()
-            self._ctx.free()
-            self._gl.free()
-            self._gl = None
-
-
-# --------------------------------------------------------------------------- the world
 
 
 @dataclass
@@ -324,23 +69,6 @@ class SimState:
     pneumatics: PneumaticState
     in_use: np.ndarray
     time_debt_s: float
-
-
-@dataclass
-class _Ids:
-    carriage_body: int
-    mocap: int
-    finger_bodies: tuple[int, int]
-    finger_geoms: tuple[int, int]
-    finger_slide_qpos: tuple[int, int]
-    finger_act: tuple[int, int]
-    part_bodies: np.ndarray  # pool index -> body id
-    part_qpos: np.ndarray  # pool index -> qpos address of the free joint
-    part_qvel: np.ndarray
-    part_tree: np.ndarray
-    geom_part: np.ndarray  # geom id -> pool index, -1 if not a part
-    static_geoms: np.ndarray  # bool per geom: belongs to the world body
-    cameras: dict[str, int] = field(default_factory=dict)
 
 
 class SimWorld:
@@ -365,7 +93,7 @@ class SimWorld:
         self._phys = config.sim.physics
         self._big_island_mode = False
         self._renderers: dict[str, CameraRenderer] = {}
-        self._ids = self._lookup_ids()
+        self._ids = lookup_ids(model, layout, config.cameras)
         self.in_use = np.zeros(len(layout.pool), dtype=bool)
         # Each part's free-joint dofs and their physical damping and armature on the trays.
         self._part_dofs = self._ids.part_qvel[:, None] + np.arange(6)
@@ -375,7 +103,7 @@ class SimWorld:
         )
         # The compiler derives the contacts' softness from each body's inverse weight, which
         # depends on the armature: the trays' values come from a copy compiled with theirs
-        # (without them 7 % of washers dropped on the tray lay flat, not 72 %).
+        # (with the heavy model's derived constants, few washers dropped on the tray lie flat).
         tray_model = copy.copy(model)
         tray_model.dof_damping[self._part_dofs] = self._tray_damping[:, None]
         tray_model.dof_armature[self._part_dofs] = self._tray_armature[:, None]
@@ -433,39 +161,6 @@ class SimWorld:
             world.reset_bin(bin_part, bin_count, seed)
         return world
 
-    def _lookup_ids(self) -> _Ids:
-        m = self.model
-
-        def bid(name: str) -> int:
-            return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
-
-        part_bodies = np.array([bid(e.body_name) for e in self.layout.pool], dtype=int)
-        jnt = np.array([m.body_jntadr[b] for b in part_bodies], dtype=int)
-        geom_part = np.full(m.ngeom, -1, dtype=int)
-        body_to_index = {int(b): k for k, b in enumerate(part_bodies)}
-        for g in range(m.ngeom):
-            geom_part[g] = body_to_index.get(int(m.geom_bodyid[g]), -1)
-        fl, fr = bid("finger_l"), bid("finger_r")
-        slide = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"finger_{s}_slide") for s in "lr"]
-        act = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"finger_{s}_act") for s in "lr"]
-        geoms = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"finger_{s}_pad") for s in "lr"]
-        cams = {name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, name) for name in self.config.cameras}
-        return _Ids(
-            carriage_body=bid("carriage"),
-            mocap=int(m.body_mocapid[bid("tcp_target")]),
-            finger_bodies=(fl, fr),
-            finger_geoms=(geoms[0], geoms[1]),
-            finger_slide_qpos=(int(m.jnt_qposadr[slide[0]]), int(m.jnt_qposadr[slide[1]])),
-            finger_act=(act[0], act[1]),
-            part_bodies=part_bodies,
-            part_qpos=np.array([m.jnt_qposadr[j] for j in jnt], dtype=int),
-            part_qvel=np.array([m.jnt_dofadr[j] for j in jnt], dtype=int),
-            part_tree=np.array([m.body_treeid[b] for b in part_bodies], dtype=int),
-            geom_part=geom_part,
-            static_geoms=np.asarray(m.geom_bodyid) == 0,
-            cameras=cams,
-        )
-
     # ------------------------------------------------------------------ time
 
     @property
@@ -517,8 +212,8 @@ class SimWorld:
         would: its spin decays with `part_rotation_damping_tau_s` (the smallest principal
         inertia over it) and its armature is `mjcf_parts.PHYSICAL_ARMATURE_PER_INERTIA` × that inertia. With
         the model's values (`mjcf_parts.PART_DAMPING`, 10²–10³× a gram part's inertia) tipping
-        parts froze mid-fall: of 60 washers dropped on the tray none lay flat and 58 % stood on
-        their edge (77 % flat, 12 % on edge with these). In the bin and in the fingers the heavy
+        parts freeze mid-fall: washers dropped on the tray stay standing on their edge instead
+        of lying flat. In the bin and in the fingers the heavy
         damping stays (see `PART_DAMPING`). "On a tray": within its walls and less than
         `TRAY_PHYSICS_BAND_M` above its floor (parts carried over it stay in the fingers)."""
         pos = self.data.xpos[self._ids.part_bodies]
@@ -549,7 +244,7 @@ class SimWorld:
     def _choose_solver(self) -> None:
         """Newton (stiff, accurate grasps) for small awake sets; CG when a large pile is awake,
         where Newton's factorisation costs orders of magnitude more. Noslip stays on: without
-        it CG held 0 parts in 3 rough grabs into 150 nuts, with it 3-5."""
+        it, parts slip out of the fingers of a rough grab into a pile solved with CG."""
         awake = self.data.nv_awake
         opt = self.model.opt
         if self._big_island_mode:
@@ -643,7 +338,7 @@ class SimWorld:
         self.data.qpos[qa + 3 : qa + 7] = quat
         self.data.qvel[va : va + 6] = 0.0
         # Wake it for a full countdown, or it may sleep where it was put (with lighter damping
-        # in the bin, a pile poured after another kept 93 of 150 M8 nuts asleep in mid-air):
+        # in the bin, a pile poured after another kept many parts asleep in mid-air):
         # MuJoCo wakes a sleeping tree whose velocity is not exactly zero (1 µm/s down is
         # nothing physically), and an awake tree that had been still sleeps at its next step
         # unless its countdown restarts.
@@ -680,27 +375,9 @@ class SimWorld:
         self._park(np.arange(len(self.layout.pool)))
         rng = np.random.default_rng(seed)
         chosen = indices[:count]
-        geo = self.config.geometry.bin
-        cx, cy, cz = geo.floor_center_m
-        size = float(np.linalg.norm(part_frame_extents_m(spec)))  # any orientation fits a cell
-        cell_m = size * 1.05
-        nx = max(1, int(geo.inner_size_m[0] // cell_m))
-        ny = max(1, int(geo.inner_size_m[1] // cell_m))
-        layers = math.ceil(count / (nx * ny))
-        cells = rng.permutation(nx * ny * layers)[:count]
-        jitter = (cell_m - size) / 2
-        for k, c in zip(chosen, cells, strict=True):
-            layer, rem = divmod(int(c), nx * ny)
-            ix, iy = divmod(rem, ny)
-            pos = np.array(
-                [
-                    cx + (ix - (nx - 1) / 2) * cell_m + rng.uniform(-jitter, jitter),
-                    cy + (iy - (ny - 1) / 2) * cell_m + rng.uniform(-jitter, jitter),
-                    cz + (layer + 0.5) * cell_m + 0.002,
-                ]
-            )
-            quat = rng.normal(size=4)
-            self._set_part_pose(int(k), pos, quat / np.linalg.norm(quat))
+        poses = pile_drop_poses(spec, count, self.config.geometry.bin, rng)
+        for k, (pos, quat) in zip(chosen, poses, strict=True):
+            self._set_part_pose(int(k), pos, quat)
         mujoco.mj_forward(self.model, self.data)
         return self._settle(chosen, self.config.sim.physics.settle_max_s)
 
@@ -722,11 +399,7 @@ class SimWorld:
                     "build the world with a larger tray_pool"
                 )
             k = int(free[0])
-            c, s = math.cos(yaw), math.sin(yaw)
-            rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ flat_rotation(spec)
-            half_h = float(np.sort(part_frame_extents_m(spec))[0]) / 2
-            pos = np.array([x, y, floor_z + half_h + 3e-4])
-            self._set_part_pose(k, pos, np.array(quat_from_matrix(rot)))
+            self._set_part_pose(k, *flat_pose(spec, x, y, yaw, floor_z))
             placed.append(k)
         mujoco.mj_forward(self.model, self.data)
         return self._settle(np.array(placed, dtype=int), 1.0)

@@ -48,7 +48,10 @@ def module_name(path: Path, root: Path) -> str:
 
 def project_modules(root: Path) -> dict[str, Path]:
     return {
-        module_name(p, root): p for pkg in PACKAGES if (root / pkg).is_dir() for p in (root / pkg).rglob("*.py")
+        module_name(p, root): p
+        for pkg in PACKAGES
+        if (root / pkg).is_dir()
+        for p in (root / pkg).rglob("*.py")
     }
 
 
@@ -143,17 +146,8 @@ def import_cycles(root: Path) -> list[list[str]]:
     return cycles
 
 
-# Imports still to be moved to their layer (each names its fix); the list only shrinks.
-KNOWN: set[str] = {
-    "perception/density.py:678: perception imports cell.runtime.config_loading (cell.runtime)",
-    "perception/grasps.py:692: perception imports cell.runtime.gripper (cell.runtime)",
-    "sim_backend/synth_density.py:48: sim_backend imports cell.app.workers (cell.app)",
-    "sim_backend/synth_density.py:60: sim_backend imports perception.density (perception)",
-}
-
-
 def test_every_import_runs_down_the_layers() -> None:
-    assert set(direction_violations(REPO)) - KNOWN == set()
+    assert direction_violations(REPO) == []
 
 
 def test_no_import_cycles() -> None:
@@ -171,4 +165,6 @@ def test_a_wrong_import_is_caught(tmp_path: Path) -> None:
     bad = direction_violations(tmp_path)
     assert any("cell/base/geometry.py" in b and "cell.runtime.safety" in b for b in bad)
     assert any("perception/views.py" in b and "sim_backend.truth" in b for b in bad)
-    assert any("cell.base.geometry" in group and "cell.runtime.safety" in group for group in import_cycles(tmp_path))
+    assert any(
+        "cell.base.geometry" in group and "cell.runtime.safety" in group for group in import_cycles(tmp_path)
+    )

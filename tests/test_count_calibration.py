@@ -26,9 +26,11 @@ from perception.count_calibration import (
     count_features,
     fit_part_calibration,
 )
-from perception.density import load_checkpoint
+from perception.density_calibration import calibrate
+from perception.density_checkpoint import load_checkpoint
+from perception.density_data import read_depth_m, read_manifest, scene_view
+from perception.density_eval import evaluate
 from perception.rough_density import DensityRoughEstimator
-from perception.train_density import calibrate, evaluate, read_depth_m, read_manifest, scene_view
 from perception.views import ContainerView
 
 REPO = Path(__file__).resolve().parents[1]
@@ -86,7 +88,8 @@ def test_a_part_edited_since_its_calibration_is_refused() -> None:
 @pytest.fixture(scope="module")
 def nut_scenes(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """MIN_SCENES rendered scenes of 30–60 M5 nuts (one process)."""
-    from sim_backend.synth_density import SynthSettings, generate
+    from cell.app.synth.run import generate
+    from cell.app.synth.scenes import SynthSettings
 
     out = tmp_path_factory.mktemp("cal")
     settings = SynthSettings(parts=("m5_nut",), random_fraction=0.0, count_range=(30, 60), settle_s=0.3)

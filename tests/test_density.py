@@ -16,6 +16,7 @@ import pytest
 import torch
 
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+from cell.app.benchmarks import bench_density_ms
 from cell.base.errors import CheckpointError, ConfigError, PerceptionError
 from cell.base.hal import RGBDFrame
 from cell.base.parts import load_library
@@ -25,27 +26,17 @@ from perception.density import (
     TARGET_PART_PX,
     DensityModel,
     DensityResult,
-    DensityUNet,
-    bench_density_ms,
-    fold_batchnorm,
-    grow_into,
-    load_checkpoint,
     normalise_rgb,
-    save_checkpoint,
     shape_features,
     size_scale,
     splat_gaussians,
 )
+from perception.density_checkpoint import load_checkpoint, save_checkpoint
+from perception.density_data import load_scene, read_manifest, scene_view
+from perception.density_eval import evaluate
+from perception.density_net import DensityUNet, fold_batchnorm, grow_into
 from perception.rough_density import DensityRoughEstimator, plan_from_density
-from perception.train_density import (
-    TrainSettings,
-    evaluate,
-    load_scene,
-    read_manifest,
-    scene_view,
-    train,
-    training_mode,
-)
+from perception.train_density import TrainSettings, train, training_mode
 from perception.views import ContainerView
 
 REPO = Path(__file__).resolve().parents[1]
@@ -53,7 +44,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 def _tiny_settings():
     """The settings `tiny_set` is rendered with (also what resuming it must repeat)."""
-    from sim_backend.synth_density import SynthSettings
+    from cell.app.synth.scenes import SynthSettings
 
     return SynthSettings(parts=("m5_nut",), random_fraction=0.34, count_range=(100, 110), settle_s=0.3)
 
@@ -61,7 +52,7 @@ def _tiny_settings():
 @pytest.fixture(scope="module")
 def tiny_set(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Three rendered scenes of 100–110 M5 nuts / random shapes (one process, one renderer)."""
-    from sim_backend.synth_density import generate
+    from cell.app.synth.run import generate
 
     out = tmp_path_factory.mktemp("synth")
     library = load_library(REPO / "config" / "parts")
@@ -111,7 +102,7 @@ def test_synthetic_scenes_and_manifest(tiny_set: Path) -> None:
         assert (tiny_set / f"{rec['stem']}_rgb.png").stat().st_size > 10_000
     # resumable: a second run renders nothing new and keeps the scene files
     before = {p.name: p.stat().st_mtime_ns for p in tiny_set.glob("scene_*_rgb.png")}
-    from sim_backend.synth_density import generate
+    from cell.app.synth.run import generate
 
     generate(tiny_set, 3, 7, _tiny_settings(), load_library(REPO / "config" / "parts"), workers=1)
     assert {p.name: p.stat().st_mtime_ns for p in tiny_set.glob("scene_*_rgb.png")} == before
@@ -122,7 +113,8 @@ def _alone_px(spec) -> tuple[int, int]:
     import mujoco
 
     from sim_backend.mjcf_parts import part_assets, part_body
-    from sim_backend.synth_density import OffscreenRenderer, silhouette_px
+    from sim_backend.pile_truth import silhouette_px
+    from sim_backend.rendering import OffscreenRenderer
 
     xml = f"""<mujoco><visual><global offwidth="640" offheight="480"/></visual>
       <default><default class="part"/></default>
@@ -160,7 +152,7 @@ def test_random_shapes_include_holed_plates_drawn_as_rings() -> None:
     import dataclasses
 
     from sim_backend.mjcf_parts import COLLISION_ONLY_GROUP, part_body
-    from sim_backend.synth_density import random_shape
+    from sim_backend.random_shapes import random_shape
 
     shapes = [random_shape(np.random.default_rng(seed)) for seed in range(200)]
     families = {s.family for s in shapes}
@@ -641,10 +633,10 @@ def test_augmented_crops_keep_density_on_the_parts(monkeypatch: pytest.MonkeyPat
 
     The crops stay on the bin (no background crops, a source wide enough that no crop reaches its
     edge), so the random fill colour beyond the edge cannot pass for a square."""
-    from perception import train_density
-    from perception.train_density import Scene, sample_crop
+    from perception import density_data
+    from perception.density_data import Scene, sample_crop
 
-    monkeypatch.setattr(train_density, "BACKGROUND_CROP_FRACTION", 0.0)
+    monkeypatch.setattr(density_data, "BACKGROUND_CROP_FRACTION", 0.0)
     rng = np.random.default_rng(0)
     src = np.zeros((500, 500, 3), np.uint8)
     dots = rng.uniform(160, 340, (30, 2))
@@ -674,10 +666,10 @@ def test_augmented_crops_keep_density_on_the_parts(monkeypatch: pytest.MonkeyPat
 def test_max_zoom_bounds_the_apparent_part_size(monkeypatch: pytest.MonkeyPatch) -> None:
     """`max_zoom` 1 keeps every crop's parts at the target size (the GT kernel, whose σ follows the
     zoom, peaks at one height); the default 1.25 zooms them (peaks differ by up to 1.25⁴)."""
-    from perception import train_density
-    from perception.train_density import Scene, sample_crop
+    from perception import density_data
+    from perception.density_data import Scene, sample_crop
 
-    monkeypatch.setattr(train_density, "BACKGROUND_CROP_FRACTION", 0.0)
+    monkeypatch.setattr(density_data, "BACKGROUND_CROP_FRACTION", 0.0)
     src = np.zeros((500, 500, 3), np.uint8)
     dots = np.array([[250.0, 250.0]])
     scene = Scene(
@@ -697,7 +689,7 @@ def test_max_zoom_bounds_the_apparent_part_size(monkeypatch: pytest.MonkeyPatch)
 def test_headed_rods_have_a_head_wider_than_the_shank() -> None:
     """The "headed" family: a shank under a round or hexagonal head, the size its overall length;
     the head's width (the second extent) varies at a fixed length, so the part's area does too."""
-    from sim_backend.synth_density import RANDOM_FAMILIES, random_shape
+    from sim_backend.random_shapes import RANDOM_FAMILIES, random_shape
 
     assert "headed" in RANDOM_FAMILIES
     shapes = [random_shape(np.random.default_rng(seed), families=("headed",)) for seed in range(40)]
@@ -729,7 +721,8 @@ def test_training_on_two_folders_validates_on_both(
     """`cell synth density --random-families headed` renders only headed rods; `cell train density
     --data A --data B` trains on both folders, keeps the last scenes of each for validation and
     records both manifests."""
-    from sim_backend.synth_density import SynthSettings, generate
+    from cell.app.synth.run import generate
+    from cell.app.synth.scenes import SynthSettings
 
     headed = tmp_path_factory.mktemp("headed")
     library = load_library(REPO / "config" / "parts")
@@ -782,7 +775,7 @@ def test_synth_parts_per_scene_range(tmp_path: Path) -> None:
 def test_resuming_with_other_settings_is_refused(tiny_set: Path, tmp_path: Path) -> None:
     """A folder resumed or extended with other settings would mix two distributions under one
     manifest: refused, naming what differs; the same settings resume (nothing re-rendered)."""
-    from sim_backend.synth_density import generate
+    from cell.app.synth.run import generate
 
     folder = tmp_path / "copy"
     shutil.copytree(tiny_set, folder)
@@ -805,7 +798,8 @@ def test_resuming_with_other_settings_is_refused(tiny_set: Path, tmp_path: Path)
 def test_frozen_piles_stand_taller_and_leave_settled_scenes_as_they_were(tmp_path: Path) -> None:
     """`--frozen-fraction`: the chosen scenes keep the cell bin's heavy damping, so washers freeze
     leaning and on edge (a taller pile); the other scenes render exactly as without the option."""
-    from sim_backend.synth_density import SynthSettings, generate
+    from cell.app.synth.run import generate
+    from cell.app.synth.scenes import SynthSettings
 
     library = load_library(REPO / "config" / "parts")
     base = SynthSettings(parts=("m6_washer",), random_fraction=0.0, count_range=(40, 40), settle_s=0.5)

@@ -8,9 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
+from cell.app.benchmarks import tray_setup_from_config
 from cell.base.config import SafetyLimits
 from cell.base.yaml_files import read_yaml
-from perception.grasps import best_feasible, detect_grasps, tray_setup_from_config
+from perception.grasps import best_feasible, detect_grasps
 from perception.part_types import synthetic_tray_frame
 from perception.segmentation import segment
 
@@ -276,10 +277,11 @@ def test_pose_from_xyz_yaw_closed_form_matches_the_generic_rotation() -> None:
 
 
 def test_frame_obstacle_map_crops_equal_the_per_instance_crops(setup) -> None:
-    from perception.grasps import GraspParams, _obstacle_crop, _ObstacleMap, _scatter
+    from cell.app.benchmarks import scatter_parts
+    from perception.grasps import GraspParams, _obstacle_crop, _ObstacleMap
 
     view, library, _, _ = setup
-    frame, _ = synthetic_tray_frame(view, _scatter(view, library, 20, 3))
+    frame, _ = synthetic_tray_frame(view, scatter_parts(view, library, 20, 3))
     seg = segment(frame, view, library)
     params = GraspParams()
     obstacles = _ObstacleMap.build(seg, params)

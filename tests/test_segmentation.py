@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
+from cell.app.benchmarks import tray_setup_from_config
 from cell.base.hal import RGBDFrame
-from perception.grasps import tray_setup_from_config
 from perception.part_types import PartClassifier, synthetic_tray_frame
 from perception.segmentation import segment
 
@@ -122,13 +122,15 @@ def test_an_occluded_pin_is_typed_from_its_width_and_height(setup) -> None:
 def test_occlusion_of_all_instances_at_once_equals_the_per_instance_test(setup) -> None:
     from scipy import ndimage
 
-    from perception.grasps import _scatter
+    from cell.app.benchmarks import scatter_parts
     from perception.segmentation import _occluded, _occluded_all
 
     view, library, _, _ = setup
     rng = np.random.default_rng(1)
     # Parts scattered densely enough to touch and overlap.
-    placements = [(p[0], p[1] + rng.normal(0, 0.004), p[2], p[3]) for p in _scatter(view, library, 40, 2)]
+    placements = [
+        (p[0], p[1] + rng.normal(0, 0.004), p[2], p[3]) for p in scatter_parts(view, library, 40, 2)
+    ]
     frame, _ = synthetic_tray_frame(view, placements)
     seg = segment(frame, view, library)
     x0, y0, x1, y1 = seg.roi_px

@@ -12,24 +12,24 @@ from hypothesis import strategies as st
 
 from cell.base.config import Container, GripperConfig
 from cell.base.yaml_files import read_yaml
-from perception.singulation import (
+from perception.part_clusters import cluster_parts
+from perception.push_geometry import (
     AVOID_ANGLE_RAD,
-    METHODS,
-    MIN_WALL_MARGIN_M,
     GripperGeom,
-    PushHistory,
     PushPlan,
     SingulationError,
-    algorithm1,
     check_push,
-    cluster_parts,
     default_margin_m,
     footprint_corners,
+)
+from perception.push_planners import plan_baseline, plan_breakoff, plan_outsweep
+from perception.singulation import (
+    METHODS,
+    MIN_WALL_MARGIN_M,
+    PushHistory,
+    algorithm1,
     layout_progress,
     plan,
-    plan_baseline,
-    plan_breakoff,
-    plan_outsweep,
 )
 
 ROOT = Path(__file__).resolve().parents[1]

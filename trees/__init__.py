@@ -1,1 +1,3 @@
-"""py_trees behaviours (leaves) and the tree builders (two-stage, one-stage)."""
+"""The behaviour tree: the leaves by stage (`trees.behaviours`), the recovery leaves, the
+decorators on the cell's clock, the blackboard keys and the builders of the two-stage and
+one-stage trees."""

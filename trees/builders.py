@@ -1,6 +1,6 @@
 """Tree builders: the two-stage cycle of the paper and the traditional one-stage baseline.
 
-Both read like the cycle they run (see DESIGN.md):
+Both read like the cycle they run:
 
     two-stage: rough stage (sense bin → estimate → rough grab → place on tray → look), retried
                at the next candidate when a grab brought nothing; fine stage (pick one with a
@@ -31,9 +31,10 @@ from trees.decorators import RepeatUntil, SimTimeout
 STRATEGIES = ("two-stage", "one-stage")
 
 
-def _reader(name: str) -> py_trees.blackboard.Client:
+def _reader(name: str, *read: str) -> py_trees.blackboard.Client:
+    """The client the decorators' `done()` conditions read their keys through."""
     client = py_trees.blackboard.Client(name=name)
-    for key in (keys.PLACED_COUNT, keys.TRAY_COUNT):
+    for key in read:
         client.register_key(key=key, access=py_trees.common.Access.READ)
     return client
 
@@ -74,26 +75,10 @@ def reflow_overflow(tray_empty: Callable[[], bool]) -> Behaviour:
     return Sequence(name="ReflowOverflow", memory=True, children=[sweep, recovery.Overflowed("Overflowed")])
 
 
-def two_stage_tree(
-    *,
-    target_count: int,
-    max_rough_grabs: int,
-    max_fine_iterations: int,
-    cycle_timeout_s: float,
-    keep_tray_leftovers: bool = False,
-) -> Behaviour:
-    """The paper's cycle. With `keep_tray_leftovers` a cycle first looks at the manipulation
-    tray and, when parts are left there from the previous cycle, goes straight to the fine stage;
-    the leftovers are reflowed only when the fine stage gives a tray load up, not after a pick."""
-    bb = _reader("two-stage conditions")
-
-    def placed() -> bool:
-        return int(bb.get(keys.PLACED_COUNT)) >= target_count
-
-    def tray_empty() -> bool:
-        return int(bb.get(keys.TRAY_COUNT)) == 0
-
-    rough_stage = py_trees.decorators.Retry(
+def rough_stage(max_rough_grabs: int, tray_empty: Callable[[], bool]) -> Behaviour:
+    """Sense the bin, estimate (or have the operator refill it), grab, spread the grab on the tray
+    and look at it; retried at the next candidate when a grab brought nothing."""
+    return py_trees.decorators.Retry(
         name="RoughStage",
         num_failures=max_rough_grabs,
         child=Sequence(
@@ -122,6 +107,11 @@ def two_stage_tree(
             ],
         ),
     )
+
+
+def fine_stage(max_fine_iterations: int, placed: Callable[[], bool]) -> Behaviour:
+    """Pick one part with a collision-free grasp, else choose a push and push; look again; until
+    the target is placed, the tray is empty or the singulation budget is spent (all SUCCESS)."""
     pick = Sequence(
         name="Pick",
         memory=True,
@@ -147,15 +137,38 @@ def two_stage_tree(
             b.VerifyPlaced("VerifyPlaced"),
         ],
     )
-    fine_stage = py_trees.decorators.FailureIsSuccess(
+    return py_trees.decorators.FailureIsSuccess(
         name="FineStageEnds",
         child=RepeatUntil(
             name="FineStage", child=fine_iteration, done=placed, max_iterations=max_fine_iterations
         ),
     )
+
+
+def two_stage_tree(
+    *,
+    target_count: int,
+    max_rough_grabs: int,
+    max_fine_iterations: int,
+    cycle_timeout_s: float,
+    keep_tray_leftovers: bool = False,
+) -> Behaviour:
+    """The paper's cycle. With `keep_tray_leftovers` a cycle first looks at the manipulation
+    tray and, when parts are left there from the previous cycle, goes straight to the fine stage;
+    the leftovers are reflowed only when the fine stage gives a tray load up, not after a pick."""
+    bb = _reader("two-stage conditions", keys.PLACED_COUNT, keys.TRAY_COUNT)
+
+    def placed() -> bool:
+        return int(bb.get(keys.PLACED_COUNT)) >= target_count
+
+    def tray_empty() -> bool:
+        return int(bb.get(keys.TRAY_COUNT)) == 0
+
+    rough = rough_stage(max_rough_grabs, tray_empty)
+    fine = fine_stage(max_fine_iterations, placed)
     # One pass: a part a sweep missed is found by the next look at the tray (every tray load is
     # looked at after PlaceOnTray), so a look to confirm the tray is empty would only cost time
-    # (~0.9 s: the arm leaves the camera's view and comes back).
+    # (the arm leaves the camera's view and comes back).
     reflow = Sequence(
         name="ReflowPass",
         memory=True,
@@ -171,7 +184,7 @@ def two_stage_tree(
                 b.TrayHasParts("Leftovers?"),
             ],
         )
-        rough_stage = Selector(name="LeftoversOrRough", memory=True, children=[leftovers, rough_stage])
+        rough = Selector(name="LeftoversOrRough", memory=True, children=[leftovers, rough])
         reflow = Selector(
             name="ReflowUnlessPlaced",
             memory=True,
@@ -180,7 +193,7 @@ def two_stage_tree(
                 reflow,
             ],
         )
-    attempt = Sequence(name="Attempt", memory=True, children=[rough_stage, fine_stage, reflow])
+    attempt = Sequence(name="Attempt", memory=True, children=[rough, fine, reflow])
     cycle = SimTimeout(
         name="CycleTimeout",
         duration_s=cycle_timeout_s,
@@ -190,7 +203,7 @@ def two_stage_tree(
 
 
 def one_stage_tree(*, target_count: int, max_attempts: int, cycle_timeout_s: float) -> Behaviour:
-    bb = _reader("one-stage conditions")
+    bb = _reader("one-stage conditions", keys.PLACED_COUNT)
 
     def placed() -> bool:
         return int(bb.get(keys.PLACED_COUNT)) >= target_count

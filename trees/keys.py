@@ -1,5 +1,6 @@
-"""Every blackboard key the trees use, in one place. All live under the `/cycle` namespace and
-are cleared at the start of each cycle."""
+"""Every blackboard key the trees use, in one place. All live under the `/cycle` namespace; the
+run loop resets those in `INITIAL` at the start of each cycle, the others keep the last value a
+leaf wrote until a leaf writes them again."""
 
 NAMESPACE = "/cycle"
 

@@ -114,6 +114,7 @@ class OperatorRefillsBin(py_trees.behaviour.Behaviour):
     def __init__(self, name: str = "OperatorRefillsBin") -> None:
         super().__init__(name=name)
         self.bb = self.attach_blackboard_client(name=name)
+        # All read and written: it clears the empty-bin reason and the reply once answered.
         for key in (keys.GAVE_UP, keys.OPERATOR_REQUEST, keys.OPERATOR_REPLY, keys.SAFE_STOP, keys.STAGE):
             self.bb.register_key(key=key, access=Access.WRITE)
 
@@ -149,8 +150,7 @@ class TrayFits(py_trees.behaviour.Behaviour):
         super().__init__(name=name)
         self.max_parts = max_parts
         self.bb = self.attach_blackboard_client(name=name)
-        for key in (keys.TRAY_COUNT, keys.GAVE_UP):
-            self.bb.register_key(key=key, access=Access.WRITE)
+        self.bb.register_key(key=keys.TRAY_COUNT, access=Access.READ)
 
     def update(self) -> Status:
         n = int(self.bb.get(keys.TRAY_COUNT))

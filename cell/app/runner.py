@@ -229,6 +229,7 @@ class CellRun:
             cycle_timeout_s=options.cycle_timeout_s,
         )
         self.tree = py_trees.trees.BehaviourTree(self.root)
+        # The run loop owns the cycle: it resets every key, answers the operator and reads the outcome.
         self.blackboard = py_trees.blackboard.Client(name="runner")
         for key in keys.ALL:
             self.blackboard.register_key(key=key, access=py_trees.common.Access.WRITE)
@@ -361,6 +362,7 @@ class CellRun:
         self.on_operator = on_operator
         records = list(self.previous)
         self.cell.connect()
+        self.cell.activate()
         try:
             self.tree.setup(ctx=self.ctx)
             for cycle in range(len(self.previous), self.options.cycles):

@@ -1,8 +1,8 @@
 """Pool workers that end with the process that started them.
 
 A `ProcessPoolExecutor` cleans up its workers when its parent exits normally; a parent killed with
-SIGKILL (or by the out-of-memory killer) never runs that cleanup, and each orphaned worker went
-on with its trial or scene and kept a core busy. `exit_with_parent` is called from the pools'
+SIGKILL (or by the out-of-memory killer) never runs that cleanup, and each orphaned worker would
+go on with its trial or scene and keep a core busy. `exit_with_parent` is called from the pools'
 initializers.
 """
 

@@ -254,8 +254,8 @@ class TaskConfig(_Model):
     density_half_turn: bool = Field(
         default=False,
         description="the density U-Net averages each bin frame's prediction with that of the frame"
-        " turned by 180°: unseen-type count error 6.3 -> 5.9 %, but rough grabs in the sim came up"
-        " empty 7.25 % of the time against 4.25 %, and twice the network time; off as shipped"
+        " turned by 180°: it counts unseen part types a little better but costs twice the network"
+        " time, and its rough grabs came up empty more often in the sim; off as shipped"
         " (docs/density.md, Half-turn averaging)",
     )
     keep_tray_leftovers: bool = Field(

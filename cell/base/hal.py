@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import enum
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -92,28 +92,86 @@ class ArmMode(enum.Enum):
 
 @dataclass(frozen=True)
 class ArmStatus:
+    """What an arm reports about itself; never raises to be read.
+
+    Attributes:
+        mode: what the arm does now.
+        connected: the link is open and live.
+        protective_stop: the controller holds a protective stop (`cell recover` clears it).
+        fault: why the arm cannot move, or "".
+        active: control is taken (`activate()`): only then does the arm accept motion.
+        robot_mode: the controller's robot mode as RTDE reports it (UR: 7 = running), or None.
+        safety_mode: the controller's safety mode (UR: 1 normal, 3 protective stop), or None.
+        program_running: a program (ours or another) runs on the controller, or None if unknown.
+        software_version: the controller's software version, or "".
+        serial: the controller's serial number, or "".
+        blocked: the last move was stopped by contact before its end (simulated arm).
+    """
+
     mode: ArmMode
     connected: bool
     protective_stop: bool = False
     fault: str = ""
-    detail: dict[str, object] = field(default_factory=dict)
+    active: bool = False
+    robot_mode: int | None = None
+    safety_mode: int | None = None
+    program_running: bool | None = None
+    software_version: str = ""
+    serial: str = ""
+    blocked: bool = False
 
 
 @dataclass(frozen=True)
 class RegulatorStatus:
+    """What a pressure regulator reports about itself; never raises to be read.
+
+    Attributes:
+        connected: the link is open and the device answers.
+        setpoint_kpa: the last setpoint this cell sent (kPa gauge).
+        pressure_kpa: the measured pressure (kPa gauge; NaN when it could not be read).
+        fault: the device's fault or the link's error, or "".
+        active: control is taken (`activate()`): only then are setpoints sent.
+        register_map: the name of the register map the driver speaks, or "".
+        endpoint: where the device is (host:port, serial port@baud), or "".
+        status_word / warning_word / error_word: the raw 16-bit words, where the map has them.
+        busy / target_reached: bits of the status word, where the map names them.
+    """
+
     connected: bool
     setpoint_kpa: float
     pressure_kpa: float
     fault: str = ""
-    detail: dict[str, object] = field(default_factory=dict)
+    active: bool = False
+    register_map: str = ""
+    endpoint: str = ""
+    status_word: int | None = None
+    warning_word: int | None = None
+    error_word: int | None = None
+    busy: bool | None = None
+    target_reached: bool | None = None
 
 
 @dataclass(frozen=True)
 class CameraStatus:
+    """What a camera reports about itself; never raises to be read.
+
+    Attributes:
+        connected: streaming.
+        frames: frames captured through `capture()` since connect.
+        fault: the last capture's error, or "".
+        model / serial / firmware: as the device reports them, or "".
+        depth_scale_m: metres per raw depth unit, or None before connect / for a rendered camera.
+        frames_dropped: gaps in the device's frame numbers between captures since connect.
+    """
+
     connected: bool
     frames: int
     fault: str = ""
-    detail: dict[str, object] = field(default_factory=dict)
+    model: str = ""
+    serial: str = ""
+    firmware: str = ""
+    depth_scale_m: float | None = None
+    frames_dropped: int = 0
 
 
 @runtime_checkable

@@ -1,9 +1,11 @@
 """`cell check`: connect to every configured device, one at a time, and take one live reading.
 
-Each device is built through the factory on its own (so one broken device never hides the
-others), connected, read, and closed again. It works with whatever backend the factory builds:
-real drivers report their firmware / software version through an optional `version()`; sim
-devices simply say which class they are.
+Each device is built through the registry on its own (so one broken device never hides the
+others), connected, read, and closed again. The check only connects and never calls
+`activate()`: a device is read, never moved, actuated or stopped (a UR arm gets RTDE receive
+and the dashboard, never RTDE control, so a program running on it keeps running). It works
+with whatever backend the registry builds: real drivers report their firmware / software
+version through an optional `version()`; sim devices simply say which class they are.
 """
 
 from __future__ import annotations
@@ -64,6 +66,7 @@ def _version(device: Any) -> str:
 
 
 def check_device(name: str, loaded: LoadedConfig, ctx: DeviceContext) -> DeviceCheck:
+    """Build, connect (never activate), read and close `devices.<name>`; never raises."""
     backend = getattr(loaded.config.devices, name).backend
     # A bug in one backend (not only a CellError) must not hide the state of the others.
     try:

@@ -72,6 +72,8 @@ class Cell:
                 dev.close()
             except CellError as exc:
                 errors.append(str(exc))
+        if self.sim is not None:
+            self.sim.close()
         if errors:
             raise CellError("closing the cell: " + "; ".join(errors))
 

@@ -19,8 +19,8 @@ from cell.base.errors import CellError, DeviceTimeoutError
 from cell.base.geometry import pose_from_xyz_yaw
 from cell.base.hal import Pose
 from cell.runtime.factory import Cell
+from perception.push_geometry import PushPlan
 from perception.rough import RoughGrasp
-from perception.singulation import PushPlan
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,16 @@ joints are a "Cartesian robot" (q == TCP pose), so moveJ and moveL stay consiste
 
 Why a subprocess: ur_rtde's constructors hold the GIL, so a fake in the test process deadlocks.
 
+Programs: besides ur_rtde's control script the controller runs one program at a time, as a
+real one does. The dashboard's `load NAME` and `play` start a program (say, the operator's
+PolyScope program); uploading a script on the script port (what ur_rtde's control interface
+does when it connects) or the dashboard's `stop` stops it; `programState` tells which runs.
+Every program that was stopped is logged (`stopped program NAME by REASON`), and the dashboard
+command `fake stopped programs` lists them, so a test can prove that a program was, or was not,
+interrupted.
+
 Test hooks (not UR commands): the dashboard command `fake protective stop` or SIGUSR1 triggers
-a protective stop, as a collision would.
+a protective stop, as a collision would; `fake stopped programs` answers the stop log.
 
 Run by hand: `python tests/drivers/fake_ur_controller.py` (ports are fixed by ur_rtde).
 """
@@ -149,7 +157,10 @@ class Controller:
     t0_s: float = field(default_factory=time.monotonic)
     pose: list[float] = field(default_factory=lambda: [0.45, -0.035, 0.25, math.pi, 0.0, 0.0])
     motion: Motion | None = None
-    program_running: bool = False
+    program_running: bool = False  # ur_rtde's control script
+    loaded_program: str = ""
+    user_program_running: bool = False  # `loaded_program`, started with the dashboard's `play`
+    stopped_programs: list[str] = field(default_factory=list)
     protective_stop: bool = False
     regs_in: dict[str, object] = field(default_factory=dict)
     out_int: dict[int, int] = field(default_factory=lambda: {0: 0, 1: 0, 2: 0})
@@ -158,6 +169,41 @@ class Controller:
 
     def now_s(self) -> float:
         return time.monotonic() - self.t0_s
+
+    @property
+    def any_program_running(self) -> bool:
+        return self.program_running or self.user_program_running
+
+    # --- programs ---------------------------------------------------------------------------
+    def play(self) -> str:
+        if not self.loaded_program:
+            return "Failed to execute: play"
+        if self.protective_stop:
+            return "Failed to execute: play"
+        self.stop_programs("play")
+        self.user_program_running = True
+        log.info("playing program %s", self.loaded_program)
+        return "Starting program"
+
+    def stop_programs(self, reason: str) -> None:
+        """Stop whatever program runs, as the controller does before it runs another one."""
+        self._finish_motion()
+        if self.user_program_running:
+            self.user_program_running = False
+            self.stopped_programs.append(self.loaded_program)
+            log.info("stopped program %s by %s", self.loaded_program, reason)
+        if self.program_running:
+            self.program_running = False
+            self.out_int[0] = 0
+            self.stopped_programs.append("rtde_control")
+            log.info("stopped program rtde_control by %s", reason)
+
+    def program_state(self) -> str:
+        if self.program_running:
+            return "PLAYING rtde_control"
+        if self.user_program_running:
+            return f"PLAYING {self.loaded_program}"
+        return f"STOPPED {self.loaded_program or '<unnamed>'}"
 
     # --- what the RTDE outputs report -------------------------------------------------------
     def value(self, name: str) -> object:
@@ -171,9 +217,9 @@ class Controller:
         if name == "safety_mode":
             return SAFETY_PROTECTIVE_STOP if self.protective_stop else SAFETY_NORMAL
         if name == "runtime_state":
-            return RUNTIME_PLAYING if self.program_running else RUNTIME_STOPPED
+            return RUNTIME_PLAYING if self.any_program_running else RUNTIME_STOPPED
         if name == "robot_status_bits":
-            return 1 | (2 if self.program_running else 0)  # power on | program running
+            return 1 | (2 if self.any_program_running else 0)  # power on | program running
         if name == "safety_status_bits":
             return PROTECTIVE_STOP_BIT if self.protective_stop else 1
         if name == "speed_scaling" or name == "target_speed_fraction":
@@ -265,6 +311,7 @@ class Controller:
         self.protective_stop = True
         # As on a real controller, the program does not survive a protective stop.
         self.program_running = False
+        self.user_program_running = False
         self.out_int[0] = 0
 
     def unlock_protective_stop(self) -> str:
@@ -277,7 +324,7 @@ class Controller:
         if self.protective_stop:
             log.warning("script ignored: protective stop")
             return
-        self._finish_motion()
+        self.stop_programs("a script upload")
         self.program_running = True
         self.out_int[0] = READY
 
@@ -414,9 +461,15 @@ def _serve_dashboard(ctl: Controller, conn: socket.socket) -> None:
                 elif low == "is in remote control":
                     reply("true")
                 elif low == "stop":
-                    ctl._finish_motion()
-                    ctl.program_running = False
+                    ctl.stop_programs("the dashboard's stop")
                     reply("Stopped")
+                elif low.startswith("load "):
+                    ctl.loaded_program = cmd[5:].strip()
+                    reply(f"Loading program: {ctl.loaded_program}")
+                elif low == "play":
+                    reply(ctl.play())
+                elif low == "running":
+                    reply(f"Program running: {str(ctl.any_program_running).lower()}")
                 elif low == "robotmode":
                     reply("Robotmode: RUNNING")
                 elif low == "safetystatus":
@@ -428,7 +481,9 @@ def _serve_dashboard(ctl: Controller, conn: socket.socket) -> None:
                 elif low == "close safety popup":
                     reply("closing safety popup")
                 elif low == "programstate":
-                    reply("PLAYING rtde_control" if ctl.program_running else "STOPPED <unnamed>")
+                    reply(ctl.program_state())
+                elif low == "fake stopped programs":
+                    reply(",".join(ctl.stopped_programs))
                 elif low == "fake protective stop":
                     ctl.trigger_protective_stop()
                     reply("fake: protective stop triggered")

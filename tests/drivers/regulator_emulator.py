@@ -32,7 +32,7 @@ from pymodbus.constants import ExcCodes
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
-from drivers.register_maps import BUILTIN_MAPS, FESTO_PGVA, RegisterMap
+from drivers.modbus_regulator.register_maps import BUILTIN_MAPS, FESTO_PGVA, RegisterMap
 
 log = logging.getLogger("regulator_emulator")
 

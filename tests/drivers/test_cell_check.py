@@ -16,6 +16,7 @@ from cell.app.cli import app
 from cell.base.errors import ConfigError
 from cell.runtime.config_loading import load_config
 from cell.runtime.device_check import check_devices
+from cell.runtime.factory import build_cell
 from tests.drivers.conftest import REPO, UR_PORTS, FakeUR, port_listening, wait_until
 from tests.drivers.regulator_emulator import EmulatorServer, RegulatorModel, free_tcp_port
 from tests.drivers.synthetic_realsense import record, step_scene
@@ -135,3 +136,32 @@ def test_recover_command_clears_a_protective_stop(
     assert "Protective stop releasing" in output
     assert fake_ur.dashboard("safetystatus") == "Safetystatus: NORMAL"
     assert check_devices(load_config(config), ["arm"])[0].ok
+
+
+@pytest.mark.serial
+def test_check_never_stops_a_running_program_and_run_takes_control(
+    tmp_path: Path, fake_ur: FakeUR, regulator: EmulatorServer, recordings: dict[str, Path]
+) -> None:
+    config = write_config(tmp_path, regulator.port, recordings)
+    assert fake_ur.dashboard("load pick_demo.urp") == "Loading program: pick_demo.urp"
+    assert fake_ur.dashboard("play") == "Starting program"
+    regulator.model.setpoint_kpa = 5.0  # left by whoever drives the regulator now
+    code, output = run_cli("check", "--config", str(config))
+    assert code == 0, output
+    assert fake_ur.dashboard("programState") == "PLAYING pick_demo.urp", "cell check stopped the program"
+    assert fake_ur.dashboard("fake stopped programs") == ""
+    assert regulator.model.writes == [] and regulator.model.setpoint_kpa == 5.0, "cell check wrote a setpoint"
+    # `cell run`'s path: connect, then activate, takes control (and stops the program, as on a UR).
+    cell = build_cell(load_config(config))
+    try:
+        cell.connect()
+        assert fake_ur.dashboard("programState") == "PLAYING pick_demo.urp", "connect alone took control"
+        assert not cell.arm.status().active
+        cell.activate()
+        assert fake_ur.dashboard("programState") == "PLAYING rtde_control"
+        assert fake_ur.dashboard("fake stopped programs") == "pick_demo.urp"
+        assert cell.arm.status().active and cell.regulator.status().active
+        assert regulator.model.writes == [0.0] and regulator.model.enabled
+    finally:
+        cell.close()
+    assert fake_ur.dashboard("programState").startswith("STOPPED")

@@ -14,8 +14,8 @@ from pydantic import ValidationError
 from cell.base.config import SafetyLimits
 from cell.base.errors import DeviceFaultError, DeviceNotConnectedError, DeviceTimeoutError, SafetyLimitError
 from cell.runtime.safety import SafeRegulator
-from drivers.modbus_regulator import ModbusRegulator
-from drivers.register_maps import FESTO_PGVA, GENERIC_DECI_KPA, Register, RegisterMap
+from drivers.modbus_regulator.register_maps import FESTO_PGVA, GENERIC_DECI_KPA, Register, RegisterMap
+from drivers.modbus_regulator.regulator import ModbusRegulator
 from tests.drivers.regulator_emulator import EmulatorServer, RegulatorModel, free_tcp_port
 
 
@@ -56,7 +56,8 @@ def test_setpoint_tracking(emulator: EmulatorServer) -> None:
     reg = ModbusRegulator("regulator", options_for(emulator))
     assert not emulator.model.enabled
     with reg:
-        assert emulator.model.enabled, "connect must switch the pump on (register 4120)"
+        reg.activate()
+        assert emulator.model.enabled, "activate must switch the pump on (register 4120)"
         reg.set_pressure(-30.0)
         assert emulator.model.setpoint_kpa == -30.0
         samples = []
@@ -70,7 +71,8 @@ def test_setpoint_tracking(emulator: EmulatorServer) -> None:
         status = reg.status()
         assert status.connected and status.fault == ""
         assert status.setpoint_kpa == -30.0
-        assert status.detail["target_reached"] is True and status.detail["busy"] is False
+        assert status.target_reached is True and status.busy is False
+        assert status.active and status.register_map == "festo_pgva" and status.status_word is not None
         reg.set_pressure(12.5)
         assert emulator.model.setpoint_kpa == pytest.approx(12.5, abs=0.05)  # 1 mbar resolution
         wait_pressure(reg, 12.5)
@@ -79,8 +81,32 @@ def test_setpoint_tracking(emulator: EmulatorServer) -> None:
     assert emulator.model.setpoint_kpa == 0.0 and not emulator.model.enabled
 
 
+def test_connect_only_reads_and_setpoints_need_activate(emulator: EmulatorServer) -> None:
+    emulator.model.setpoint_kpa = 7.0  # left by whoever had the regulator before
+    reg = ModbusRegulator("regulator", options_for(emulator))
+    with reg:
+        assert reg.is_connected and not reg.is_active
+        with pytest.raises(DeviceNotConnectedError, match=r"activate\(\)"):
+            reg.set_pressure(-10.0)
+        reg.vent()  # not the cell's to command yet: sends nothing
+        assert not reg.status().active
+        assert emulator.model.writes == [] and not emulator.model.enabled
+    assert not reg.is_connected
+    assert emulator.model.writes == [] and emulator.model.setpoint_kpa == 7.0, "close without control wrote"
+    with reg:
+        reg.activate()
+        assert emulator.model.enabled and emulator.model.writes == [0.0], "activate enables, then vents"
+        reg.set_pressure(-10.0)
+        reg.deactivate()
+        assert not emulator.model.enabled and emulator.model.writes[-1] == 0.0, "deactivate vents, disables"
+        assert reg.is_connected and isinstance(reg.pressure(), float), "the link stays open"
+        with pytest.raises(DeviceNotConnectedError, match=r"activate\(\)"):
+            reg.set_pressure(-10.0)
+
+
 def test_setpoints_are_clamped_to_the_safe_range_before_sending(emulator: EmulatorServer) -> None:
     with ModbusRegulator("regulator", options_for(emulator, min_pressure_kpa=-20.0)) as reg:
+        reg.activate()
         reg.set_pressure(-70.0)
         reg.set_pressure(80.0)
     assert emulator.model.writes[-3:-1] == [-20.0, 45.0]  # then the vent on close
@@ -108,6 +134,7 @@ def test_exception_responses_are_device_faults(emulator: EmulatorServer) -> None
     # A map that believes the device goes to -60 kPa: the device itself answers exception 3.
     too_wide = FESTO_PGVA.model_copy(update={"name": "too_wide", "device_min_kpa": -60.0})
     with ModbusRegulator("regulator", options_for(emulator, register_map=too_wide)) as reg:
+        reg.activate()
         with pytest.raises(DeviceFaultError, match="exception 3"):
             reg.set_pressure(-50.0)
         assert emulator.model.setpoint_kpa == 0.0
@@ -126,11 +153,12 @@ def test_an_error_word_is_reported_as_a_fault(emulator: EmulatorServer) -> None:
         emulator.model.error_word = 0x0010
         status = reg.status()
         assert status.connected and status.fault == "error word 0x0010"
-        assert status.detail["error"] == 0x0010
+        assert status.error_word == 0x0010 and status.warning_word == 0
 
 
 def test_a_device_that_stops_answering_times_out_and_comes_back(emulator: EmulatorServer) -> None:
     with ModbusRegulator("regulator", options_for(emulator, timeout_s=0.2, retries=1)) as reg:
+        reg.activate()
         reg.set_pressure(10.0)
         emulator.model.mute = True
         with pytest.raises(DeviceTimeoutError, match="no answer"):
@@ -178,6 +206,7 @@ def test_generic_map_with_scale_and_sign() -> None:
     model = RegulatorModel(regmap=GENERIC_DECI_KPA, tau_s=0.05)
     with EmulatorServer(model) as server:
         with ModbusRegulator("regulator", options_for(server, register_map=GENERIC_DECI_KPA)) as reg:
+            reg.activate()
             reg.set_pressure(-12.34)
             assert model.setpoint_kpa == pytest.approx(-12.3, abs=1e-9)
             assert wait_pressure(reg, -12.3, tol_kpa=0.1) == pytest.approx(-12.3, abs=0.1)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cell.base.errors import DeviceNotConnectedError, DeviceTimeoutError
-from drivers.realsense_camera import RealSenseCamera
+from drivers.realsense.camera import RealSenseCamera
 from tests.drivers.synthetic_realsense import DEPTH_UNITS_M, record, step_scene
 
 
@@ -70,8 +70,8 @@ def test_warmup_and_frame_timeout(tmp_path: Path) -> None:
         numbers = [cam.capture().frame_number, cam.capture().frame_number]
         # Frames are numbered from 0. While playback starts, the driver's rewind races the first
         # frameset (docs/hardware.md): the warm-up may lose frame 0 or drop one frameset from
-        # before the rewind, so after 4 warm-up frames the first capture is number 3 to 5; on a
-        # loaded machine 3 (one early) was seen. Without the warm-up it would be 0 or 1.
+        # before the rewind, so after 4 warm-up frames the first capture is number 2 to 5.
+        # Without the warm-up it would be 0 or 1.
         assert numbers[0] >= 2 and numbers[1] == numbers[0] + 1, "warm-up dropped, the rest in order"
         with pytest.raises(DeviceTimeoutError, match="no frame within"):
             for _ in range(10):
@@ -79,11 +79,15 @@ def test_warmup_and_frame_timeout(tmp_path: Path) -> None:
         assert numbers == sorted(set(numbers)), "frames come in order, none twice"
         assert cam.status().fault == "frame timeout"
         assert cam.status().frames == len(numbers)
+        gaps = sum(b - a - 1 for a, b in zip(numbers, numbers[1:], strict=False))
+        assert cam.status().frames_dropped == gaps, "gaps in the frame numbers are counted as drops"
 
 
 def test_serial_selection(recording: Path) -> None:
     with camera(recording, serial="SW0001") as cam:
-        assert cam.status().detail["serial"] == "SW0001"
+        status = cam.status()
+        assert status.serial == "SW0001" and status.firmware == "5.16.0.1"
+        assert status.depth_scale_m == pytest.approx(DEPTH_UNITS_M)
         assert "fw 5.16.0.1" in cam.version()
     with pytest.raises(DeviceNotConnectedError, match="RealSense WRONG not found"):
         camera(recording, serial="WRONG").connect()

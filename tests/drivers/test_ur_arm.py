@@ -22,7 +22,7 @@ from cell.base.errors import (
 )
 from cell.base.hal import ArmMode, Pose
 from cell.runtime.safety import SafeArm
-from drivers.ur_arm import URArm
+from drivers.ur.arm import URArm
 from tests.drivers.conftest import UR_PORTS, FakeUR, port_listening, wait_until
 
 pytestmark = pytest.mark.serial
@@ -33,6 +33,7 @@ HOME = Pose(0.45, -0.035, 0.25, np.pi, 0.0, 0.0)
 def arm(fake_ur: FakeUR) -> Iterator[URArm]:
     a = URArm("arm", URArm.Options(host="127.0.0.1", connect_timeout_s=5.0))
     a.connect()
+    a.activate()
     try:
         yield a
     finally:
@@ -44,6 +45,36 @@ def wait_still(arm: URArm, timeout_s: float = 20.0) -> None:
     while arm.is_moving():
         assert time.monotonic() < deadline, "move did not finish"
         time.sleep(0.01)
+
+
+def test_connect_only_reads_and_motion_needs_activate(fake_ur: FakeUR) -> None:
+    arm = URArm("arm", URArm.Options(host="127.0.0.1", connect_timeout_s=5.0))
+    with arm:
+        assert arm.is_connected and not arm.is_active
+        assert fake_ur.dashboard("programState") == "STOPPED <unnamed>", "connect started no script"
+        status = arm.status()
+        assert status.mode is ArmMode.IDLE and status.connected and not status.active
+        assert (status.robot_mode, status.safety_mode, status.program_running) == (7, 1, False)
+        assert "URSoftware 5.15" in status.software_version and status.serial == "20235500001"
+        assert np.allclose(arm.tcp_pose().as_list(), HOME.as_list(), atol=1e-6)
+        with pytest.raises(DeviceNotConnectedError, match=r"activate\(\)"):
+            arm.move_linear(HOME, 0.5, 1.0)
+        with pytest.raises(DeviceNotConnectedError, match=r"activate\(\)"):
+            arm.move_joint(HOME.as_list(), 0.5, 1.0)
+        assert not arm.is_moving()
+        arm.stop()  # nothing of the cell's to stop: sends nothing
+        arm.activate()
+        assert arm.is_active and arm.status().active and arm.status().program_running
+        assert fake_ur.dashboard("programState") == "PLAYING rtde_control"
+        arm.deactivate()
+        assert not arm.is_active and arm.is_connected
+        wait_until(
+            lambda: fake_ur.dashboard("programState") != "PLAYING rtde_control", 5.0, "the script to stop"
+        )
+        with pytest.raises(DeviceNotConnectedError, match=r"activate\(\)"):
+            arm.move_linear(HOME, 0.5, 1.0)
+        assert arm.status().mode is ArmMode.IDLE, "receive stays open after deactivate"
+    assert not arm.is_connected and arm.status().mode is ArmMode.DISCONNECTED
 
 
 def test_move_linear_ends_at_target(arm: URArm) -> None:
@@ -90,6 +121,7 @@ def test_protective_stop_mid_move_is_the_project_error(arm: URArm, fake_ur: Fake
             time.sleep(0.01)
     status = arm.status()
     assert status.mode is ArmMode.PROTECTIVE_STOP and status.protective_stop
+    assert status.safety_mode == 3 and status.program_running is False
     stopped_at = arm.tcp_pose().x
     assert 0.46 <= stopped_at < 0.64
     with pytest.raises(ProtectiveStopError):

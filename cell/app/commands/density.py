@@ -1,11 +1,10 @@
-"""`cell synth density`, `cell train density`, `cell calibrate density`, `cell eval density`: the rough
-stage's density model."""
+"""`cell synth density`, `cell train density`, `cell calibrate density`, `cell eval density`,
+`cell eval density-grabs` and `cell eval density-piles`: the rough stage's density model."""
 
 from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -79,7 +78,10 @@ def synth_density(
     ),
 ) -> None:
     """Render randomised bin scenes (RGB, depth, dots, GT density, manifest) for density training."""
-    from sim_backend.synth_density import RANDOM_FAMILIES, NominalCell, SynthSettings, generate
+    from cell.app.synth.run import generate
+    from cell.app.synth.scenes import SynthSettings
+    from sim_backend.pile_scene import NominalCell
+    from sim_backend.random_shapes import RANDOM_FAMILIES
 
     loaded, library = _library(config)
     names = tuple(p.strip() for p in parts.split(",") if p.strip()) or tuple(
@@ -204,7 +206,8 @@ def train_density(
     import torch
 
     from perception.density import TARGET_PART_PX
-    from perception.train_density import COUNT_WEIGHT, MAX_ZOOM, TrainSettings, train
+    from perception.density_data import MAX_ZOOM
+    from perception.train_density import COUNT_WEIGHT, TrainSettings, train
 
     if device not in ("cpu", "cuda"):
         raise ConfigError(f"--device: '{device}'; allowed: cpu, cuda")
@@ -255,7 +258,7 @@ def train_density(
 
 
 def _parse_widths(text: str) -> tuple[int, ...]:
-    from perception.density import check_widths
+    from perception.density_net import check_widths
 
     try:
         return check_widths(text.split(","))
@@ -284,8 +287,9 @@ def eval_density(
     """Table I: per part type density MSE, count MAE and relative count error on held-out scenes."""
     import torch
 
-    from perception.density import bench_density_ms, load_checkpoint
-    from perception.train_density import evaluate
+    from cell.app.benchmarks import bench_density_ms
+    from perception.density_checkpoint import load_checkpoint
+    from perception.density_eval import evaluate
 
     torch.set_num_threads(threads)
     dm = load_checkpoint(model, half_turn_average=half_turn)
@@ -349,8 +353,8 @@ def calibrate_density(
     per part*) and store it in the checkpoint; the network's weights are not changed."""
     import torch
 
-    from perception.density import load_checkpoint, write_part_calibrations
-    from perception.train_density import calibrate
+    from perception.density_calibration import calibrate
+    from perception.density_checkpoint import load_checkpoint, write_part_calibrations
 
     noise_m = depth_noise_m or [0.0]
     if bad := [v for v in noise_m if not 0.0 <= v <= 0.01]:
@@ -372,151 +376,6 @@ def calibrate_density(
     console.print(f"written: {target}")
 
 
-def run_rough_grabs(
-    config_path: Path,
-    model_path: Path,
-    *,
-    part: str,
-    count: int,
-    piles: int,
-    per_pile: int,
-    seed: int,
-    rough: str = "density",
-    half_turn: bool | None = None,
-    on_grab: Callable[[dict], None] | None = None,
-) -> dict:
-    """Rough grabs in the sim cell at the rough estimator's candidates; parts held counted from truth.
-
-    `rough`: "density" (the U-Net checkpoint `model_path`) or "depth" (the heuristic, for comparison).
-    `half_turn`: the U-Net's half-turn averaging on or off; None: the config's `task.density_half_turn`.
-
-    Each pile is a fresh settled bin (`reset_bin`); its top `per_pile` candidates are each grabbed
-    from the same saved state, so a pile's grabs are independent.
-    """
-    import time
-
-    import numpy as np
-
-    from cell.app.runner import make_rough_estimator
-    from cell.base.errors import CellError, DeviceError, SafetyLimitError
-    from cell.base.geometry import yaw_of_pose
-    from cell.base.hal import Pose
-    from cell.runtime.factory import build_cell
-    from cell.runtime.motions import MotionRunner, RunState, Speeds, rough_grab_steps, transfer_to
-    from perception.rough_density import DensityRoughEstimator
-    from perception.views import view_of
-
-    wall0 = time.perf_counter()
-    loaded = load_config(config_path)
-    cfg = loaded.config
-    cell = build_cell(loaded, seed=seed, bin_part=part, bin_count=count)
-    if cell.sim is None:
-        raise CellError(f"{config_path}: rough grabs need the sim backend for every device")
-    world = cell.sim.world
-    est = (
-        DensityRoughEstimator.from_checkpoint(
-            model_path,
-            finger_thickness_m=cfg.gripper.finger_thickness_m,
-            finger_width_m=cfg.gripper.finger_width_m,
-            body_footprint_m=cfg.gripper.body_footprint_m,
-            half_turn_average=cfg.task.density_half_turn if half_turn is None else half_turn,
-        )
-        if rough == "density"
-        else make_rough_estimator(cell, rough)
-    )
-    spec = cell.library[part]
-    cam = cfg.cameras["bin_camera"]
-    view = view_of(cam.intrinsics.to_intrinsics(), cam.t_base_cam, cfg.geometry.bin)
-    g = cell.gripper
-    grabs: list[dict] = []
-    cell.connect()
-    try:
-        speeds = Speeds.from_cell(cell, 1.0)
-        clear = Pose.from_list(cam.clear_pose_in_base or cfg.geometry.home_pose)
-        for pile in range(piles):
-            # Out of the camera's view first, as the tree's SenseBin does: the last grab left the
-            # gripper over the bin (frames with it in view had hidden the pile, and the run ended
-            # early with "no candidates").
-            for attempt in range(3):
-                clearing = MotionRunner(cell, transfer_to(cell, clear.x, clear.y, yaw_of_pose(clear), speeds))
-                try:
-                    clearing.start()
-                    while clearing.poll() is RunState.RUNNING:
-                        cell.clock.advance(cfg.sim.tick_s)
-                    break
-                except (DeviceError, SafetyLimitError) as exc:
-                    # Leaving the pile after a stopped grab can stop again: unlock and try again.
-                    log.warning("clearing the view, try %d: %s", attempt + 1, exc)
-                    cell.arm.inner.unlock_protective_stop()  # type: ignore[attr-defined]
-            world.reset_bin(part, count, seed + pile)
-            base = world.save_state()
-            frame = cell.cameras["bin_camera"].capture()
-            cands = est.propose(
-                frame,
-                view,
-                part_size_m=spec.size_m,
-                open_aperture_m=g.max_aperture_m,
-                max_candidates=per_pile,
-                part_extents_m=spec.extents_m,
-                part_name=part,
-            )
-            last = getattr(est, "last_result", None)
-            predicted = last.count if last is not None else float("nan")
-            for rank, cand in enumerate(cands):
-                world.restore_state(base)
-                steps = rough_grab_steps(cell, cand, part_size_m=spec.size_m, speeds=speeds)
-                runner = MotionRunner(cell, steps, name="rough grab")
-                runner.start()
-                t0 = cell.clock.now_s()
-                stopped = ""
-                try:
-                    while runner.poll() is RunState.RUNNING:
-                        if cell.clock.now_s() - t0 > 30.0:
-                            runner.cancel()
-                            stopped = "timeout"
-                            break
-                        cell.clock.advance(cfg.sim.tick_s)
-                    cell.clock.advance(0.3)
-                except (DeviceError, SafetyLimitError) as exc:
-                    # The fingers met the pile too hard (protective stop): a failed grab. Unlock as
-                    # an operator would and go on with the next candidate.
-                    stopped = str(exc)
-                    cell.arm.inner.unlock_protective_stop()  # type: ignore[attr-defined]
-                    runner.cancel()
-                rec = {
-                    "protective_stop": stopped,
-                    "pile": pile,
-                    "rank": rank,
-                    "held": world.count_in("gripper"),
-                    "expected": cand.expected_count,
-                    "tip_z_m": cand.tip_z_m,
-                    "bin_count_pred": predicted,
-                }
-                grabs.append(rec)
-                if on_grab is not None:
-                    on_grab(rec)
-    finally:
-        cell.close()
-    held = np.array([r["held"] for r in grabs], float)
-    first = np.array([r["held"] for r in grabs if r["rank"] == 0], float)
-    return {
-        "rough": rough,
-        "half_turn_average": est.model.half_turn_average if isinstance(est, DensityRoughEstimator) else None,
-        "part": part,
-        "bin_count": count,
-        "piles": piles,
-        "grabs": len(grabs),
-        "mean_held": float(held.mean()) if len(held) else 0.0,
-        "empty_fraction": float((held == 0).mean()) if len(held) else 0.0,
-        "mean_held_best_candidate": float(first.mean()) if len(first) else 0.0,
-        "histogram": {int(k): int((held == k).sum()) for k in np.unique(held)},
-        "mean_expected": float(np.mean([r["expected"] for r in grabs])) if grabs else 0.0,
-        "protective_stops": sum(1 for r in grabs if r["protective_stop"]),
-        "wall_s": time.perf_counter() - wall0,
-        "records": grabs,
-    }
-
-
 @eval_app.command("density-grabs")
 def eval_density_grabs(
     model: Annotated[Path, typer.Option(help="checkpoint from `cell train density`")] = DEFAULT_MODEL,
@@ -536,6 +395,8 @@ def eval_density_grabs(
     as_json: Annotated[bool, typer.Option("--json", help="print the figures as JSON on stdout")] = False,
 ) -> None:
     """Rough grabs in the sim cell at the rough estimator's candidates: distribution of parts held."""
+    from cell.app.experiments.density_grabs import run_rough_grabs
+
     if rough not in ("density", "depth"):
         raise ConfigError(f"--rough: '{rough}'; allowed: density, depth")
     with _progress() as bar:
@@ -558,4 +419,42 @@ def eval_density_grabs(
     console.print(
         f"{result['grabs']} grabs: mean held {result['mean_held']:.2f},"
         f" empty {100 * result['empty_fraction']:.0f} %, histogram {result['histogram']}"
+    )
+
+
+@eval_app.command("density-piles")
+def eval_density_piles(
+    part: Annotated[str, typer.Option(help="part type in the bin")] = "m5_nut",
+    count: Annotated[int, typer.Option(min=1, help="parts in the bin")] = 150,
+    piles: Annotated[int, typer.Option(min=1, help="fresh piles (pile i seeded seed + i)")] = 5,
+    seed: Annotated[int, typer.Option()] = 0,
+    model: Annotated[Path, typer.Option(help="checkpoint from `cell train density`")] = DEFAULT_MODEL,
+    config: Annotated[Path, typer.Option(help="sim cell config")] = Path("config/sim.yaml"),
+    as_json: Annotated[
+        bool, typer.Option("--json", help="print the rows and errors as JSON on stdout")
+    ] = False,
+) -> None:
+    """The model's count on the sim cell's own bin piles against the ground truth, with and without
+    the part's count calibration."""
+    from cell.app.experiments.pile_counts import count_piles
+
+    with _progress() as bar:
+        task = bar.add_task("bin piles", total=piles)
+        result = count_piles(
+            config,
+            model,
+            part=part,
+            count=count,
+            piles=piles,
+            seed=seed,
+            on_pile=lambda r: bar.advance(task, 1),
+        )
+    if as_json:
+        typer.echo(json.dumps(result, indent=1))
+        return
+    for row in result["rows"]:
+        console.print(json.dumps(row), soft_wrap=True)
+    console.print(
+        f"{part} ×{count}, {piles} piles: network alone {100 * result['network_error']:.1f} %,"
+        f" calibrated {100 * result['calibrated_error']:.1f} %"
     )

@@ -18,7 +18,9 @@ ConfigOpt = Annotated[Path, typer.Option("--config", "-c", help="cell config YAM
 
 @app.command("check")
 def check(config: ConfigOpt) -> None:
-    """Connect to every configured device, print what it is and one live reading."""
+    """Connect to every configured device, print what it is and one live reading.
+
+    It only connects (never `activate()`): nothing is moved, actuated or stopped."""
     from cell.runtime.device_check import check_devices
 
     loaded = load_config(config)
@@ -44,7 +46,10 @@ def recover(
     config: ConfigOpt,
     yes: Annotated[bool, typer.Option("--yes", "-y", help="do not ask for confirmation")] = False,
 ) -> None:
-    """Unlock the arm's protective stop and restart its control script (the cause must be cleared)."""
+    """Unlock the arm's protective stop and restart its control script (the cause must be cleared).
+
+    Unlike `cell check`, this takes control of the arm: the driver's `recover()` connects and
+    activates it (on a UR, RTDE control), then `close()` gives control back."""
     from cell.runtime.factory import device_context
 
     loaded = load_config(config)

@@ -71,22 +71,17 @@ def bench_perception(
     config: Annotated[Path, typer.Option(help="cell config (for --sim-frame)")] = _SIM_CONFIG,
 ) -> None:
     """Fine-stage latency (segmentation + grasp detection) and, if present, the density model's."""
-    from perception.grasps import bench_fine_detect_ms
+    from cell.app.benchmarks import bench_density_ms, bench_fine_detect_ms
 
     if sim_frame:
         figures: dict[str, Any] = _bench_on_sim_frame(config, parts, repeats)
     else:
         figures = dict(bench_fine_detect_ms(parts, repeats))
     try:
-        from perception.density import bench_density_ms
-    except ImportError:
-        log.info("perception.density.bench_density_ms is not available: density_ms skipped")
-    else:
-        try:
-            figures.update(bench_density_ms())
-        except CellError as exc:
-            figures["density_ms"] = None
-            figures["density_skipped"] = str(exc)
+        figures.update(bench_density_ms())
+    except CellError as exc:
+        figures["density_ms"] = None
+        figures["density_skipped"] = str(exc)
     if json_out:
         typer.echo(json.dumps(figures, indent=2))
     else:
@@ -98,10 +93,10 @@ def bench_perception(
 def _bench_on_sim_frame(config: Path, parts: int, repeats: int) -> dict[str, Any]:
     import numpy as np
 
+    from cell.app.benchmarks import bench_fine_detect_ms
     from cell.app.experiments.grasp_eval import TRAY_CAMERA, SceneMaker
     from cell.runtime.config_loading import load_config
     from cell.runtime.factory import build_cell
-    from perception.grasps import bench_fine_detect_ms
     from perception.views import view_of
 
     loaded = load_config(config)

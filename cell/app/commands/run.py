@@ -19,6 +19,7 @@ from cell.app.runner import CellRun, CycleRecord, RunInterrupted, RunOptions, Ru
 from cell.base.errors import CellError
 from cell.runtime.config_loading import load_config
 from cell.runtime.ticklog import replay as replay_log
+from trees.access import access_tree
 from trees.builders import build_tree
 
 
@@ -188,7 +189,8 @@ def _run_and_report(runner: CellRun, json_out: bool, *, unattended: bool = False
         raise typer.Exit(3)
 
 
-def render_tree(strategy: str, fmt: str, cfg_path: Path) -> str | bytes:
+def render_tree(strategy: str, fmt: str, cfg_path: Path, *, blackboard: bool = False) -> str | bytes:
+    """The tree in `fmt`; `blackboard`: with the keys each leaf reads and writes."""
     cfg = load_config(cfg_path).config
     root = build_tree(
         strategy,
@@ -198,11 +200,13 @@ def render_tree(strategy: str, fmt: str, cfg_path: Path) -> str | bytes:
         max_fine_attempts=cfg.task.max_fine_attempts,
         keep_tray_leftovers=cfg.task.keep_tray_leftovers,
     )
+    if fmt in ("ascii", "unicode") and blackboard:
+        return access_tree(root, unicode=fmt == "unicode")
     if fmt == "ascii":
         return py_trees.display.ascii_tree(root)
     if fmt == "unicode":
         return py_trees.display.unicode_tree(root)
-    dot = py_trees.display.dot_tree(root).to_string()
+    dot = py_trees.display.dot_tree(root, with_blackboard_variables=blackboard).to_string()
     if fmt == "dot":
         return dot
     try:
@@ -224,9 +228,12 @@ def tree(
     strategy: Annotated[Strategy, typer.Option()] = Strategy.two_stage,
     format: Annotated[TreeFormat, typer.Option("--format", "-f")] = TreeFormat.unicode,  # noqa: A002
     out: Annotated[Path | None, typer.Option(help="write here instead of stdout")] = None,
+    blackboard: Annotated[
+        bool, typer.Option("--blackboard", help="show the blackboard keys each leaf reads and writes")
+    ] = False,
 ) -> None:
     """Dump the behaviour tree as text, Graphviz dot, SVG or PNG."""
-    result = render_tree(strategy.value, format.value, config)
+    result = render_tree(strategy.value, format.value, config, blackboard=blackboard)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_bytes(result if isinstance(result, bytes) else result.encode())

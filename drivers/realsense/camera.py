@@ -14,10 +14,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
+from cell.base.devices import DeviceLifecycle
 from cell.base.errors import ConfigError, DeviceFaultError, DeviceNotConnectedError, DeviceTimeoutError
 from cell.base.hal import CameraStatus, Intrinsics, RGBDFrame
+from drivers.realsense.options import RealSenseOptions
 
 if TYPE_CHECKING:
     from cell.base.devices import DeviceContext
@@ -36,28 +37,15 @@ def _import_rs() -> Any:
     return rs
 
 
-class RealSenseCamera:
-    """An RGB-D RealSense (D400-like). `capture()` returns colour RGB uint8 and depth in metres."""
+class RealSenseCamera(DeviceLifecycle):
+    """An RGB-D RealSense (D400-like). `capture()` returns colour RGB uint8 and depth in metres.
 
-    class Options(BaseModel):
-        model_config = ConfigDict(extra="forbid", frozen=True)
+    `connect()` starts streaming (a camera only reads, so there is no control to take and
+    `activate()` is the lifecycle's no-op)."""
 
-        serial: str | None = Field(
-            default=None, min_length=1, description="pick this camera; default: the only one"
-        )
-        playback_file: str | None = Field(
-            default=None, min_length=1, description="play a .db3 recording instead of a live camera"
-        )
-        repeat_playback: bool = False
-        width: int = Field(default=640, gt=0, le=4096)
-        height: int = Field(default=480, gt=0, le=4096)
-        fps: int = Field(default=30, ge=1, le=300)
-        warmup_frames: int = Field(default=15, ge=0, le=300, description="dropped at start (auto-exposure)")
-        frame_timeout_s: float = Field(default=1.0, gt=0.0, le=30.0)
+    Options = RealSenseOptions
 
-    def __init__(
-        self, name: str, options: RealSenseCamera.Options, playback_path: Path | None = None
-    ) -> None:
+    def __init__(self, name: str, options: RealSenseOptions, playback_path: Path | None = None) -> None:
         self.name = name
         self.options = options
         self.playback_path = playback_path
@@ -66,11 +54,13 @@ class RealSenseCamera:
         self._depth_scale_m = 0.0
         self._intrinsics: Intrinsics | None = None
         self._frames = 0
+        self._dropped = 0
+        self._last_frame_number: int | None = None
         self._info: dict[str, str] = {}
         self._fault = ""
 
     @classmethod
-    def create(cls, name: str, options: RealSenseCamera.Options, ctx: DeviceContext) -> RealSenseCamera:
+    def create(cls, name: str, options: RealSenseOptions, ctx: DeviceContext) -> RealSenseCamera:
         path = ctx.resolve(options.playback_file) if options.playback_file else None
         return cls(name, options, path)
 
@@ -79,7 +69,14 @@ class RealSenseCamera:
         """Metres per depth unit, as the device reports it."""
         return self._depth_scale_m
 
+    @property
+    def is_connected(self) -> bool:
+        return self._pipe is not None
+
     def connect(self) -> None:
+        """Open the camera (or the recording), start the streams and drop the warm-up frames."""
+        if self._pipe is not None:
+            return
         rs = _import_rs()
         o = self.options
         cfg = rs.config()
@@ -150,6 +147,8 @@ class RealSenseCamera:
         self._pipe = pipe
         self._align = rs.align(rs.stream.color)
         self._frames = 0
+        self._dropped = 0
+        self._last_frame_number = None
         for _ in range(o.warmup_frames):
             self._wait()
         log.info(
@@ -167,13 +166,6 @@ class RealSenseCamera:
                 pipe.stop()
             except RuntimeError as exc:
                 log.warning("%s: stopping the pipeline: %s", self.name, exc)
-
-    def __enter__(self) -> RealSenseCamera:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def _wait(self) -> Any:
         if self._pipe is None:
@@ -206,6 +198,10 @@ class RealSenseCamera:
             raise DeviceFaultError(
                 f"colour frame of shape {rgb.shape}, expected H×W×3 rgb8", device=self.name
             )
+        number = int(color.get_frame_number())
+        if self._last_frame_number is not None:
+            self._dropped += max(0, number - self._last_frame_number - 1)
+        self._last_frame_number = number
         self._frames += 1
         self._fault = ""
         assert self._intrinsics is not None
@@ -215,7 +211,7 @@ class RealSenseCamera:
             intrinsics=self._intrinsics,
             timestamp_s=time.monotonic(),
             camera=self.name,
-            frame_number=int(color.get_frame_number()),
+            frame_number=number,
         )
 
     def intrinsics(self) -> Intrinsics:
@@ -228,7 +224,11 @@ class RealSenseCamera:
             connected=self._pipe is not None,
             frames=self._frames,
             fault=self._fault,
-            detail={**self._info, "depth_scale_m": self._depth_scale_m},
+            model=self._info.get("name", ""),
+            serial=self._info.get("serial", ""),
+            firmware=self._info.get("firmware", ""),
+            depth_scale_m=self._depth_scale_m or None,
+            frames_dropped=self._dropped,
         )
 
     def version(self) -> str:

@@ -79,7 +79,7 @@ class Word(_Model):
 
 
 class EnableRegister(_Model):
-    """A register written at connect (e.g. the pump enable) and reset when the device closes."""
+    """A register written when the cell takes control (e.g. the pump enable), reset when it gives it back."""
 
     address: int = Field(ge=0, le=65535)
     on_value: int = Field(default=1, ge=0, le=65535)
@@ -117,7 +117,7 @@ class RegisterMap(_Model):
         return self
 
 
-# Festo PGVA-1 (−450…+450 mbar), register numbers from Festo's public driver.
+# Festo PGVA-1 (−450…+450 mbar).
 FESTO_PGVA = RegisterMap(
     name="festo_pgva",
     setpoint=Register(address=4112, table="holding", datatype="int16", scale=1.0, unit="mbar"),

@@ -1,5 +1,10 @@
 """The HAL PressureRegulator on Modbus (TCP, or RTU over pyserial), driven by a register map.
 
+Lifecycle: `connect()` opens the port and reads the pressure (proves the device answers) but
+writes nothing; `activate()` writes the enable register and vents, and only then are setpoints
+sent; `deactivate()` and `close()` vent and disable what `activate()` enabled. A regulator that
+was only connected (`cell check`) is left as it was found.
+
 Setpoints are clamped to the configured safe range before they are sent (the cell's safety
 wrapper refuses out-of-range commands earlier still; this clamp protects a bench setup whose
 device range is narrower than the cell's). Every failure becomes the project's error:
@@ -10,10 +15,9 @@ nothing at the port → DeviceNotConnectedError.
 from __future__ import annotations
 
 import logging
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
-
+from cell.base.devices import DeviceLifecycle
 from cell.base.errors import (
     ConfigError,
     DeviceError,
@@ -22,7 +26,8 @@ from cell.base.errors import (
     DeviceTimeoutError,
 )
 from cell.base.hal import RegulatorStatus
-from drivers.register_maps import BUILTIN_MAPS, Register, RegisterMap, Word
+from drivers.modbus_regulator.options import ModbusRegulatorOptions
+from drivers.modbus_regulator.register_maps import Register, Word
 
 if TYPE_CHECKING:
     from cell.base.devices import DeviceContext
@@ -53,99 +58,36 @@ def _import_pymodbus() -> Any:
     return pymodbus
 
 
-class ModbusRegulator:
+class ModbusRegulator(DeviceLifecycle):
     """A ± pressure regulator on Modbus; the register map says where everything lives."""
 
-    class Options(BaseModel):
-        model_config = ConfigDict(extra="forbid", frozen=True)
+    Options = ModbusRegulatorOptions
 
-        transport: Literal["tcp", "rtu"] = Field(
-            description="set by the backend name (modbus_tcp / modbus_rtu)"
-        )
-        host: str | None = Field(default=None, min_length=1, description="tcp: device IP address")
-        port: int = Field(default=502, ge=1, le=65535, description="tcp: port")
-        serial_port: str | None = Field(default=None, min_length=1, description="rtu: e.g. /dev/ttyUSB0")
-        baudrate: int = Field(default=115200, ge=1200, le=921600)
-        parity: Literal["N", "E", "O"] = "N"
-        stopbits: Literal[1, 2] = 1
-        device_id: int = Field(default=1, ge=0, le=247, description="Modbus unit / slave id")
-        register_map: str | RegisterMap = Field(
-            default="festo_pgva", description=f"a built-in map ({', '.join(BUILTIN_MAPS)}) or an inline map"
-        )
-        min_pressure_kpa: float | None = Field(
-            default=None, ge=-100.0, le=0.0, description="safe range, low end"
-        )
-        max_pressure_kpa: float | None = Field(
-            default=None, ge=0.0, le=600.0, description="safe range, high end"
-        )
-        timeout_s: float = Field(default=0.5, gt=0.0, le=10.0, description="per request")
-        retries: int = Field(default=2, ge=0, le=10, description="resends before giving up")
-        enable_on_connect: bool = Field(
-            default=True, description="write the map's enable register at connect"
-        )
-
-        @model_validator(mode="after")
-        def _check(self) -> ModbusRegulator.Options:
-            if self.transport == "tcp" and self.host is None:
-                raise ValueError("modbus_tcp needs `host`")
-            if self.transport == "rtu" and self.serial_port is None:
-                raise ValueError("modbus_rtu needs `serial_port`")
-            if isinstance(self.register_map, str) and self.register_map not in BUILTIN_MAPS:
-                raise ValueError(
-                    f"unknown register_map '{self.register_map}'; built-in maps: {', '.join(BUILTIN_MAPS)} "
-                    "(or give a map inline)"
-                )
-            lo, hi = self.safe_range_kpa
-            if lo >= hi:
-                raise ValueError(
-                    f"safe range [{lo}, {hi}] kPa is empty (min_/max_pressure_kpa vs the device range)"
-                )
-            return self
-
-        @property
-        def regmap(self) -> RegisterMap:
-            return (
-                BUILTIN_MAPS[self.register_map] if isinstance(self.register_map, str) else self.register_map
-            )
-
-        @property
-        def safe_range_kpa(self) -> tuple[float, float]:
-            """The configured range, never wider than what the device accepts."""
-            m = self.regmap
-            lo = (
-                m.device_min_kpa
-                if self.min_pressure_kpa is None
-                else max(self.min_pressure_kpa, m.device_min_kpa)
-            )
-            hi = (
-                m.device_max_kpa
-                if self.max_pressure_kpa is None
-                else min(self.max_pressure_kpa, m.device_max_kpa)
-            )
-            return lo, hi
-
-        @property
-        def endpoint(self) -> str:
-            return (
-                f"{self.host}:{self.port}"
-                if self.transport == "tcp"
-                else f"{self.serial_port}@{self.baudrate}"
-            )
-
-    def __init__(self, name: str, options: ModbusRegulator.Options) -> None:
+    def __init__(self, name: str, options: ModbusRegulatorOptions) -> None:
         self.name = name
         self.options = options
         self.regmap = options.regmap
         self._client: Any = None
+        self._active = False
         self._setpoint_kpa = 0.0
 
     @classmethod
-    def create(cls, name: str, options: ModbusRegulator.Options, ctx: DeviceContext) -> ModbusRegulator:
+    def create(cls, name: str, options: ModbusRegulatorOptions, ctx: DeviceContext) -> ModbusRegulator:
         return cls(name, options)
 
     # --- lifecycle -------------------------------------------------------------------------
+    @property
+    def is_connected(self) -> bool:
+        return self._client is not None
+
+    @property
+    def is_active(self) -> bool:
+        return self._active
+
     def connect(self) -> None:
-        """Open the port, prove the device answers (read the pressure), enable it, vent."""
+        """Open the port and prove the device answers (read the pressure); writes nothing."""
+        if self._client is not None:
+            return
         pymodbus = _import_pymodbus()
         o = self.options
         if o.transport == "tcp":
@@ -172,37 +114,54 @@ class ModbusRegulator:
         self._client = client
         try:
             self.pressure()
-            if o.enable_on_connect and self.regmap.enable is not None:
-                self._write(self.regmap.enable.address, [self.regmap.enable.on_value], "enable register")
-            self.vent()
         except DeviceError:
             self._drop()
             raise
 
-    def close(self) -> None:
-        """Vent and disable, then close the port; errors on the way are logged, not raised."""
+    def activate(self) -> None:
+        """Take control: write the enable register (where the map has one), then vent."""
         if self._client is None:
+            raise DeviceNotConnectedError("not connected; call connect() first", device=self.name)
+        if self._active:
+            return
+        if self.options.enable_on_connect and self.regmap.enable is not None:
+            self._write(self.regmap.enable.address, [self.regmap.enable.on_value], "enable register")
+        self._active = True
+        try:
+            self.vent()
+        except DeviceError:
+            self._active = False
+            raise
+
+    def deactivate(self) -> None:
+        """Vent and disable; the port stays open. Errors on the way are logged, not raised."""
+        if not self._active or self._client is None:
+            self._active = False
             return
         try:
             self.vent()
             if self.regmap.enable is not None and self.options.enable_on_connect:
                 self._write(self.regmap.enable.address, [self.regmap.enable.off_value], "enable register")
         except DeviceError as exc:
-            log.warning("%s: could not vent while closing: %s", self.name, exc)
+            log.warning("%s: could not vent while giving up control: %s", self.name, exc)
+        finally:
+            self._active = False
+
+    def close(self) -> None:
+        """Vent and disable (if control was taken), then close the port; errors are logged."""
+        if self._client is None:
+            self._active = False
+            return
+        try:
+            self.deactivate()
         finally:
             self._drop()
 
     def _drop(self) -> None:
         client, self._client = self._client, None
+        self._active = False
         if client is not None:
             client.close()
-
-    def __enter__(self) -> ModbusRegulator:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # --- Modbus with the project's errors -----------------------------------------------------
     def _request(self, what: str, fn_name: str, *args: Any, **kwargs: Any) -> Any:
@@ -255,6 +214,10 @@ class ModbusRegulator:
 
     # --- HAL -------------------------------------------------------------------------------
     def set_pressure(self, pressure_kpa: float) -> None:
+        if not self._active:
+            raise DeviceNotConnectedError(
+                "setpoints need control of the regulator; call activate() first", device=self.name
+            )
         lo, hi = self.options.safe_range_kpa
         clamped = min(max(pressure_kpa, lo), hi)
         if clamped != pressure_kpa:
@@ -273,42 +236,51 @@ class ModbusRegulator:
         return self._read_value(self.regmap.actual, "actual pressure")
 
     def vent(self) -> None:
+        """Go to 0 kPa. Before `activate()` it sends nothing: the regulator is not the cell's to command."""
+        if not self._active:
+            log.debug("%s: vent before activate(): nothing sent", self.name)
+            return
         self.set_pressure(0.0)
 
     def status(self) -> RegulatorStatus:
         """Never raises: a lost device or a fault word is reported in the status."""
         m = self.regmap
-        detail: dict[str, object] = {"map": m.name, "endpoint": self.options.endpoint}
+        fields: dict[str, Any] = {
+            "active": self._active,
+            "register_map": m.name,
+            "endpoint": self.options.endpoint,
+        }
         try:
             pressure = self.pressure()
             faults = []
             if m.status is not None:
                 word = self._read_word(m.status, "status word")
-                detail["status_word"] = word
+                fields["status_word"] = word
                 if m.busy_bit is not None:
-                    detail["busy"] = bool(word >> m.busy_bit & 1)
+                    fields["busy"] = bool(word >> m.busy_bit & 1)
                 if m.target_reached_bit is not None:
-                    detail["target_reached"] = bool(word >> m.target_reached_bit & 1)
-            for key, w in (("warning", m.warning), ("error", m.error)):
-                if w is not None:
-                    value = self._read_word(w, f"{key} word")
-                    detail[key] = value
-                    if value and key == "error":
-                        faults.append(f"error word 0x{value:04x}")
+                    fields["target_reached"] = bool(word >> m.target_reached_bit & 1)
+            if m.warning is not None:
+                fields["warning_word"] = self._read_word(m.warning, "warning word")
+            if m.error is not None:
+                error = self._read_word(m.error, "error word")
+                fields["error_word"] = error
+                if error:
+                    faults.append(f"error word 0x{error:04x}")
         except DeviceError as exc:
             return RegulatorStatus(
                 connected=not isinstance(exc, DeviceNotConnectedError) and self._client is not None,
                 setpoint_kpa=self._setpoint_kpa,
                 pressure_kpa=float("nan"),
                 fault=str(exc),
-                detail=detail,
+                **fields,
             )
         return RegulatorStatus(
             connected=True,
             setpoint_kpa=self._setpoint_kpa,
             pressure_kpa=pressure,
             fault="; ".join(faults),
-            detail=detail,
+            **fields,
         )
 
     def version(self) -> str:

@@ -1,15 +1,21 @@
 """The HAL Arm on a Universal Robots controller, over `ur_rtde` (RTDE control + receive).
 
-Traps of ur_rtde 1.6 this driver handles (each one was seen against the fake controller or
-is documented upstream):
+Lifecycle:
+- `connect()` probes the controller with plain sockets, reads its versions on the dashboard and
+  opens RTDE receive. It reads only: a program running on the controller keeps running.
+- `activate()` opens RTDE control. ur_rtde then uploads its control script, which stops any
+  program running on the controller. Motion commands before it raise DeviceNotConnectedError.
+- `deactivate()` stops the control script and closes RTDE control; receive stays open.
+- `close()` does both and closes receive.
+
+Traps of ur_rtde this driver handles:
 - Commands return False instead of raising when the arm is protective-stopped or the control
   script is not running: every return is checked and turned into the project's error.
 - After a lost peer the getters keep returning the last values: every read checks
   `isConnected()` and that the RTDE timestamp still advances.
 - A peer that accepts but never answers hangs the constructors (with the GIL held, so a Python
   watchdog thread cannot help): the RTDE handshake and the dashboard are probed first with
-  plain sockets and timeouts (`drivers.ur_dashboard`).
-- `RTDEControlInterface`'s constructor stops any program running on the controller: logged.
+  plain sockets and timeouts (`drivers.ur.dashboard`).
 - `RTDEIOInterface` can abort the process on a lost peer: this driver never creates one.
 - On a lost connection a command makes ur_rtde reconnect inside the call (and that reconnect
   may hang): commands are only sent after `isConnected()` said yes.
@@ -25,8 +31,7 @@ import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-from pydantic import BaseModel, ConfigDict, Field
-
+from cell.base.devices import DeviceLifecycle
 from cell.base.errors import (
     ConfigError,
     DeviceError,
@@ -36,7 +41,8 @@ from cell.base.errors import (
     ProtectiveStopError,
 )
 from cell.base.hal import ArmMode, ArmStatus, Pose
-from drivers.ur_dashboard import Dashboard, probe_rtde
+from drivers.ur.dashboard import Dashboard, probe_rtde
+from drivers.ur.options import URArmOptions
 
 if TYPE_CHECKING:
     from cell.base.devices import DeviceContext
@@ -47,6 +53,7 @@ SAFETY_MODE_NORMAL = 1
 SAFETY_MODE_REDUCED = 2
 SAFETY_MODE_PROTECTIVE_STOP = 3
 ROBOT_MODE_RUNNING = 7
+RUNTIME_STATE_PLAYING = 2
 RECEIVE_VARIABLES = [
     "timestamp",
     "actual_TCP_pose",
@@ -75,27 +82,12 @@ def _import_sdk() -> tuple[Any, Any]:
     return rtde_control, rtde_receive
 
 
-class URArm:
+class URArm(DeviceLifecycle):
     """A UR arm (CB3 or e-Series) behind the HAL Arm protocol. Moves are async moveL / moveJ."""
 
-    class Options(BaseModel):
-        model_config = ConfigDict(extra="forbid", frozen=True)
+    Options = URArmOptions
 
-        host: str = Field(min_length=1, description="controller IP address or host name")
-        rtde_frequency_hz: float = Field(
-            default=125.0, gt=0.0, le=500.0, description="RTDE update rate (CB3: at most 125)"
-        )
-        connect_timeout_s: float = Field(
-            default=3.0, gt=0.0, le=60.0, description="for the socket probes before ur_rtde connects"
-        )
-        stale_after_s: float = Field(
-            default=0.5, gt=0.0, le=10.0, description="RTDE timestamp frozen this long: connection lost"
-        )
-        unlock_timeout_s: float = Field(
-            default=10.0, gt=0.0, le=60.0, description="`cell recover`: wait for the safety mode to clear"
-        )
-
-    def __init__(self, name: str, options: URArm.Options) -> None:
+    def __init__(self, name: str, options: URArmOptions) -> None:
         self.name = name
         self.options = options
         self._rtde_c: Any = None
@@ -113,19 +105,48 @@ class URArm:
         self._fault = ""
 
     @classmethod
-    def create(cls, name: str, options: URArm.Options, ctx: DeviceContext) -> URArm:
+    def create(cls, name: str, options: URArmOptions, ctx: DeviceContext) -> URArm:
         return cls(name, options)
 
     # --- lifecycle -------------------------------------------------------------------------
+    @property
+    def is_connected(self) -> bool:
+        rtde_r = self._rtde_r
+        try:
+            return rtde_r is not None and bool(rtde_r.isConnected())
+        except SDK_ERRORS:
+            return False
+
+    @property
+    def is_active(self) -> bool:
+        """RTDE control is open: the arm accepts motion commands."""
+        return self._rtde_c is not None
+
     def connect(self) -> None:
-        """Probe, then open RTDE receive and (unless protective-stopped) control.
+        """Probe, read the versions on the dashboard and open RTDE receive; moves and stops nothing.
 
         Raises:
             DeviceTimeoutError / DeviceNotConnectedError: the controller is mute or absent.
             ProtectiveStopError: connected, but an operator must clear a protective stop first.
         """
-        rtde_control, _ = _import_sdk()
+        _import_sdk()
         self._open_receive()
+        if self._protective_stopped():
+            raise ProtectiveStopError(
+                "the arm is protective-stopped; clear the cause, then run `cell recover`", device=self.name
+            )
+
+    def activate(self) -> None:
+        """Take control: open RTDE control, whose control script stops any program running on
+        the controller, and check that the script runs.
+
+        Raises:
+            DeviceNotConnectedError: not connected, or the control interface failed.
+            ProtectiveStopError: an operator must clear a protective stop first.
+            DeviceFaultError: the control script does not run (remote control? powered on?).
+        """
+        rtde_control, _ = _import_sdk()
+        self._check_alive(control=False)
         if self._protective_stopped():
             raise ProtectiveStopError(
                 "the arm is protective-stopped; clear the cause, then run `cell recover`", device=self.name
@@ -150,16 +171,22 @@ class URArm:
             )
         self._fault = ""
 
+    def deactivate(self) -> None:
+        """Stop the control script and close RTDE control; receive stays open."""
+        rtde_c, self._rtde_c = self._rtde_c, None
+        self._move_kind = ""
+        if rtde_c is None:
+            return
+        self._stop_script(rtde_c)
+        self._disconnect(rtde_c, "control")
+
     def close(self) -> None:
         """Stop the script and drop both RTDE connections; safe to call on a lost connection."""
         rtde_c, rtde_r = self._rtde_c, self._rtde_r
         self._rtde_c = self._rtde_r = None
+        self._move_kind = ""
         if rtde_c is not None:
-            try:
-                if rtde_c.isConnected():
-                    rtde_c.stopScript()
-            except SDK_ERRORS as exc:
-                log.warning("%s: stopping the control script: %s", self.name, exc)
+            self._stop_script(rtde_c)
         # Each disconnect sleeps 0.5 s inside ur_rtde (with the GIL released): do both at once.
         closers = [
             threading.Thread(target=self._disconnect, args=(obj, what), daemon=True)
@@ -171,18 +198,18 @@ class URArm:
         for t in closers:
             t.join(30.0)
 
+    def _stop_script(self, rtde_c: Any) -> None:
+        try:
+            if rtde_c.isConnected():
+                rtde_c.stopScript()
+        except SDK_ERRORS as exc:
+            log.warning("%s: stopping the control script: %s", self.name, exc)
+
     def _disconnect(self, interface: Any, what: str) -> None:
         try:
             interface.disconnect()
         except SDK_ERRORS as exc:
             log.warning("%s: closing RTDE %s: %s", self.name, what, exc)
-
-    def __enter__(self) -> URArm:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def _open_receive(self) -> None:
         """Probe the controller, then open (or keep) RTDE receive and wait for live data."""
@@ -224,8 +251,12 @@ class URArm:
     # --- liveness --------------------------------------------------------------------------
     def _check_alive(self, *, control: bool = True) -> None:
         """Raise DeviceNotConnectedError unless RTDE (receive, and control if asked) is live."""
-        if self._rtde_r is None or (control and self._rtde_c is None):
+        if self._rtde_r is None:
             raise DeviceNotConnectedError("not connected; call connect() first", device=self.name)
+        if control and self._rtde_c is None:
+            raise DeviceNotConnectedError(
+                "no control of the arm; call activate() first (connect() only reads)", device=self.name
+            )
         if not (self._rtde_r.isConnected() and (not control or self._rtde_c.isConnected())):
             self._fault = "RTDE connection lost"
             raise DeviceNotConnectedError(
@@ -318,6 +349,11 @@ class URArm:
         self._start("moveJ", [float(q) for q in q_rad], speed_radps, accel_radps2)
 
     def stop(self, decel_mps2: float = 2.0) -> None:
+        """Decelerate the move this driver started. Before `activate()` it sends nothing: a
+        program the cell does not control is not the cell's to stop."""
+        self._check_alive(control=False)
+        if self._rtde_c is None:
+            return
         self._check_alive()
         if self._protective_stopped():
             return  # already stopped by the controller
@@ -328,9 +364,10 @@ class URArm:
         self._move_kind = ""
 
     def is_moving(self) -> bool:
-        self._check_alive()
+        """True while a move this driver started runs (always False before `activate()`)."""
+        self._check_alive(control=self._rtde_c is not None)
         self._raise_if_stopped()
-        if not self._move_kind:
+        if not self._move_kind or self._rtde_c is None:
             return False
         status = self._call("async status", self._rtde_c.getAsyncOperationProgressEx)
         if status.isAsyncOperationRunning():
@@ -358,46 +395,43 @@ class URArm:
 
     # --- state -----------------------------------------------------------------------------
     def tcp_pose(self) -> Pose:
-        self._check_alive()
+        self._check_alive(control=self._rtde_c is not None)
         return Pose.from_list(self._rtde_r.getActualTCPPose())
 
     def joint_positions(self) -> list[float]:
-        self._check_alive()
+        self._check_alive(control=self._rtde_c is not None)
         return [float(q) for q in self._rtde_r.getActualQ()]
 
     def status(self) -> ArmStatus:
         """Never raises: a lost connection or a stop is reported in the status."""
-        detail: dict[str, object] = {
-            "controller_version": self._controller_version,
-            "polyscope": self._polyscope,
+        info: dict[str, Any] = {
+            "active": self._rtde_c is not None,
+            "software_version": self._polyscope or self._controller_version,
             "serial": self._serial,
         }
         try:
             self._check_alive(control=self._rtde_c is not None)
         except DeviceError as exc:
-            return ArmStatus(ArmMode.DISCONNECTED, connected=False, fault=str(exc), detail=detail)
-        detail.update(
-            robot_mode=self._rtde_r.getRobotMode(),
-            safety_mode=self._rtde_r.getSafetyMode(),
-            runtime_state=self._rtde_r.getRuntimeState(),
-        )
+            return ArmStatus(ArmMode.DISCONNECTED, connected=False, fault=str(exc), **info)
+        try:
+            info.update(
+                robot_mode=int(self._rtde_r.getRobotMode()),
+                safety_mode=int(self._rtde_r.getSafetyMode()),
+                program_running=int(self._rtde_r.getRuntimeState()) == RUNTIME_STATE_PLAYING,
+            )
+        except SDK_ERRORS as exc:
+            return ArmStatus(ArmMode.DISCONNECTED, connected=False, fault=str(exc), **info)
         if self._protective_stopped():
             return ArmStatus(
-                ArmMode.PROTECTIVE_STOP,
-                connected=True,
-                protective_stop=True,
-                fault="protective stop",
-                detail=detail,
+                ArmMode.PROTECTIVE_STOP, connected=True, protective_stop=True, fault="protective stop", **info
             )
-        if self._rtde_c is None:
-            return ArmStatus(ArmMode.FAULT, connected=True, fault="RTDE control not connected", detail=detail)
         try:
             moving = self.is_moving()
         except DeviceError as exc:
-            return ArmStatus(ArmMode.FAULT, connected=True, fault=str(exc), detail=detail)
+            return ArmStatus(ArmMode.FAULT, connected=True, fault=str(exc), **info)
         if self._fault:
-            return ArmStatus(ArmMode.FAULT, connected=True, fault=self._fault, detail=detail)
-        return ArmStatus(ArmMode.MOVING if moving else ArmMode.IDLE, connected=True, detail=detail)
+            return ArmStatus(ArmMode.FAULT, connected=True, fault=self._fault, **info)
+        return ArmStatus(ArmMode.MOVING if moving else ArmMode.IDLE, connected=True, **info)
 
     def version(self) -> str:
         """Controller software version (after connect), for `cell check`."""
@@ -406,7 +440,8 @@ class URArm:
 
     # --- operator recovery -----------------------------------------------------------------
     def recover(self) -> str:
-        """Unlock a protective stop and (re)start the control script. Operator command only.
+        """Unlock a protective stop and (re)start the control script. Operator command only; it
+        connects and takes control (`activate()`) as needed.
 
         Returns:
             What the dashboard answered to the unlock.
@@ -427,7 +462,7 @@ class URArm:
                     )
                 time.sleep(0.05)
         if self._rtde_c is None:
-            self.connect()
+            self.activate()
         elif not self._call("reuploadScript", self._rtde_c.reuploadScript):
             raise self._refused("reuploadScript")
         # reuploadScript returns once the script is sent, not once it runs.

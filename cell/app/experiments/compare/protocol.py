@@ -1,0 +1,230 @@
+"""What decides the compare trials and what each records: the protocol, the trial specs and seeds,
+the trial record (one row of trials.jsonl) and how a failure is classified.
+
+The protocol is stored with the results and compared on resume, so everything that changes a
+trial's outcome belongs in it, including the identity of the density weights the two-stage cell
+loads.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import re
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cell.base.config import LoadedConfig
+from cell.base.errors import CheckpointError, ConfigError
+from trees.builders import STRATEGIES
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PARTS = (
+    "m3_nut",
+    "m5_nut",
+    "m8_nut",
+    "m6_washer",
+    "m3x10_screw",
+    "m4x12_bolt",
+    "pin_4x16",
+    "spacer_8x6",
+)
+"""Eight library types spanning the shapes: small / medium / large nuts, a thin washer, a screw,
+a bolt, a pin and a spacer (the washer and the bolt are the density model's held-out types)."""
+QUICK_PARTS = ("m5_nut", "m6_washer")
+BIN_COUNT_RANGE = (100, 300)
+QUICK_BIN_COUNT_RANGE = (20, 40)
+
+PAPER_TABLE_II = {
+    "speed": 0.3,
+    "two-stage": {"success_rate": 0.925, "mean_cycle_s": 50.1},
+    "one-stage": {"success_rate": 0.375, "mean_cycle_s": 29.9},
+}
+"""Cao et al., Table II (real cell, 30 % robot speed, five bins, one part per bin, five repeats)."""
+TARGET_SUCCESS_RATE = 0.97
+TARGET_CYCLE_S = {0.3: 40.0, 1.0: 15.0}
+TARGET_PICKS_PER_HOUR = 240.0
+
+RESULTS_FILE = "trials.jsonl"
+SUMMARY_FILE = "summary.json"
+KIND = "compare"
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Everything that decides the trials; stored with the results (and checked on resume)."""
+
+    parts: tuple[str, ...]
+    trials: int
+    speed: float
+    seed: int
+    bin_count_range: tuple[int, int]
+    rough: str
+    config: str
+    strategies: tuple[str, ...] = STRATEGIES
+    cycle_timeout_s: float = 240.0
+    quick: bool = False
+    density_model: str = ""
+    """The density checkpoint the two-stage rough stage loads, as `<models.density as the config
+    names it> sha256:<16 hex>` (`density_model_identity`); '' with the depth heuristic. Part of
+    the protocol, so a run is not resumed on other weights."""
+
+    def __post_init__(self) -> None:
+        lo, hi = self.bin_count_range
+        if not 1 <= lo <= hi <= 400:
+            raise ConfigError(f"bin count range {self.bin_count_range}: need 1 <= low <= high <= 400")
+        if not 0.0 < self.speed <= 1.0:
+            raise ConfigError(f"--speed {self.speed}: a fraction in (0, 1]")
+        unknown = [s for s in self.strategies if s not in STRATEGIES]
+        if unknown:
+            raise ConfigError(f"unknown strategies {unknown}; known: {', '.join(STRATEGIES)}")
+        if self.trials < 1 or not self.parts or not self.strategies:
+            raise ConfigError("the protocol needs at least one part, one trial and one strategy")
+
+    def to_json(self) -> dict[str, Any]:
+        return {**asdict(self), "kind": KIND}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> Protocol:
+        fields = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
+        for name in ("parts", "bin_count_range", "strategies"):
+            fields[name] = tuple(fields[name])
+        return cls(**fields)
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    part: str
+    trial: int
+    seed: int
+    bin_count: int
+    speed: float
+
+    @property
+    def key(self) -> str:
+        return f"{self.part}#{self.trial}"
+
+
+@dataclass
+class TrialRecord:
+    """One strategy on one pile (one row of trials.jsonl)."""
+
+    strategy: str
+    part: str
+    trial: int
+    seed: int
+    bin_count: int
+    speed: float
+    outcome: str
+    failure: str  # "" on success, else the failure category (see `failure_category`)
+    reason: str  # the fault or give-up text of the cycle ("" when none)
+    last_stage: str  # the last stage before SafeState (where a failed cycle stopped)
+    cycle_s: float
+    wall_s: float
+    cpu_s: float  # this process's CPU seconds for the cycle (wall_s / cpu_s shows a shared machine's load)
+    singulations: int
+    rough_grabs: int
+    fine_picks: int
+    placed_truth: int
+    held_per_grab: list[int] = field(default_factory=list)
+    landed_per_grab: list[int] = field(default_factory=list)
+    stage_s: dict[str, float] = field(default_factory=dict)
+    rough_estimator: str = ""
+    placed_at: dict[str, int] = field(default_factory=dict)  # stage -> parts into the placing tray
+    dropped_at: dict[str, int] = field(default_factory=dict)  # stage -> parts onto the floor
+
+    @property
+    def failed_at(self) -> str:
+        """Where the cycle was lost: the stages in which parts entered the placing tray (multi-pick)
+        or fell (dropped), else the last stage before SafeState."""
+        if self.outcome == "multi-pick" and self.placed_at:
+            return "placed: " + " + ".join(f"{n} in {s}" for s, n in self.placed_at.items())
+        if self.outcome == "dropped" and self.dropped_at:
+            return "fell: " + " + ".join(f"{n} in {s}" for s, n in self.dropped_at.items())
+        if self.outcome in ("multi-pick", "dropped"):
+            return f"cycle ended in {self.last_stage or '?'}"
+        return f"at {self.last_stage or '?'}"
+
+    @property
+    def success(self) -> bool:
+        return self.outcome == "success"
+
+    def to_json(self) -> dict[str, Any]:
+        return {**asdict(self), "success": self.success}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> TrialRecord:
+        return cls(**{k: v for k, v in data.items() if k in cls.__dataclass_fields__})
+
+
+def trial_seed(seed: int, part: str, trial: int) -> int:
+    return int(np.random.SeedSequence([seed, zlib.crc32(part.encode()), trial]).generate_state(1)[0])
+
+
+def trial_specs(protocol: Protocol) -> list[TrialSpec]:
+    """Every (part, trial), trial-major: a run stopped early still covers every part type."""
+    lo, hi = protocol.bin_count_range
+    specs = []
+    for t in range(protocol.trials):
+        for part in protocol.parts:
+            s = trial_seed(protocol.seed, part, t)
+            count = int(np.random.default_rng(s).integers(lo, hi + 1))
+            specs.append(TrialSpec(part=part, trial=t, seed=s, bin_count=count, speed=protocol.speed))
+    return specs
+
+
+_NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?")
+
+
+def failure_category(outcome: str, fault: str, gave_up: str) -> str:
+    """'' on success; else multi-pick / dropped (from truth), protective stop, fault (another
+    device or planning fault), gave up (the tree stopped trying), nothing (never saw a part)."""
+    if outcome == "success":
+        return ""
+    if outcome in ("multi-pick", "dropped"):
+        return outcome
+    if "protective stop" in fault:
+        return "protective stop"
+    if fault:
+        return "fault"
+    if gave_up:
+        return "gave up"
+    return outcome
+
+
+def reason_pattern(reason: str) -> str:
+    """A failure text with its numbers blanked, so alike failures group together."""
+    return _NUMBER.sub("#", reason)
+
+
+def read_records(path: Path) -> list[TrialRecord]:
+    """The records in a trials.jsonl (a line cut short by a kill is dropped)."""
+    if not path.exists():
+        return []
+    records = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            records.append(TrialRecord.from_json(json.loads(line)))
+        except (json.JSONDecodeError, TypeError):
+            log.warning("%s: dropping a cut-short line", path)
+    return records
+
+
+def density_model_identity(loaded: LoadedConfig, rough: str) -> str:
+    """`<path> sha256:<first 16 hex of the file>` of the config's density checkpoint when the rough
+    stage runs the U-Net (`rough` = 'density'), else ''; a missing file is a CheckpointError."""
+    name = loaded.config.models.get("density")
+    if rough != "density" or name is None:  # none configured: the cell's own error says so
+        return ""
+    path = loaded.resolve(name)
+    if not path.is_file():
+        from perception.density import MAKE_ONE
+
+        raise CheckpointError(f"density model {path}: not found; {MAKE_ONE}")
+    return f"{name} sha256:{hashlib.sha256(path.read_bytes()).hexdigest()[:16]}"

@@ -1,0 +1,165 @@
+"""A folder of synthetic scenes: resume-safe rendering in a worker pool, and its manifest.
+
+`generate` renders the scenes a folder still lacks (a scene whose JSON exists is done), in this
+process or in up to two spawned workers that each hold one `scenes.SceneWriter` and end with
+their parent (`cell.app.workers.exit_with_parent`). A folder is rendered with one set of
+settings: they go to `generator.json` before the first scene, and a resumed or extended run
+with other settings is refused (`_check_same_settings`), so one manifest never mixes two
+distributions. `manifest.json` (every record, the settings and the ground-truth constants) is
+rewritten at the end.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+from cell.app.synth.scenes import DEPTH_UNIT_M, SceneWriter, SynthSettings
+from cell.app.workers import exit_with_parent
+from cell.base.errors import ConfigError
+from cell.base.parts import PartSpec
+from perception.density import SIGMA_PER_SIZE
+from sim_backend.pile_truth import COUNTED_FRACTION_RAMP
+
+log = logging.getLogger(__name__)
+
+GENERATOR_NAME = "sim_backend.synth_density"
+"""The `generator` a manifest names: the identifier readers know these folders by, not a module path."""
+
+_worker: SceneWriter | None = None
+
+
+def _init_worker(out_dir: str, settings: SynthSettings, library: dict[str, PartSpec]) -> None:
+    global _worker
+    exit_with_parent()
+    _worker = SceneWriter(Path(out_dir), settings, library)
+
+
+def _work(args: tuple[int, int]) -> dict:
+    assert _worker is not None
+    return _worker.write(*args)
+
+
+def _render(
+    out_dir: Path,
+    todo: list[int],
+    seed: int,
+    settings: SynthSettings,
+    library: dict[str, PartSpec],
+    workers: int,
+    progress: Callable[[int], None] | None,
+) -> None:
+    """Render the scenes `todo`, in this process (one worker) or in a spawned pool."""
+    if workers == 1:
+        writer = SceneWriter(out_dir, settings, library)
+        for i in todo:
+            writer.write(i, seed)
+            if progress is not None:
+                progress(1)
+        return
+    ctx = get_context("spawn")
+    with ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(str(out_dir), settings, library),
+    ) as pool:
+        for _ in pool.map(_work, [(i, seed) for i in todo]):
+            if progress is not None:
+                progress(1)
+
+
+def generate(
+    out_dir: Path,
+    scenes: int,
+    seed: int,
+    settings: SynthSettings,
+    library: dict[str, PartSpec],
+    *,
+    workers: int = 2,
+    progress: Callable[[int], None] | None = None,
+) -> list[dict]:
+    """Render scenes 0…`scenes`-1 into `out_dir` (skipping those already written); write the manifest.
+
+    Args:
+        progress: called with the number of scenes finished since the last call (e.g. a bar's update).
+
+    Returns:
+        every scene record, in index order.
+    """
+    _check_same_settings(out_dir, seed, settings)
+    todo = [i for i in range(scenes) if not (out_dir / f"scene_{i:05d}.json").exists()]
+    if progress is not None and scenes - len(todo):
+        progress(scenes - len(todo))
+    workers = max(1, min(workers, 2, len(todo)))
+    if todo:
+        _render(out_dir, todo, seed, settings, library, workers, progress)
+    records = [json.loads((out_dir / f"scene_{i:05d}.json").read_text()) for i in range(scenes)]
+    manifest = {
+        "generator": GENERATOR_NAME,
+        **_generator_record(seed, settings),
+        "scenes": scenes,
+        "sigma_per_size": SIGMA_PER_SIZE,
+        "counted_fraction_ramp": list(COUNTED_FRACTION_RAMP),
+        "depth_unit_m": DEPTH_UNIT_M,
+        "records": records,
+    }
+    (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    log.info("wrote %d scenes to %s", scenes, out_dir)
+    return records
+
+
+def _generator_record(seed: int, settings: SynthSettings) -> dict:
+    """What decides a folder's scenes besides their index (as JSON would read it back)."""
+    record = {
+        "seed": seed,
+        "parts": list(settings.parts),
+        "random_fraction": settings.random_fraction,
+        "random_families": list(settings.random_families),
+        "count_range": list(settings.count_range),
+        "nominal": dataclasses.asdict(settings.nominal),
+        "settle_s": settings.settle_s,
+        "frozen_fraction": settings.frozen_fraction,
+    }
+    return json.loads(json.dumps(record))
+
+
+def _check_same_settings(out_dir: Path, seed: int, settings: SynthSettings) -> None:
+    """A resumed (or extended) folder must be rendered with the settings it was started with.
+
+    The settings go to `generator.json` before the first scene, so an interrupted run is checked
+    too; a folder with a manifest but no `generator.json` is checked against its manifest.
+
+    Raises:
+        ConfigError: naming the settings that differ.
+    """
+    new = _generator_record(seed, settings)
+    path = out_dir / "generator.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+    elif (out_dir / "manifest.json").exists():
+        manifest = json.loads((out_dir / "manifest.json").read_text())
+        old = {k: manifest[k] for k in new if k in manifest}
+    else:
+        old = {}
+    if old:
+        old.setdefault("frozen_fraction", 0.0)  # settings without the option had no frozen piles
+    differ = sorted(k for k in old if old[k] != new.get(k))
+    if differ:
+        was = ", ".join(f"{k} {old[k]} (now {new[k]})" for k in differ)
+        raise ConfigError(
+            f"{out_dir} holds scenes rendered with other settings: {was}. Render into a new folder,"
+            " or repeat the options the folder was made with"
+        )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(new, indent=1))
+
+
+def manifest_hash(manifest_path: Path) -> str:
+    return hashlib.sha256(manifest_path.read_bytes()).hexdigest()[:16]

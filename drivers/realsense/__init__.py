@@ -1,0 +1,1 @@
+"""Intel RealSense RGB-D camera: `options` (config, no SDK), `camera` (pyrealsense2)."""

@@ -1,0 +1,1 @@
+"""Universal Robots arm: `options` (config, no SDK), `dashboard` (plain-socket probes), `arm` (ur_rtde)."""

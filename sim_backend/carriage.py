@@ -1,0 +1,172 @@
+"""The arm model's controller: UR-style moves of the carriage along timed straight segments.
+
+The simulated arm is a carriage (a free body welded to a mocap target, see `world.py`). This
+module decides where that target is at each physics step: `Profile` is a 1-D motion of
+piecewise-constant acceleration (the trapezoidal rest-to-rest profile, or a deceleration for a
+stop), `Segment` maps it onto a straight line in carriage space [x, y, z, yaw], and
+`CarriageController` turns moveL, moveJ and stop commands into segments. It knows nothing of
+MuJoCo, so the world can snapshot its state (`CarriageState`) with a deep copy.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from cell.base.geometry import wrap_angle
+
+
+@dataclass
+class Profile:
+    """A 1-D motion s(t) of piecewise-constant acceleration, from (t0, s0, v0)."""
+
+    t0_s: float
+    s0: float
+    v0: float
+    phases: list[tuple[float, float]]  # (duration_s, accel)
+
+    @property
+    def end_s(self) -> float:
+        return self.t0_s + sum(d for d, _ in self.phases)
+
+    def at(self, t_s: float) -> tuple[float, float]:
+        """(s, ds/dt) at time `t_s` (held at the end value after the last phase)."""
+        s, v, t = self.s0, self.v0, t_s - self.t0_s
+        if t <= 0.0:
+            return s, v
+        for dur, acc in self.phases:
+            if t <= dur:
+                return s + v * t + 0.5 * acc * t * t, v + acc * t
+            s += v * dur + 0.5 * acc * dur * dur
+            v += acc * dur
+            t -= dur
+        return s, 0.0
+
+    @classmethod
+    def trapezoid(cls, t0_s: float, speed: float, accel: float) -> Profile:
+        """Rest-to-rest over s ∈ [0, 1] with peak speed `speed` and acceleration `accel`."""
+        ta = speed / accel
+        if accel * ta * ta >= 1.0:
+            ta = math.sqrt(1.0 / accel)
+            return cls(t0_s, 0.0, 0.0, [(ta, accel), (ta, -accel)])
+        cruise = (1.0 - accel * ta * ta) / speed
+        return cls(t0_s, 0.0, 0.0, [(ta, accel), (cruise, 0.0), (ta, -accel)])
+
+
+@dataclass
+class Segment:
+    """A straight line in carriage space [x, y, z, yaw] between two points, timed by a profile."""
+
+    start: np.ndarray
+    end: np.ndarray
+    profile: Profile
+    kind: str  # "linear" | "joint" | "stop"
+
+    def point(self, t_s: float) -> tuple[np.ndarray, float]:
+        s, v = self.profile.at(t_s)
+        return self.start + s * (self.end - self.start), v
+
+
+@dataclass
+class CarriageState:
+    """The arm controller's state (copied by save_state)."""
+
+    target: np.ndarray  # commanded [x, y, z, yaw] right now
+    segment: Segment | None = None
+    traj_end_s: float = 0.0
+    settled: bool = True
+    blocked: bool = False
+    protective_stop: bool = False
+    pstop_since_s: float | None = None
+    fault: str = ""
+
+
+class CarriageController:
+    """UR-style moves for the carriage: moveL (straight TCP line + yaw), moveJ (per-axis
+    synchronised trapezoid), stop (decelerate along the path)."""
+
+    def __init__(self, start: np.ndarray, *, max_yaw_rate_radps: float, max_yaw_accel_radps2: float) -> None:
+        self.state = CarriageState(target=np.array(start, dtype=float))
+        self.max_yaw_rate_radps = max_yaw_rate_radps
+        self.max_yaw_accel_radps2 = max_yaw_accel_radps2
+
+    @property
+    def moving(self) -> bool:
+        return self.state.segment is not None or not self.state.settled
+
+    def move_linear(self, goal: np.ndarray, speed_mps: float, accel_mps2: float, now_s: float) -> None:
+        start = self.state.target.copy()
+        goal = np.array(goal, dtype=float)
+        goal[3] = start[3] + wrap_angle(goal[3] - start[3])
+        dist_m = float(np.linalg.norm(goal[:3] - start[:3]))
+        dyaw = abs(goal[3] - start[3])
+        # Normalised path speed: the tighter of the linear and the tool-rotation limits.
+        v_s, a_s = math.inf, math.inf
+        if dist_m > 1e-9:
+            v_s, a_s = speed_mps / dist_m, accel_mps2 / dist_m
+        if dyaw > 1e-9:
+            v_s = min(v_s, self.max_yaw_rate_radps / dyaw)
+            a_s = min(a_s, self.max_yaw_accel_radps2 / dyaw)
+        self._start(start, goal, v_s, a_s, "linear", now_s)
+
+    def move_joint(self, goal: np.ndarray, speed: float, accel: float, now_s: float) -> None:
+        start = self.state.target.copy()
+        goal = np.array(goal, dtype=float)
+        # The leading axis runs its own trapezoid at (speed, accel); the others are scaled to
+        # arrive together, as UR's moveJ does.
+        delta = float(np.max(np.abs(goal - start)))
+        v_s = speed / delta if delta > 1e-9 else math.inf
+        a_s = accel / delta if delta > 1e-9 else math.inf
+        self._start(start, goal, v_s, a_s, "joint", now_s)
+
+    def _start(
+        self, start: np.ndarray, goal: np.ndarray, v_s: float, a_s: float, kind: str, now_s: float
+    ) -> None:
+        st = self.state
+        st.blocked = False
+        if not math.isfinite(v_s):
+            st.target = goal
+            st.segment = None
+            st.settled = False
+            st.traj_end_s = now_s
+            return
+        seg = Segment(start, goal, Profile.trapezoid(now_s, v_s, a_s), kind)
+        st.segment = seg
+        st.settled = False
+        st.traj_end_s = seg.profile.end_s
+
+    def stop(self, decel: float, now_s: float) -> None:
+        """Decelerate along the current path at `decel` (m/s², or rad/s² for pure rotation)."""
+        st = self.state
+        seg = st.segment
+        if seg is None:
+            return
+        s, v = seg.profile.at(now_s)
+        span = seg.end - seg.start
+        dist_m = float(np.linalg.norm(span[:3]))
+        a_s = decel / dist_m if dist_m > 1e-9 else decel / max(abs(float(span[3])), 1e-9)
+        if v <= 1e-12:
+            st.segment = None
+            st.traj_end_s = now_s
+            return
+        seg.profile = Profile(now_s, s, v, [(v / a_s, -a_s)])
+        seg.kind = "stop"
+        st.traj_end_s = seg.profile.end_s
+
+    def hold(self, point: np.ndarray, now_s: float) -> None:
+        """Abandon any move and hold `point` (after a protective stop)."""
+        self.state.segment = None
+        self.state.target = np.array(point, dtype=float)
+        self.state.traj_end_s = now_s
+
+    def update(self, now_s: float) -> np.ndarray:
+        """The commanded carriage point at `now_s`."""
+        st = self.state
+        if st.segment is not None:
+            point, _ = st.segment.point(now_s)
+            st.target = point
+            if now_s >= st.traj_end_s:
+                st.segment = None
+        return st.target
