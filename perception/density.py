@@ -10,7 +10,7 @@ The network regresses `DENSITY_SCALE` × density (counts per pixel of its input)
 checkpoint's count calibration. Its ground truth is a Gaussian per counted part, each summing to
 its weight, so the integral is the (visible) part count: σ = `NET_SIGMA_PER_SIZE` ×
 `TARGET_PART_PX` = 0.4 × 12 = 4.8 px at the network's
-resolution (a smoother target than the full-resolution maps `sim_backend.synth_density` saves
+resolution (a smoother target than the full-resolution maps `cell synth density` saves
 with σ = `SIGMA_PER_SIZE` × part size = 0.25 × size; the counts are identical).
 
 This module is the inference side: the network's inputs (`shape_features`, `height_feature`,
@@ -41,7 +41,7 @@ from perception.views import ContainerView
 log = logging.getLogger(__name__)
 
 RANDOM_SHAPE = "random_shape"
-"""The part name of synthetic scenes of procedurally generated shapes (`sim_backend.synth_density`)."""
+"""The part name of synthetic scenes of procedurally generated shapes (`sim_backend.random_shapes`)."""
 TARGET_PART_PX = 12.0
 DENSITY_SCALE = 100.0
 SIGMA_PER_SIZE = 0.25

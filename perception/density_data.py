@@ -1,4 +1,4 @@
-"""Training data for the density U-Net: scenes read from `sim_backend.synth_density` folders, and
+"""Training data for the density U-Net: scenes read from `cell synth density` folders, and
 the augmented crops cut from them.
 
 A scene's bin region is cropped once at full resolution (`load_scene`). Every training step cuts

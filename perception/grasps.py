@@ -55,13 +55,12 @@ from cell.base.errors import SafetyLimitError
 from cell.base.geometry import image_angle_to_base_yaw, pixel_to_plane, pose_from_xyz_yaw
 from cell.base.hal import Pose, RGBDFrame
 from cell.base.parts import PartSpec
+from perception.grasp_fingers import Fingers, FingerScale
+from perception.grasp_obstacles import ObstacleMap, blocker_names, near_neighbour, obstacle_crop
 from perception.segmentation import Instance, Segmentation
 from perception.views import ContainerView
 
 # Finger footprints are rasterised with `cv2.fillConvexPoly` at 1/4 px vertex precision.
-_SUBPIXEL_BITS = 2
-_SUBPIXEL = 1 << _SUBPIXEL_BITS
-_TO_NORMAL = np.array([-1.0, 1.0])
 
 
 class GripperModel(Protocol):
@@ -235,7 +234,7 @@ def detect_grasps(
     height = segmentation.height_m
     region = segmentation.region
     cam_above_floor_m = float(view.t_base_cam[2, 3] - view.floor_z_m)
-    obstacles = _ObstacleMap.build(segmentation, params) if segmentation.instances else None
+    obstacles = ObstacleMap.build(segmentation, params) if segmentation.instances else None
     grasps = [
         _grasp_instance(
             inst,
@@ -261,7 +260,7 @@ def _grasp_instance(
     labels: np.ndarray,
     height: np.ndarray,
     region: np.ndarray,
-    obstacles: _ObstacleMap | None,
+    obstacles: ObstacleMap | None,
     view: ContainerView,
     cam_above_floor_m: float,
     gripper: GripperModel,
@@ -272,7 +271,7 @@ def _grasp_instance(
     """The grasp of one instance: the module docstring's steps 1–6 in order."""
     rel, p, aspect, along_p = _orientation(inst)
     length_px = float(along_p.max() - along_p.min() + 1.0)
-    scale = _FingerScale.at(inst, view, cam_above_floor_m, gcfg, params)
+    scale = FingerScale.at(inst, view, cam_above_floor_m, gcfg, params)
     base_reason = _shape_reason(inst, labels, gcfg, library, params, scale.m_per_px)
     dirs, offsets, turns = _candidates(p, aspect, inst, length_px, params)
     # The obstacle map around the part, padded for the widest opening and the isolation ring.
@@ -280,8 +279,8 @@ def _grasp_instance(
     pad_px = int(math.ceil(max_reach_px + scale.iso_px + scale.half_w_px + 3.0))
     crop = obstacles.crop(inst, pad_px) if obstacles is not None else None
     if crop is None:
-        crop = _obstacle_crop(inst, labels, height, region, pad_px=pad_px, params=params)
-    cand = _Fingers(rel, p, np.array(inst.centroid_px), dirs, offsets, scale, crop)
+        crop = obstacle_crop(inst, labels, height, region, pad_px=pad_px, params=params)
+    cand = Fingers(rel, p, np.array(inst.centroid_px), dirs, offsets, scale, crop)
     k = cand.search(base_reason, gripper.max_aperture_m, params)
     m_per_px = scale.m_per_px
     band_m_k = (cand.band_hi[k] - cand.band_lo[k]) * m_per_px
@@ -340,37 +339,6 @@ def _orientation(inst: Instance) -> tuple[np.ndarray, np.ndarray, float, np.ndar
     return rel, p, aspect, rel @ p
 
 
-@dataclass(frozen=True)
-class _FingerScale:
-    """Metres per pixel at the part's mid-height, and the fingers' sizes in those pixels."""
-
-    m_per_px: float
-    half_finger_px: float
-    half_w_px: float
-    """Half the finger's width plus the lateral margin."""
-    thickness_px: float
-    iso_px: float
-
-    @classmethod
-    def at(
-        cls,
-        inst: Instance,
-        view: ContainerView,
-        cam_above_floor_m: float,
-        gcfg: GripperConfig,
-        params: GraspParams,
-    ) -> _FingerScale:
-        m_per_px = (cam_above_floor_m - inst.height_m / 2.0) / view.intrinsics.fx
-        half_finger_px = gcfg.finger_width_m / 2.0 / m_per_px
-        return cls(
-            m_per_px,
-            half_finger_px,
-            half_finger_px + params.lateral_margin_m / m_per_px,
-            gcfg.finger_thickness_m / m_per_px,
-            params.isolation_margin_m / m_per_px,
-        )
-
-
 def _shape_reason(
     inst: Instance,
     labels: np.ndarray,
@@ -389,157 +357,15 @@ def _shape_reason(
         )
     if inst.flat_top and inst.tilt_rad > math.radians(params.max_tilt_deg):
         return f"part tilted {math.degrees(inst.tilt_rad):.0f}°: leaning on another part"
-    if (near := _near_neighbour(inst, labels, params.min_gap_m / m_per_px)) is not None:
+    if (near := near_neighbour(inst, labels, params.min_gap_m / m_per_px)) is not None:
         return f"part {near} touches it or lies within {params.min_gap_m * 1e3:.0f} mm (not isolated)"
     if inst.height_m > gcfg.finger_length_m:
         return f"part {inst.height_m * 1e3:.1f} mm tall: taller than the fingers"
     return "ok"
 
 
-class _Fingers:
-    """Steps 2–4 for one part: the contacts and finger bands of its candidate closing axes, their
-    swept finger footprints, and the test of those against the obstacle map around the part."""
-
-    def __init__(
-        self,
-        rel: np.ndarray,
-        p: np.ndarray,
-        centroid: np.ndarray,
-        dirs: np.ndarray,
-        offsets: np.ndarray,
-        scale: _FingerScale,
-        crop: tuple[np.ndarray, int, int],
-    ) -> None:
-        self.rel, self.p, self.dirs, self.offsets, self.scale = rel, p, dirs, offsets, scale
-        self.normals = dirs[:, ::-1] * _TO_NORMAL  # (−v, u)
-        self.origins = centroid[None, :] + offsets[:, None] * p[None, :]
-        n_cand = len(offsets)
-        self.t1, self.t2 = np.zeros(n_cand), np.zeros(n_cand)
-        self.band_lo, self.band_hi = np.zeros(n_cand), np.zeros(n_cand)
-        self.clearance_m = np.zeros(n_cand)
-        self.bits = np.full(n_cand, 3)
-        """Per candidate: the obstacle map's bits under its footprints (3 where not tested)."""
-        self.tried: tuple[int, list[list[tuple[float, float]]]] | None = None
-        """The last candidate tested and its footprints."""
-        self.codes, self.ox, self.oy = crop
-        self.canvas = np.zeros(self.codes.shape, np.uint8)
-
-    def contacts(self, sel: np.ndarray) -> None:
-        """s1, s2 (t1, t2 along the closing axis) and the fingers' band edges for `sel`."""
-        if sel.size == 1:
-            self.contact_one(int(sel[0]))
-            return
-        rel, dirs, normals, offsets, p = self.rel, self.dirs, self.normals, self.offsets, self.p
-        # k×N (along, across) rows, copied contiguous for fast reductions along them.
-        t = np.ascontiguousarray((rel @ dirs[sel].T).T)
-        off = np.ascontiguousarray((rel @ normals[sel].T).T)
-        if offsets[sel].any():
-            t -= (offsets[sel] * (dirs[sel] @ p))[:, None]
-            off -= (offsets[sel] * (normals[sel] @ p))[:, None]
-        off = np.abs(off, out=off)
-        # A shifted line may pass between pixel centres of a thin part: take the nearest row.
-        on_line = off <= np.maximum(0.5, off.min(axis=1, keepdims=True) + 0.5)
-        self.t1[sel] = np.where(on_line, t, np.inf).min(axis=1) - 0.5
-        self.t2[sel] = np.where(on_line, t, -np.inf).max(axis=1) + 0.5
-        in_band = off <= self.scale.half_finger_px
-        self.band_lo[sel] = np.where(in_band, t, np.inf).min(axis=1) - 0.5
-        self.band_hi[sel] = np.where(in_band, t, -np.inf).max(axis=1) + 0.5
-
-    def contact_one(self, j: int) -> None:
-        """`contacts` of the one candidate j, on 1-D rows (fewer, cheaper calls)."""
-        rel, dirs, normals, offsets, p = self.rel, self.dirs, self.normals, self.offsets, self.p
-        t, off = (rel @ dirs[j : j + 1].T)[:, 0], (rel @ normals[j : j + 1].T)[:, 0]
-        if offsets[j] != 0.0:
-            t -= offsets[j] * (dirs[j] @ p)
-            off -= offsets[j] * (normals[j] @ p)
-        off = np.abs(off, out=off)
-        on_line = t[off <= max(0.5, float(off.min()) + 0.5)]
-        self.t1[j], self.t2[j] = float(on_line.min()) - 0.5, float(on_line.max()) + 0.5
-        in_band = t[off <= self.scale.half_finger_px]
-        if in_band.size:
-            self.band_lo[j], self.band_hi[j] = float(in_band.min()) - 0.5, float(in_band.max()) + 0.5
-        else:  # as the where-min of no pixels
-            self.band_lo[j], self.band_hi[j] = math.inf, -math.inf
-
-    def fingers_at(self, k: int, reach_px: float, extra_px: float) -> list[list[tuple[float, float]]]:
-        """Corners (u, v) of both fingers' swept footprints for candidate k (2 × 4 points), grown
-        by `extra_px` sideways and outwards. Python floats: per-call numpy costs more here."""
-        dirs, normals, origins = self.dirs, self.normals, self.origins
-        du, dv = float(dirs[k, 0]), float(dirs[k, 1])
-        nu, nv = float(normals[k, 0]), float(normals[k, 1])
-        cu, cv_ = float(origins[k, 0]), float(origins[k, 1])
-        w = self.scale.half_w_px + extra_px
-        corners = []
-        for sign, edge in ((-1.0, float(self.band_lo[k])), (1.0, float(self.band_hi[k]))):
-            near, far = edge, edge + sign * (reach_px + extra_px)
-            corners.append(
-                [
-                    (cu + t * du + s * w * nu, cv_ + t * dv + s * w * nv)
-                    for t, s in ((near, -1.0), (far, -1.0), (far, 1.0), (near, 1.0))
-                ]
-            )
-        return corners
-
-    def under(self, fingers: list[list[tuple[float, float]]], whole: bool = False) -> int:
-        """The map's bits (1 blocked, 2 off the floor) under the footprints, or-ed together.
-        Drawn in the footprints' bounding box only (a shift by whole pixels rasterises the
-        same), unless `whole`: then the canvas holds exactly the footprints afterwards."""
-        codes, canvas, ox, oy = self.codes, self.canvas, self.ox, self.oy
-        # round() rounds half to even, as np.rint.
-        us = [round((u - ox) * _SUBPIXEL) for f in fingers for u, _ in f]
-        vs = [round((v - oy) * _SUBPIXEL) for f in fingers for _, v in f]
-        if whole:
-            bx0 = by0 = 0
-            by1, bx1 = canvas.shape
-        else:
-            bx0, by0 = max((min(us) >> _SUBPIXEL_BITS) - 1, 0), max((min(vs) >> _SUBPIXEL_BITS) - 1, 0)
-            bx1, by1 = (max(us) >> _SUBPIXEL_BITS) + 2, (max(vs) >> _SUBPIXEL_BITS) + 2
-            if not codes[by0:by1, bx0:bx1].any():
-                return 0  # nothing under the footprints' bounding box at all
-        sub = canvas[by0:by1, bx0:bx1]
-        if sub.size == 0:
-            return 0
-        sub.fill(0)
-        # fillPoly adds the offset (in the points' fixed-point units) before rasterising: the
-        # same integers as shifting every vertex by the box's corner.
-        pts = np.array(list(zip(us, vs, strict=True)), np.int32).reshape(len(fingers), -1, 2)
-        offset = (-(bx0 << _SUBPIXEL_BITS), -(by0 << _SUBPIXEL_BITS))
-        cv2.fillPoly(sub, pts, 1, cv2.LINE_8, _SUBPIXEL_BITS, offset)
-        return int(np.bitwise_or.reduce(codes[by0:by1, bx0:bx1][sub.view(bool)], initial=0))
-
-    def search(self, base_reason: str, max_aperture_m: float, params: GraspParams) -> int:
-        """Step 4: the first candidate whose footprints are clear, else the first one (index)."""
-        n_cand = len(self.offsets)
-        m_per_px, thickness_px = self.scale.m_per_px, self.scale.thickness_px
-        clearance_m, bits = self.clearance_m, self.bits
-        # Most parts take their first candidate: test it alone, then a few more, then the rest.
-        chunks = ((0, 1),) if base_reason != "ok" else ((0, 1), (1, 5), (5, n_cand))
-        for start, stop in chunks:
-            stop = min(stop, n_cand)
-            if stop <= start:
-                break
-            if stop - start == 1:  # Python floats for one candidate: the same arithmetic
-                self.contact_one(start)
-                band_1 = (float(self.band_hi[start]) - float(self.band_lo[start])) * m_per_px
-                clearance_m[start] = min(params.open_clearance_m, (max_aperture_m - band_1) / 2.0)
-            else:
-                sel = np.arange(start, stop)
-                self.contacts(sel)
-                band_m = (self.band_hi[sel] - self.band_lo[sel]) * m_per_px
-                clearance_m[sel] = np.minimum(params.open_clearance_m, (max_aperture_m - band_m) / 2.0)
-            for j in range(start, stop):
-                clear_j = float(clearance_m[j])
-                if clear_j < params.min_open_clearance_m:
-                    continue
-                self.tried = (j, self.fingers_at(j, max(clear_j, 0.0) / m_per_px + thickness_px, 0.0))
-                bits[j] = self.under(self.tried[1])
-                if bits[j] == 0:
-                    return j
-        return 0
-
-
 def _footprint_reason(
-    cand: _Fingers,
+    cand: Fingers,
     k: int,
     base_reason: str,
     band_m_k: float,
@@ -560,12 +386,12 @@ def _footprint_reason(
         return "a finger would land outside the tray floor"
     if cand.bits[k] & 1:
         cand.under(fingers, whole=True)  # leaves candidate k's footprint on the canvas
-        return f"a finger collides with {_blocker_names(inst, labels, cand.canvas, cand.ox, cand.oy)}"
+        return f"a finger collides with {blocker_names(inst, labels, cand.canvas, cand.ox, cand.oy)}"
     return "ok"
 
 
 def _contact_chord(
-    cand: _Fingers, k: int
+    cand: Fingers, k: int
 ) -> tuple[tuple[float, float], tuple[float, float], float, tuple[float, float], float]:
     """Step 2's contacts of candidate k: (s1, s2 ordered so s1s2 points towards +v, θ, ζ, |s1s2|)."""
     du, dv = float(cand.dirs[k, 0]), float(cand.dirs[k, 1])
@@ -615,105 +441,3 @@ def _grasp_pose(
         yaw += math.pi
     tip_z = view.floor_z_m - params.tip_below_floor_m
     return yaw, pose_from_xyz_yaw(float(centre[0]), float(centre[1]), tip_z + gcfg.tcp_to_tip_m, yaw)
-
-
-def _near_neighbour(inst: Instance, labels: np.ndarray, gap_px: float) -> int | None:
-    """Another instance within `gap_px` of this one's mask, if any (the nearest label found)."""
-    r = int(math.ceil(gap_px))
-    x0, y0, bw, bh = inst.bbox_px
-    hgt, wid = labels.shape
-    ys0, ys1, xs0, xs1 = max(y0 - r, 0), min(y0 + bh + r, hgt), max(x0 - r, 0), min(x0 + bw + r, wid)
-    lab = labels[ys0:ys1, xs0:xs1]
-    other = (lab >= 0) & (lab != inst.index)
-    if not other.any():  # nothing else anywhere near (the common case): no dilation needed
-        return None
-    own = (lab == inst.index).astype(np.uint8)
-    others = lab[cv2.dilate(own, _disk(r)).astype(bool) & other]
-    return int(np.bincount(others).argmax()) if others.size else None
-
-
-@functools.lru_cache(maxsize=16)
-def _disk(r: int) -> np.ndarray:
-    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-
-
-@dataclass(frozen=True)
-class _ObstacleMap:
-    """`_obstacle_crop`'s codes for the whole frame at once: over the segmentation's region of
-    interest, grown by `pad` pixels that hold 2 (outside the ROI nothing is labelled and nothing
-    stands up, and it is off the floor). A crop is sliced from it and the instance's own mask
-    cleared of bit 1: exactly `_obstacle_crop`'s map, since inside the ROI the labels equal the
-    masks (`Segmentation.roi_px`). Crops wider than `pad` fall back to `_obstacle_crop`."""
-
-    codes: np.ndarray
-    x0: int
-    y0: int
-
-    pad = 48
-
-    @classmethod
-    def build(cls, segmentation: Segmentation, params: GraspParams) -> _ObstacleMap | None:
-        if segmentation.roi_px is None:
-            return None
-        x0, y0, x1, y1 = segmentation.roi_px
-        if x1 <= x0 or y1 <= y0:
-            return None
-        pad = cls.pad
-        codes = np.full((y1 - y0 + 2 * pad, x1 - x0 + 2 * pad), 2, np.uint8)
-        lab = segmentation.labels[y0:y1, x0:x1]
-        occupied = (lab >= 0) | (segmentation.height_m[y0:y1, x0:x1] > params.obstacle_height_m)
-        off_floor = ~segmentation.region[y0:y1, x0:x1]
-        np.bitwise_or(occupied.view(np.uint8), off_floor.view(np.uint8) << 1, out=codes[pad:-pad, pad:-pad])
-        return cls(codes, x0 - pad, y0 - pad)
-
-    def crop(self, inst: Instance, pad_px: int) -> tuple[np.ndarray, int, int] | None:
-        bx, by, bw, bh = inst.bbox_px
-        ox, oy = bx - pad_px, by - pad_px
-        cx0, cy0 = ox - self.x0, oy - self.y0
-        cx1, cy1 = cx0 + bw + 2 * pad_px, cy0 + bh + 2 * pad_px
-        if cx0 < 0 or cy0 < 0 or cx1 > self.codes.shape[1] or cy1 > self.codes.shape[0]:
-            return None
-        codes = self.codes[cy0:cy1, cx0:cx1].copy()
-        # The part itself blocks nothing (its pixels keep the off-floor bit).
-        codes[pad_px : pad_px + bh, pad_px : pad_px + bw][inst.mask] &= 2
-        return codes, ox, oy
-
-
-def _obstacle_crop(
-    inst: Instance,
-    labels: np.ndarray,
-    height: np.ndarray,
-    region: np.ndarray,
-    *,
-    pad_px: int,
-    params: GraspParams,
-) -> tuple[np.ndarray, int, int]:
-    """Around the instance's box (padded), a uint8 map: bit 1 where a finger is blocked
-    (another part, or anything taller than `obstacle_height_m` but the part itself), bit 2
-    off the tray floor (pixels beyond the image included). Returns it and its origin (u, v)."""
-    x0, y0, bw, bh = inst.bbox_px
-    hgt, wid = labels.shape
-    ox, oy = x0 - pad_px, y0 - pad_px
-    cw, ch = bw + 2 * pad_px, bh + 2 * pad_px
-    codes = np.full((ch, cw), 2, np.uint8)
-    fx0, fy0 = max(ox, 0), max(oy, 0)
-    fx1, fy1 = min(ox + cw, wid), min(oy + ch, hgt)
-    if fx1 > fx0 and fy1 > fy0:
-        lab = labels[fy0:fy1, fx0:fx1]
-        tall = height[fy0:fy1, fx0:fx1] > params.obstacle_height_m
-        blocked = (lab != inst.index) & ((lab >= 0) | tall)
-        off_floor = ~region[fy0:fy1, fx0:fx1]
-        codes[fy0 - oy : fy1 - oy, fx0 - ox : fx1 - ox] = blocked.astype(np.uint8) | (
-            off_floor.astype(np.uint8) << 1
-        )
-    return codes, ox, oy
-
-
-def _blocker_names(inst: Instance, labels: np.ndarray, footprint: np.ndarray, ox: int, oy: int) -> str:
-    """Which parts lie under a footprint (a mask whose origin is (ox, oy)), for the reason text."""
-    ys, xs = np.nonzero(footprint)
-    ys, xs = ys + oy, xs + ox
-    inside = (ys >= 0) & (ys < labels.shape[0]) & (xs >= 0) & (xs < labels.shape[1])
-    found = np.unique(labels[ys[inside], xs[inside]])
-    parts = [f"part {x}" for x in found.tolist() if x >= 0 and x != inst.index]
-    return ", ".join(parts) if parts else "an unlabelled obstacle"

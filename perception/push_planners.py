@@ -53,16 +53,21 @@ def plan_outsweep(
 ) -> PushPlan | None:
     """Outsweep on the two closest parts of `cluster` (all parts when None); None if infeasible.
 
-    The approach comes from the side of C1C2 where the cluster's other parts lie (on average),
-    and starts at the first point behind them where the fingers are clear of every part: the
-    fingers come in between the rest of the cluster and the pair, so the opening at C0 drives the
-    pair apart and the stroke has already pushed through the rest. (On 20 random three-part
-    clusters in simulation this took 0.95 outsweeps per cluster, against 1.7 approaching from the
-    side without them, which leaves the third part touching.) Ties — a pair, or the rest on
-    C1C2 — go to the side with fewer other parts in the fingers' corridor, then the shorter
-    approach, then chance. The end aperture is the widest that keeps the opened
-    fingers inside the tray less the margin. Approach directions within `AVOID_ANGLE_RAD` of one
-    in `avoid_directions` (pushes that achieved nothing, see `PushHistory`) are not used.
+    1. The pair: the two closest parts C1, C2 of the cluster and their midpoint C0; the closing
+       axis lies along C1C2.
+    2. `_outsweep_end_aperture`: the widest opening that keeps the opened fingers inside the
+       tray less the margin; too little room to spread the pair is no outsweep.
+    3. `_outsweep_approaches`: the approach from each side of C1C2, perpendicular to it. It
+       starts at the first point behind the cluster's other parts where the fingers are clear of
+       every part: the fingers come in between the rest of the cluster and the pair, so the
+       opening at C0 drives the pair apart and the stroke has already pushed through the rest
+       (in simulation this needs fewer outsweeps per cluster than approaching from the side
+       without them, which leaves the third part touching). Approach directions within
+       `AVOID_ANGLE_RAD` of one in `avoid_directions` (pushes that achieved nothing, see
+       `PushHistory`) are not used.
+    4. The side where the cluster's other parts lie (on average) wins. Ties (a pair, or the rest
+       on C1C2) go to the side with fewer other parts in the fingers' corridor, then the shorter
+       approach, then chance.
     """
     pts = np.asarray(centres_xy_m, dtype=float)
     radii = np.asarray(radii_m, dtype=float)
@@ -80,31 +85,13 @@ def plan_outsweep(
     yaw = math.atan2(u[1], u[0])
     g = gripper_geom
     ap0 = g.approach_aperture_m
-    half_lat, half_lon = g.lateral_half_m(ap0), g.along_half_m
-    # Widest opening whose outer finger edges stay in the tray (less margin), along C1C2.
-    lo_t, hi_t = tray_t_range(c0, u, tray, margin, g.along_half_m, 0.0)
-    room = min(-lo_t, hi_t)  # distance from C0 to the tray limit along ±u (finger edge)
-    ap_end = min(g.max_aperture_m, 2 * (room - g.finger_thickness_m) - 1e-6)
+    ap_end = _outsweep_end_aperture(c0, u, tray, margin, g)
     min_spread = ap0 + 0.008
     if ap_end < min_spread:
         return None
-    rest = [j for j in idx if j not in (i1, i2)]
-    candidates = []
-    for sign in (1.0, -1.0):
-        d = sign * perp(u)  # approach direction: P_i → C0
-        if avoided(d, avoid_directions):
-            continue
-        t, lat = line_coords(pts, c0, d)
-        intervals = blocked_intervals(t, lat, radii, half_lat, half_lon, clearance_m)
-        in_way = [j for a, b, j in intervals if a + b < 0.0 and j not in (i1, i2)]
-        t_start = free_point(-(half_lon + clearance_m), intervals, forward=False)
-        t_lo, t_hi = tray_t_range(c0, d, tray, margin, half_lat, half_lon)
-        if not (t_lo <= t_start <= 0.0 <= t_hi):
-            continue
-        # Where the cluster's other parts lie along the approach (< 0: on the approach side),
-        # to 0.1 mm so that parts on C1C2 tie.
-        rest_ahead_m = round(float(np.mean((pts[rest] - c0) @ d)), 4) if rest else 0.0
-        candidates.append((rest_ahead_m, len(in_way), -t_start, rng.random(), d, t_start))
+    candidates = _outsweep_approaches(
+        pts, radii, idx, (i1, i2), c0, u, tray, g, margin, clearance_m, avoid_directions, rng
+    )
     if not candidates:
         return None
     _, n_way, _, _, d, t_start = min(candidates, key=lambda c: c[:4])
@@ -123,6 +110,55 @@ def plan_outsweep(
             f"{-t_start * 1e3:.0f} mm, {n_way} other part(s) in the way, open to {ap_end * 1e3:.0f} mm"
         ),
     )
+
+
+def _outsweep_end_aperture(
+    c0: np.ndarray, u: np.ndarray, tray: Container, margin: float, g: GripperGeom
+) -> float:
+    """Step 2: the widest opening at C0 whose outer finger edges stay in the tray (less the
+    margin) along the closing axis u."""
+    lo_t, hi_t = tray_t_range(c0, u, tray, margin, g.along_half_m, 0.0)
+    room = min(-lo_t, hi_t)  # distance from C0 to the tray limit along ±u (finger edge)
+    return min(g.max_aperture_m, 2 * (room - g.finger_thickness_m) - 1e-6)
+
+
+def _outsweep_approaches(
+    pts: np.ndarray,
+    radii: np.ndarray,
+    idx: Sequence[int],
+    pair: tuple[int, int],
+    c0: np.ndarray,
+    u: np.ndarray,
+    tray: Container,
+    g: GripperGeom,
+    margin: float,
+    clearance_m: float,
+    avoid_directions: Sequence[np.ndarray],
+    rng: np.random.Generator,
+) -> list[tuple[float, int, float, float, np.ndarray, float]]:
+    """Step 3: the feasible approaches to C0 from either side of C1C2 (+perp(u) first), each as
+    its ranking key (the rest's mean position along the approach, the other parts in the way,
+    the approach's length, a random draw) followed by its direction d and start t along d."""
+    i1, i2 = pair
+    half_lat, half_lon = g.lateral_half_m(g.approach_aperture_m), g.along_half_m
+    rest = [j for j in idx if j not in (i1, i2)]
+    candidates = []
+    for sign in (1.0, -1.0):
+        d = sign * perp(u)  # approach direction: P_i → C0
+        if avoided(d, avoid_directions):
+            continue
+        t, lat = line_coords(pts, c0, d)
+        intervals = blocked_intervals(t, lat, radii, half_lat, half_lon, clearance_m)
+        in_way = [j for a, b, j in intervals if a + b < 0.0 and j not in (i1, i2)]
+        t_start = free_point(-(half_lon + clearance_m), intervals, forward=False)
+        t_lo, t_hi = tray_t_range(c0, d, tray, margin, half_lat, half_lon)
+        if not (t_lo <= t_start <= 0.0 <= t_hi):
+            continue
+        # Where the cluster's other parts lie along the approach (< 0: on the approach side),
+        # to 0.1 mm so that parts on C1C2 tie.
+        rest_ahead_m = round(float(np.mean((pts[rest] - c0) @ d)), 4) if rest else 0.0
+        candidates.append((rest_ahead_m, len(in_way), -t_start, rng.random(), d, t_start))
+    return candidates
 
 
 def _wall_room_m(xy: np.ndarray, tray: Container) -> float:

@@ -136,7 +136,16 @@ def plan_from_density(
     max_candidates: int = 5,
     settings: FootprintSettings | None = None,
 ) -> list[RoughGrasp]:
-    """Rough grasps, best first, from a density estimate (a pure function of arrays)."""
+    """Rough grasps, best first, from a density estimate (a pure function of arrays).
+
+    1. `_best_footprints`: at every net pixel, the closing-axis angle whose footprint scores best
+       (expected count in the gap less the landing penalty), among the angles that keep the open
+       fingers and the gripper's body inside the bin walls;
+    2. the candidates: the best-scoring pixel, again and again, each suppressing its
+       neighbourhood (half the aperture), until `max_candidates` or the expected count falls
+       below `min_expected_count`;
+    3. `_tip_height`: each candidate's fingertip height from the depth, where there is one.
+    """
     fp = settings or FootprintSettings()
     dens = res.density.astype(np.float32)
     h, w = dens.shape
@@ -147,10 +156,53 @@ def plan_from_density(
     u_net, v_net = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
     u_fr, v_fr = res.net_to_frame(u_net, v_net)
     x, y = _floor_xy(view, u_fr, v_fr, view.floor_z_m + part_size_m)
+    best_score, best_count, best_angle = _best_footprints(dens, x, y, view, mpp, open_aperture_m, fp)
+
+    heights = view.height_above_floor_m(depth_m) if depth_m is not None else None
+    nms_px = max(1, int(round(open_aperture_m / 2 / mpp)))
+    work = best_score.copy()
+    out: list[RoughGrasp] = []
+    while len(out) < max_candidates:
+        idx = int(np.argmax(work))
+        vi, ui = divmod(idx, w)
+        if not np.isfinite(work[vi, ui]) or best_count[vi, ui] < fp.min_expected_count:
+            break
+        work[max(0, vi - nms_px) : vi + nms_px + 1, max(0, ui - nms_px) : ui + nms_px + 1] = -np.inf
+        u, v = float(u_fr[vi, ui]), float(v_fr[vi, ui])
+        tip_z = _tip_height(
+            heights, view, u, v, float(best_angle[vi, ui]), mpp * res.scale, part_size_m, open_aperture_m, fp
+        )
+        gx, gy = _floor_xy(view, np.array(u), np.array(v), tip_z)
+        out.append(
+            RoughGrasp(
+                x_m=float(gx),
+                y_m=float(gy),
+                tip_z_m=float(tip_z),
+                yaw_rad=image_angle_to_base_yaw(float(best_angle[vi, ui]), view.t_base_cam),
+                expected_count=float(best_count[vi, ui]),
+                score=float(best_score[vi, ui]),
+                pixel=(u, v),
+            )
+        )
+    return out
+
+
+def _best_footprints(
+    dens: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    view: ContainerView,
+    mpp: float,
+    open_aperture_m: float,
+    fp: FootprintSettings,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step 1: per net pixel (base-frame x, y at one part size above the floor), the best score
+    over `fp.angles` closing axes (−inf where none clears the walls), that axis's expected count
+    in the gap, and its image angle."""
+    h, w = dens.shape
     cx, cy, _ = view.floor_center_m
     # The open fingers and, once they reach into the bin, the gripper's body above them must clear
-    # the walls. (With the fingers' footprint alone, the body hit the rim at steep yaws: those
-    # were the protective stops of the first density grabs.)
+    # the walls (with the fingers' footprint alone, the body hits the rim at steep yaws).
     reach_len = max(open_aperture_m / 2 + fp.finger_thickness_m, fp.body_length_m / 2) + fp.wall_clearance_m
     reach_wid = max(fp.finger_width_m / 2, fp.body_width_m / 2) + fp.wall_clearance_m
 
@@ -174,50 +226,38 @@ def plan_from_density(
         best_score = np.where(better, score, best_score)
         best_count = np.where(better, e_gap, best_count)
         best_angle = np.where(better, a, best_angle)
+    return best_score, best_count, best_angle
 
-    heights = view.height_above_floor_m(depth_m) if depth_m is not None else None
-    nms_px = max(1, int(round(open_aperture_m / 2 / mpp)))
-    work = best_score.copy()
-    out: list[RoughGrasp] = []
-    while len(out) < max_candidates:
-        idx = int(np.argmax(work))
-        vi, ui = divmod(idx, w)
-        if not np.isfinite(work[vi, ui]) or best_count[vi, ui] < fp.min_expected_count:
-            break
-        work[max(0, vi - nms_px) : vi + nms_px + 1, max(0, ui - nms_px) : ui + nms_px + 1] = -np.inf
-        u, v = float(u_fr[vi, ui]), float(v_fr[vi, ui])
-        top_m = land_m = 0.0
-        if heights is not None:
-            mpp_frame = mpp * res.scale
-            top_m = _height_percentile(
-                heights, view, u, v, 0.0, part_size_m / 2, part_size_m / 2, 0.0, mpp_frame
-            )
-            off = open_aperture_m / 2 + fp.finger_thickness_m / 2
-            half = (fp.finger_thickness_m / 2 + fp.landing_clearance_m, fp.finger_width_m / 2)
-            a = float(best_angle[vi, ui])
-            land_m = max(
-                _height_percentile(heights, view, u, v, sign * off, half[0], half[1], a, mpp_frame)
-                for sign in (1.0, -1.0)
-            )
-        tip_above = max(
-            fp.min_tip_above_floor_m,
-            top_m - fp.descend_part_sizes * part_size_m,
-            land_m + fp.landing_tip_clearance_m if fp.land_on_top else 0.0,
+
+def _tip_height(
+    heights: np.ndarray | None,
+    view: ContainerView,
+    u: float,
+    v: float,
+    angle_rad: float,
+    mpp_frame: float,
+    part_size_m: float,
+    open_aperture_m: float,
+    fp: FootprintSettings,
+) -> float:
+    """Step 3: the fingertips' z for a grasp at frame pixel (u, v), closing axis at `angle_rad`
+    in the image: the module docstring's descent below the local top (`heights`: above the
+    floor; None, no depth: from the floor)."""
+    top_m = land_m = 0.0
+    if heights is not None:
+        top_m = _height_percentile(heights, view, u, v, 0.0, part_size_m / 2, part_size_m / 2, 0.0, mpp_frame)
+        off = open_aperture_m / 2 + fp.finger_thickness_m / 2
+        half = (fp.finger_thickness_m / 2 + fp.landing_clearance_m, fp.finger_width_m / 2)
+        land_m = max(
+            _height_percentile(heights, view, u, v, sign * off, half[0], half[1], angle_rad, mpp_frame)
+            for sign in (1.0, -1.0)
         )
-        tip_z = view.floor_z_m + tip_above
-        gx, gy = _floor_xy(view, np.array(u), np.array(v), tip_z)
-        out.append(
-            RoughGrasp(
-                x_m=float(gx),
-                y_m=float(gy),
-                tip_z_m=float(tip_z),
-                yaw_rad=image_angle_to_base_yaw(float(best_angle[vi, ui]), view.t_base_cam),
-                expected_count=float(best_count[vi, ui]),
-                score=float(best_score[vi, ui]),
-                pixel=(u, v),
-            )
-        )
-    return out
+    tip_above = max(
+        fp.min_tip_above_floor_m,
+        top_m - fp.descend_part_sizes * part_size_m,
+        land_m + fp.landing_tip_clearance_m if fp.land_on_top else 0.0,
+    )
+    return view.floor_z_m + tip_above
 
 
 class DensityRoughEstimator:

@@ -30,7 +30,9 @@ full-frame label image.
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import cv2
@@ -277,27 +279,21 @@ def _merge_by_library(
     better than the two pieces do together: a bolt's head stands higher than its shank, a step
     the segmentation cuts at (the shank alone looks like a screw, the head like a nut on its side).
 
+    1. `_multi_seed_blobs`: the blobs of several seeds (unless `multi` lists them);
+    2. per blob, `_library_fit` of each seed;
+    3. `_merge_whole`: a part cut into several pieces (more than two, one of them matching no
+       part, tops within `_MAX_MERGE_STEP_M`) becomes one when the whole blob matches a part;
+    4. otherwise `_merge_pairs`: the best merge of two touching pieces first, until none gains.
+
     `measures`, when given, receives for each label left in those blobs its blob's box and the
     `_measure` of its final pixels in that box."""
-    if multi is None:  # the blobs of several labels
-        seeded = lab > 0
-        stride = int(lab.max()) + 1
-        keys = np.unique(blobs[seeded].astype(np.int64) * stride + lab[seeded])
-        blob_of = keys // stride
-        multi = [b for b in np.unique(blob_of) if (blob_of == b).sum() > 1]
+    if multi is None:
+        multi = _multi_seed_blobs(lab, blobs)
     if not multi:
         return
     if boxes is None:
         boxes = ndimage.find_objects(blobs)
-    kernel = np.ones((3, 3), np.uint8)
-
-    def fit(mask: np.ndarray, sl: tuple[slice, slice]) -> tuple[float, float, _Measure]:
-        """Squared distance to the best common pose (inf when no part matches), the top, and
-        the measure."""
-        measure = _measure(mask, sl, h_crop, view)
-        match = classifier.classify(measure.desc, common_only=True)
-        return (match.distance2 if match.part_type is not None else math.inf), measure.height_m, measure
-
+    fit = functools.partial(_library_fit, h_crop=h_crop, view=view, classifier=classifier)
     for b in multi:
         sl = boxes[int(b) - 1]
         sub = lab[sl]
@@ -308,43 +304,98 @@ def _merge_by_library(
         d2 = {v: f[0] for v, f in fits.items()}
         top = {v: f[1] for v, f in fits.items()}
         measured = {v: f[2] for v, f in fits.items()}
-        if len(seeds) > 2 and any(math.isinf(d2[v]) for v in seeds):
-            # A part cut into several pieces (a bolt's head split in two, plus its shank).
-            steps_m = max(top.values()) - min(top.values())
-            if steps_m <= _MAX_MERGE_STEP_M:
-                whole_d2, _, whole = fit(in_blob, sl)
-                if whole_d2 <= _SPLIT_MAX_D2:
-                    sub[in_blob] = seeds[0]
-                    if measures is not None:
-                        measures[seeds[0]] = (sl, whole)
-                    continue
-        # Best merge first (the largest gain over the pieces apart), until none gains.
-        while len(seeds) > 1:
-            best: tuple[float, int, int, float, float, _Measure] | None = None
-            for a, c in [(a, c) for i, a in enumerate(seeds) for c in seeds[i + 1 :]]:
-                if abs(top[a] - top[c]) > _MAX_MERGE_STEP_M:
-                    continue
-                if not (cv2.dilate(masks[a].view(np.uint8), kernel).view(bool) & masks[c]).any():
-                    continue
-                union, union_top, union_measure = fit(masks[a] | masks[c], sl)
-                if math.isinf(d2[a] + d2[c]) and abs(top[a] - top[c]) <= _SAME_TOP_M and math.isinf(union):
-                    # Two unrecognised fragments at one height: pieces of one part (a bolt's
-                    # head cut in two) before they join what completes them.
-                    gain, union = 0.5e6, math.inf
-                else:
-                    gain = min(d2[a] + d2[c], 1e6) - union
-                    if union > _SPLIT_MAX_D2:
-                        continue
-                if gain > 0 and (best is None or gain > best[0]):
-                    best = (gain, a, c, union, union_top, union_measure)
-            if best is None:
-                break
-            _, a, c, d2[a], top[a], measured[a] = best
-            sub[masks[c]] = a
-            masks[a] = masks[a] | masks.pop(c)
-            seeds.remove(c)
+        if _merge_whole(sub, in_blob, sl, seeds, d2, top, fit, measures):
+            continue
+        _merge_pairs(sub, sl, seeds, masks, d2, top, measured, fit)
         if measures is not None:
             measures.update((v, (sl, measured[v])) for v in seeds)
+
+
+def _multi_seed_blobs(lab: np.ndarray, blobs: np.ndarray) -> list[int]:
+    """Step 1: the blobs that hold more than one seed label."""
+    seeded = lab > 0
+    stride = int(lab.max()) + 1
+    keys = np.unique(blobs[seeded].astype(np.int64) * stride + lab[seeded])
+    blob_of = keys // stride
+    return [b for b in np.unique(blob_of) if (blob_of == b).sum() > 1]
+
+
+def _library_fit(
+    mask: np.ndarray,
+    sl: tuple[slice, slice],
+    *,
+    h_crop: np.ndarray,
+    view: ContainerView,
+    classifier: PartClassifier,
+) -> tuple[float, float, _Measure]:
+    """Step 2: the squared distance to the best common pose (inf when no part matches), the top,
+    and the measure of `mask` (in the box `sl`)."""
+    measure = _measure(mask, sl, h_crop, view)
+    match = classifier.classify(measure.desc, common_only=True)
+    return (match.distance2 if match.part_type is not None else math.inf), measure.height_m, measure
+
+
+def _merge_whole(
+    sub: np.ndarray,
+    in_blob: np.ndarray,
+    sl: tuple[slice, slice],
+    seeds: list[int],
+    d2: dict[int, float],
+    top: dict[int, float],
+    fit: Callable[[np.ndarray, tuple[slice, slice]], tuple[float, float, _Measure]],
+    measures: dict[int, tuple[tuple[slice, slice], _Measure]] | None,
+) -> bool:
+    """Step 3: relabel the whole blob as its first seed when it is a part cut into several pieces
+    (a bolt's head split in two, plus its shank); whether it did."""
+    if len(seeds) > 2 and any(math.isinf(d2[v]) for v in seeds):
+        steps_m = max(top.values()) - min(top.values())
+        if steps_m <= _MAX_MERGE_STEP_M:
+            whole_d2, _, whole = fit(in_blob, sl)
+            if whole_d2 <= _SPLIT_MAX_D2:
+                sub[in_blob] = seeds[0]
+                if measures is not None:
+                    measures[seeds[0]] = (sl, whole)
+                return True
+    return False
+
+
+def _merge_pairs(
+    sub: np.ndarray,
+    sl: tuple[slice, slice],
+    seeds: list[int],
+    masks: dict[int, np.ndarray],
+    d2: dict[int, float],
+    top: dict[int, float],
+    measured: dict[int, _Measure],
+    fit: Callable[[np.ndarray, tuple[slice, slice]], tuple[float, float, _Measure]],
+) -> None:
+    """Step 4: best merge first (the largest gain over the pieces apart), until none gains;
+    `sub`, `seeds` and the per-seed dicts are updated in place."""
+    kernel = np.ones((3, 3), np.uint8)
+    while len(seeds) > 1:
+        best: tuple[float, int, int, float, float, _Measure] | None = None
+        for a, c in [(a, c) for i, a in enumerate(seeds) for c in seeds[i + 1 :]]:
+            if abs(top[a] - top[c]) > _MAX_MERGE_STEP_M:
+                continue
+            if not (cv2.dilate(masks[a].view(np.uint8), kernel).view(bool) & masks[c]).any():
+                continue
+            union, union_top, union_measure = fit(masks[a] | masks[c], sl)
+            if math.isinf(d2[a] + d2[c]) and abs(top[a] - top[c]) <= _SAME_TOP_M and math.isinf(union):
+                # Two unrecognised fragments at one height: pieces of one part (a bolt's
+                # head cut in two) before they join what completes them.
+                gain, union = 0.5e6, math.inf
+            else:
+                gain = min(d2[a] + d2[c], 1e6) - union
+                if union > _SPLIT_MAX_D2:
+                    continue
+            if gain > 0 and (best is None or gain > best[0]):
+                best = (gain, a, c, union, union_top, union_measure)
+        if best is None:
+            break
+        _, a, c, d2[a], top[a], measured[a] = best
+        sub[masks[c]] = a
+        masks[a] = masks[a] | masks.pop(c)
+        seeds.remove(c)
 
 
 def _split_by_library(

@@ -1,4 +1,4 @@
-"""Training of the density U-Net on scenes from `sim_backend.synth_density` (`cell train density`).
+"""Training of the density U-Net on scenes from `cell synth density` (`cell train density`).
 
 The crops come from `perception.density_data`. Loss: eq. 2's per-pixel MSE on `DENSITY_SCALE` ×
 density, plus `COUNT_WEIGHT` × the squared relative count error of each crop (counts are what the
@@ -76,6 +76,11 @@ class TrainSettings:
     too, so each step trains the function inference computes (`BatchNorm` otherwise normalises a
     training batch by its own statistics, eight crops, and a whole frame at run time by the running
     ones). The BatchNorm scales and shifts still learn."""
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "crops_per_scene", "batch", "crop_px", "threads"):
+            if getattr(self, name) < 1:
+                raise PerceptionError(f"training: {name} must be at least 1, got {getattr(self, name)}")
 
 
 def training_mode(net: torch.nn.Module, freeze_batchnorm: bool) -> None:

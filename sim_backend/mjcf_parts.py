@@ -35,13 +35,14 @@ def part_assets(spec: PartSpec) -> str:
 # A free part's joint damping (N·m·s per rad, N·s per m) and armature (kg·m²). Both are
 # 10²–10³× a gram part's rotational inertia, so a part in the bin or in the fingers barely
 # turns: that stands in for the soft fingers' compliance the rigid finger boxes lack (rough
-# grabs hold 3.3 M5 nuts with it, 0.25 with physical values). On the trays the world swaps in
-# physical values (`SimWorld._update_part_damping`), or tipping parts freeze mid-fall.
+# grabs hold several parts with it and rarely any with physical values; docs/history.md has the
+# figures). On the trays the world swaps in physical values (`SimWorld._update_part_damping`), or
+# tipping parts freeze mid-fall.
 PART_DAMPING = 5e-4
 PART_ARMATURE = 1e-6
-# With no armature, MuJoCo's solver let gram parts tunnel through floors (17–36 of 150 washers
-# poured with these values in the bin too); 3× the smallest inertia did not (a part then turns
-# 4× slower under the same torque, which still lets a tipping washer fall flat).
+# With no armature, MuJoCo's solver lets gram parts tunnel through floors; 3× the smallest
+# inertia does not (a part then turns 4× slower under the same torque, which still lets a
+# tipping washer fall flat).
 PHYSICAL_ARMATURE_PER_INERTIA = 3.0
 
 

@@ -43,8 +43,8 @@ LIFT_RANGE_M = 0.004
 LIFT_STIFFNESS_NPM = 400.0
 LIFT_PRELOAD_N = 0.8
 HOUSING_HALF_HEIGHT_M = 0.015
-# No multisampling: in Mesa's software GL 4× MSAA cost 2.4× per frame (240 vs 100 ms CPU at
-# 640×480), and it blends the id colours of segmentation renders at part edges.
+# No multisampling: in Mesa's software GL 4× MSAA more than doubles the cost of a frame, and it
+# blends the id colours of segmentation renders at part edges.
 OFFSAMPLES = 0
 
 
@@ -213,26 +213,58 @@ def _gripper(config: CellConfig, home: np.ndarray, home_yaw_rad: float, neutral_
 def build_mjcf(
     config: CellConfig, library: dict[str, PartSpec], pool: dict[str, int]
 ) -> tuple[str, SceneLayout]:
-    """The whole cell as an MJCF string, with `pool[type]` parked bodies per part type."""
+    """The whole cell as an MJCF string, with `pool[type]` parked bodies per part type.
+
+    Steps: the fingers' neutral aperture and the gripper's home pose, the part assets and the
+    parked pool bodies with their shelf, then the document: header (compiler, options, sizes,
+    visual), defaults, assets, worldbody, and the contact, weld and actuator sections."""
+    layout = SceneLayout()
+    layout.neutral_aperture_m = _neutral_aperture_m(config)
+    home, home_yaw = _home_position_and_yaw(config)
+
+    assets = [part_assets(library[name]) for name in sorted(pool) if pool[name] > 0]
+    n_total = sum(pool.values())
+    per_row = _park_slots_per_row(n_total)
+    bodies = _parked_pool_bodies(library, pool, per_row, layout)
+    shelf = _park_shelf(per_row)
+
+    xml = (
+        _mjcf_header(config, memory_mb=32 + n_total // 4)
+        + _mjcf_defaults()
+        + _mjcf_assets(assets)
+        + _mjcf_worldbody(config, shelf, home, home_yaw, layout.neutral_aperture_m, bodies)
+        + _mjcf_constraints_and_actuators(config.sim.gripper.finger_kp_npm)
+    )
+    return xml, layout
+
+
+def _neutral_aperture_m(config: CellConfig) -> float:
+    """The finger aperture at zero pressure, from the sim's true calibration (the gripper's
+    when the sim has none of its own)."""
+    truth_cal = config.sim.gripper.calibration or config.gripper.calibration
+    return float(np.interp(0.0, [p for p, _ in truth_cal], [a for _, a in truth_cal])) * 1e-3
+
+
+def _home_position_and_yaw(config: CellConfig) -> tuple[np.ndarray, float]:
+    """The gripper's home TCP position and yaw, from `geometry.home_pose`."""
     from cell.base.geometry import yaw_of_pose
     from cell.base.hal import Pose
 
-    phys = config.sim.physics
-    geo = config.geometry
-    layout = SceneLayout()
-    truth_cal = config.sim.gripper.calibration or config.gripper.calibration
-    layout.neutral_aperture_m = (
-        float(np.interp(0.0, [p for p, _ in truth_cal], [a for _, a in truth_cal])) * 1e-3
-    )
+    home_pose = Pose.from_list(config.geometry.home_pose)
+    return home_pose.position_m, yaw_of_pose(home_pose)
 
-    home_pose = Pose.from_list(geo.home_pose)
-    home = home_pose.position_m
-    home_yaw = yaw_of_pose(home_pose)
 
-    assets = [part_assets(library[name]) for name in sorted(pool) if pool[name] > 0]
+def _park_slots_per_row(n_total: int) -> int:
+    """Slots per row of the square park grid that holds `n_total` bodies."""
+    return max(1, math.ceil(math.sqrt(max(n_total, 1))))
+
+
+def _parked_pool_bodies(
+    library: dict[str, PartSpec], pool: dict[str, int], per_row: int, layout: SceneLayout
+) -> list[str]:
+    """One parked body per pool slot, part types in name order, each lying flat in its own grid
+    slot on the shelf; every body is recorded in `layout.pool`."""
     bodies = []
-    n_total = sum(pool.values())
-    per_row = max(1, math.ceil(math.sqrt(max(n_total, 1))))
     k = 0
     for name in sorted(pool):
         spec = library[name]
@@ -246,19 +278,26 @@ def build_mjcf(
             layout.pool.append(PoolEntry(k, name, body_name, pos, quat))
             bodies.append(part_body(spec, body_name, pos, quat, sleep="init"))
             k += 1
+    return bodies
 
+
+def _park_shelf(per_row: int) -> str:
+    """The shelf slab under the park grid, with a 5 cm margin round it."""
     shelf_half = per_row * PARK_SPACING_M / 2 + 0.05
-    shelf = (
+    return (
         f'<geom name="park_shelf" type="box" class="static" material="shelf_mat" '
         f'pos="{shelf_half - 0.05:.4g} {shelf_half - 0.05:.4g} {PARK_Z_M - 0.01}" '
         f'size="{shelf_half:.4g} {shelf_half:.4g} 0.01"/>'
     )
+
+
+def _mjcf_header(config: CellConfig, memory_mb: int) -> str:
+    """The document's opening: compiler, solver options, arena size, statistic and visual
+    settings (the offscreen buffer fits the largest camera)."""
+    phys = config.sim.physics
     w_max = max(c.intrinsics.width for c in config.cameras.values())
     h_max = max(c.intrinsics.height for c in config.cameras.values())
-    memory_mb = 32 + n_total // 4
-    kp = config.sim.gripper.finger_kp_npm
-
-    xml = f"""<mujoco model="bin_picking_cell">
+    return f"""<mujoco model="bin_picking_cell">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{phys.timestep_s}" integrator="implicitfast" solver="Newton"
           iterations="{phys.iterations}" ls_iterations="{phys.ls_iterations}" cone="elliptic"
@@ -273,7 +312,13 @@ def build_mjcf(
     <quality shadowsize="0" offsamples="{OFFSAMPLES}"/>
     <headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3" specular="0.1 0.1 0.1"/>
   </visual>
-  <default>
+"""
+
+
+def _mjcf_defaults() -> str:
+    """Default classes: static geometry and parts on MuJoCo's contact defaults, stiff
+    high-friction fingers that win their pairs, massless housing and visual-only geoms."""
+    return """  <default>
     <geom condim="3" friction="0.4 0.005 0.0001"/>
     <default class="static"><geom condim="3" friction="0.4 0.005 0.0001"/></default>
     <default class="part"><geom condim="3" friction="0.4 0.005 0.0001"/></default>
@@ -284,7 +329,12 @@ def build_mjcf(
     <default class="housing"><geom material="housing_mat" mass="0"/></default>
     <default class="visual"><geom contype="0" conaffinity="0" mass="0"/></default>
   </default>
-  <asset>
+"""
+
+
+def _mjcf_assets(part_asset_xml: list[str]) -> str:
+    """The cell's textures and materials, then the parts' assets."""
+    return f"""  <asset>
     <texture name="grid" type="2d" builtin="checker" width="256" height="256"
              rgb1="0.32 0.33 0.35" rgb2="0.28 0.29 0.31"/>
     <material name="ground_mat" texture="grid" texrepeat="8 8" reflectance="0"/>
@@ -294,9 +344,23 @@ def build_mjcf(
     <material name="shelf_mat" rgba="0.2 0.2 0.2 1"/>
     <material name="finger_mat" rgba="0.95 0.45 0.12 1"/>
     <material name="housing_mat" rgba="0.35 0.35 0.38 1"/>
-    {"".join(assets)}
+    {"".join(part_asset_xml)}
   </asset>
-  <worldbody>
+"""
+
+
+def _mjcf_worldbody(
+    config: CellConfig,
+    shelf: str,
+    home: np.ndarray,
+    home_yaw: float,
+    neutral_aperture_m: float,
+    bodies: list[str],
+) -> str:
+    """Light, ground slab, the three containers, the park shelf, both cameras, the gripper and
+    the parked part bodies."""
+    geo = config.geometry
+    return f"""  <worldbody>
     <light name="top" directional="true" pos="0.45 0 1.5" dir="0.2 0.3 -1" diffuse="0.5 0.5 0.5"
            castshadow="false"/>
     <geom name="ground" type="box" class="static" pos="0.45 0 {GROUND_Z_M - 0.05}" size="1 1 0.05"
@@ -307,10 +371,17 @@ def build_mjcf(
     {shelf}
     {_camera("bin_camera", config)}
     {_camera("tray_camera", config)}
-    {_gripper(config, home, home_yaw, layout.neutral_aperture_m)}
+    {_gripper(config, home, home_yaw, neutral_aperture_m)}
     {"".join(bodies)}
   </worldbody>
-  <contact><exclude body1="finger_l" body2="finger_r"/></contact>
+"""
+
+
+def _mjcf_constraints_and_actuators(finger_kp_npm: float) -> str:
+    """No finger–finger contact, the carriage welded to its mocap target, one position actuator
+    per finger slide; then the document's close."""
+    kp = finger_kp_npm
+    return f"""  <contact><exclude body1="finger_l" body2="finger_r"/></contact>
   <equality>
     <weld name="carriage_weld" body1="carriage" body2="tcp_target" solref="0.004 1" relpose="0 0 0 1 0 0 0"/>
   </equality>
@@ -320,4 +391,3 @@ def build_mjcf(
   </actuator>
 </mujoco>
 """
-    return xml, layout

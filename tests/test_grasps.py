@@ -278,19 +278,20 @@ def test_pose_from_xyz_yaw_closed_form_matches_the_generic_rotation() -> None:
 
 def test_frame_obstacle_map_crops_equal_the_per_instance_crops(setup) -> None:
     from cell.app.benchmarks import scatter_parts
-    from perception.grasps import GraspParams, _obstacle_crop, _ObstacleMap
+    from perception.grasp_obstacles import ObstacleMap, obstacle_crop
+    from perception.grasps import GraspParams
 
     view, library, _, _ = setup
     frame, _ = synthetic_tray_frame(view, scatter_parts(view, library, 20, 3))
     seg = segment(frame, view, library)
     params = GraspParams()
-    obstacles = _ObstacleMap.build(seg, params)
+    obstacles = ObstacleMap.build(seg, params)
     assert obstacles is not None and seg.instances
     for inst in seg.instances:
         for pad in (0, 5, 34):
             fast = obstacles.crop(inst, pad)
             assert fast is not None
-            slow = _obstacle_crop(inst, seg.labels, seg.height_m, seg.region, pad_px=pad, params=params)
+            slow = obstacle_crop(inst, seg.labels, seg.height_m, seg.region, pad_px=pad, params=params)
             assert fast[1:] == slow[1:]
             np.testing.assert_array_equal(fast[0], slow[0])
 

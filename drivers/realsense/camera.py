@@ -74,68 +74,19 @@ class RealSenseCamera(DeviceLifecycle):
         return self._pipe is not None
 
     def connect(self) -> None:
-        """Open the camera (or the recording), start the streams and drop the warm-up frames."""
+        """Open the camera (or the recording), start the streams and drop the warm-up frames.
+
+        Steps: configure the source (a recording, or the chosen live camera and its two
+        streams), start the pipeline, read the device (rewinding a recording, checking the
+        serial, taking the depth scale and colour intrinsics; the pipeline stops again if that
+        fails), then reset the frame counters and drop the warm-up frames."""
         if self._pipe is not None:
             return
         rs = _import_rs()
-        o = self.options
-        cfg = rs.config()
-        if self.playback_path is not None or o.playback_file:
-            path = self.playback_path or Path(o.playback_file or "")
-            if not path.is_file():
-                raise DeviceNotConnectedError(f"playback file {path} not found", device=self.name)
-            cfg.enable_device_from_file(str(path), repeat_playback=o.repeat_playback)
-        else:
-            serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
-            if not serials:
-                raise DeviceNotConnectedError(
-                    "no RealSense camera found (USB 3 cable? udev rules?)", device=self.name
-                )
-            if o.serial is None and len(serials) > 1:
-                raise ConfigError(
-                    f"devices.{self.name}: several RealSense cameras are connected ({', '.join(serials)}); "
-                    "set `serial` to choose one"
-                )
-            serial = o.serial or serials[0]
-            if serial not in serials:
-                raise DeviceNotConnectedError(
-                    f"RealSense {serial} not found; connected: {', '.join(serials)}", device=self.name
-                )
-            cfg.enable_device(serial)
-            cfg.enable_stream(rs.stream.depth, o.width, o.height, rs.format.z16, o.fps)
-            cfg.enable_stream(rs.stream.color, o.width, o.height, rs.format.rgb8, o.fps)
-        pipe = rs.pipeline()
+        cfg = self._source_config(rs)
+        pipe, profile = self._start_pipeline(rs, cfg)
         try:
-            profile = pipe.start(cfg)
-        except RuntimeError as exc:
-            raise DeviceNotConnectedError(
-                f"cannot start the RealSense pipeline: {exc}", device=self.name
-            ) from None
-        try:
-            device = profile.get_device()
-            if self.playback_path is not None or o.playback_file:
-                # Playback starts in real time with pipe.start; rewind once it waits for the reader.
-                playback = device.as_playback()
-                playback.pause()
-                playback.set_real_time(False)
-                playback.seek(datetime.timedelta(0))
-                playback.resume()
-            self._info = {
-                key: device.get_info(info) if device.supports(info) else ""
-                for key, info in (
-                    ("name", rs.camera_info.name),
-                    ("serial", rs.camera_info.serial_number),
-                    ("firmware", rs.camera_info.firmware_version),
-                )
-            }
-            if o.serial is not None and self._info["serial"] != o.serial:
-                raise DeviceNotConnectedError(
-                    f"RealSense {o.serial} not found; the source holds {self._info['serial'] or 'no serial'}",
-                    device=self.name,
-                )
-            self._depth_scale_m = float(device.first_depth_sensor().get_depth_scale())
-            ci = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
-            self._intrinsics = Intrinsics(ci.width, ci.height, ci.fx, ci.fy, ci.ppx, ci.ppy)
+            self._read_device(rs, profile)
         except RuntimeError as exc:
             pipe.stop()
             raise DeviceFaultError(
@@ -144,12 +95,98 @@ class RealSenseCamera(DeviceLifecycle):
         except DeviceNotConnectedError:
             pipe.stop()
             raise
+        self._begin_streaming(rs, pipe)
+
+    def _is_playback(self) -> bool:
+        return self.playback_path is not None or bool(self.options.playback_file)
+
+    def _source_config(self, rs: Any) -> Any:
+        """An `rs.config` for the recording, or for the chosen live camera's depth and colour."""
+        o = self.options
+        cfg = rs.config()
+        if self._is_playback():
+            path = self.playback_path or Path(o.playback_file or "")
+            if not path.is_file():
+                raise DeviceNotConnectedError(f"playback file {path} not found", device=self.name)
+            cfg.enable_device_from_file(str(path), repeat_playback=o.repeat_playback)
+        else:
+            cfg.enable_device(self._live_serial(rs))
+            cfg.enable_stream(rs.stream.depth, o.width, o.height, rs.format.z16, o.fps)
+            cfg.enable_stream(rs.stream.color, o.width, o.height, rs.format.rgb8, o.fps)
+        return cfg
+
+    def _live_serial(self, rs: Any) -> str:
+        """The serial of the connected camera to open: `options.serial`, or the only one."""
+        o = self.options
+        serials = [d.get_info(rs.camera_info.serial_number) for d in rs.context().query_devices()]
+        if not serials:
+            raise DeviceNotConnectedError(
+                "no RealSense camera found (USB 3 cable? udev rules?)", device=self.name
+            )
+        if o.serial is None and len(serials) > 1:
+            raise ConfigError(
+                f"devices.{self.name}: several RealSense cameras are connected ({', '.join(serials)}); "
+                "set `serial` to choose one"
+            )
+        serial = o.serial or serials[0]
+        if serial not in serials:
+            raise DeviceNotConnectedError(
+                f"RealSense {serial} not found; connected: {', '.join(serials)}", device=self.name
+            )
+        return serial
+
+    def _start_pipeline(self, rs: Any, cfg: Any) -> tuple[Any, Any]:
+        """A started `rs.pipeline` and its profile."""
+        pipe = rs.pipeline()
+        try:
+            profile = pipe.start(cfg)
+        except RuntimeError as exc:
+            raise DeviceNotConnectedError(
+                f"cannot start the RealSense pipeline: {exc}", device=self.name
+            ) from None
+        return pipe, profile
+
+    def _read_device(self, rs: Any, profile: Any) -> None:
+        """Rewind a recording, read the device info, check the serial, and take the depth scale
+        and the colour stream's intrinsics."""
+        device = profile.get_device()
+        if self._is_playback():
+            self._rewind_playback(device)
+        self._info = {
+            key: device.get_info(info) if device.supports(info) else ""
+            for key, info in (
+                ("name", rs.camera_info.name),
+                ("serial", rs.camera_info.serial_number),
+                ("firmware", rs.camera_info.firmware_version),
+            )
+        }
+        o = self.options
+        if o.serial is not None and self._info["serial"] != o.serial:
+            raise DeviceNotConnectedError(
+                f"RealSense {o.serial} not found; the source holds {self._info['serial'] or 'no serial'}",
+                device=self.name,
+            )
+        self._depth_scale_m = float(device.first_depth_sensor().get_depth_scale())
+        ci = profile.get_stream(rs.stream.color).as_video_stream_profile().get_intrinsics()
+        self._intrinsics = Intrinsics(ci.width, ci.height, ci.fx, ci.fy, ci.ppx, ci.ppy)
+
+    @staticmethod
+    def _rewind_playback(device: Any) -> None:
+        """Playback starts in real time with pipe.start; rewind once it waits for the reader."""
+        playback = device.as_playback()
+        playback.pause()
+        playback.set_real_time(False)
+        playback.seek(datetime.timedelta(0))
+        playback.resume()
+
+    def _begin_streaming(self, rs: Any, pipe: Any) -> None:
+        """Keep the pipeline, reset the frame counters and drop the warm-up frames."""
         self._pipe = pipe
         self._align = rs.align(rs.stream.color)
         self._frames = 0
         self._dropped = 0
         self._last_frame_number = None
-        for _ in range(o.warmup_frames):
+        for _ in range(self.options.warmup_frames):
             self._wait()
         log.info(
             "%s: %s %s (firmware %s) streaming",

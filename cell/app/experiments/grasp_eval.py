@@ -125,92 +125,134 @@ class SceneMaker:
     def make(
         self, rng: np.random.Generator, kind: str, n_parts: int
     ) -> list[tuple[str, float, float, float]]:
-        left = dict(self.pool)
-        names = sorted(left)
-        layout: list[tuple[str, float, float, float]] = []
-        placed: list[tuple[PartSpec, float, float]] = []
+        """A layout of up to `n_parts` parts for a scene of `kind`, as (part, x, y, yaw) tuples.
 
-        def draw() -> PartSpec | None:
-            avail = [n for n in names if left[n] > 0]
-            if not avail:
-                return None
-            name = avail[int(rng.integers(len(avail)))]
-            left[name] -= 1
-            return self.library[name]
-
-        def put(spec: PartSpec, x: float, y: float, yaw: float) -> None:
-            layout.append((spec.name, x, y, yaw))
-            placed.append((spec, x, y))
-
-        def scatter_one(spec: PartSpec, gap: float) -> bool:
-            for _ in range(200):
-                yaw = float(rng.uniform(0, math.pi))
-                x = self.cx + float(rng.uniform(-self.hx, self.hx))
-                y = self.cy + float(rng.uniform(-self.hy, self.hy))
-                if self._inside(spec, x, y, yaw) and self._clear(spec, x, y, placed, gap):
-                    put(spec, x, y, yaw)
-                    return True
-            return False
-
-        def cluster(size: int, overlap: bool) -> None:
-            first = draw()
-            if first is None or not scatter_one(first, ISOLATION_M):
-                return
-            members = [(first, *placed[-1][1:], layout[-1][3])]
-            for _ in range(size - 1):
-                spec = draw()
-                if spec is None:
-                    return
-                for _ in range(60):
-                    base, bx, by, byaw = members[int(rng.integers(len(members)))]
-                    direction = float(rng.uniform(0, 2 * math.pi))
-                    yaw = float(rng.uniform(0, math.pi))
-                    reach = _support_half_m(base, byaw, direction) + _support_half_m(spec, yaw, direction)
-                    dist = (
-                        reach * float(rng.uniform(0.55, 0.75))
-                        if overlap
-                        else reach + float(rng.uniform(0, 1e-3))
-                    )
-                    x, y = bx + dist * math.cos(direction), by + dist * math.sin(direction)
-                    others = [p for p in placed if (p[1], p[2]) not in {(m[1], m[2]) for m in members}]
-                    if self._inside(spec, x, y, yaw) and self._clear(spec, x, y, others, 0.004):
-                        if overlap or all(
-                            math.hypot(x - mx, y - my)
-                            >= 0.98
-                            * (
-                                _support_half_m(m, myaw, math.atan2(y - my, x - mx))
-                                + _support_half_m(spec, yaw, math.atan2(y - my, x - mx))
-                            )
-                            or (m is base)
-                            for m, mx, my, myaw in members
-                        ):
-                            put(spec, x, y, yaw)
-                            members.append((spec, x, y, yaw))
-                            break
-
+        Steps: `isolated` scenes scatter every part with room round it; the others first scatter
+        some isolated parts (`mixed` only), then lay clusters of 2–4 parts (a last single part
+        is scattered alone) until the count is reached or nothing more fits."""
+        draft = _SceneDraft(self, rng)
         if kind == "isolated":
-            for _ in range(n_parts):
-                spec = draw()
-                if spec is None or not scatter_one(spec, ISOLATION_M + 0.004):
-                    break
+            self._scatter_isolated(draft, n_parts)
         else:
-            n_isolated = int(rng.integers(0, n_parts // 2 + 1)) if kind == "mixed" else 0
-            for _ in range(n_isolated):
-                spec = draw()
-                if spec is not None:
-                    scatter_one(spec, ISOLATION_M + 0.004)
-            while len(layout) < n_parts:
-                before = len(layout)
-                size = min(int(rng.integers(2, 5)), n_parts - len(layout))
-                if size < 2:
-                    spec = draw()
-                    if spec is None or not scatter_one(spec, ISOLATION_M):
-                        break
-                    continue
-                cluster(size, overlap=(kind == "overlapping"))
-                if len(layout) == before:
+            self._lay_clusters(draft, kind, n_parts)
+        return draft.layout
+
+    @staticmethod
+    def _scatter_isolated(draft: _SceneDraft, n_parts: int) -> None:
+        for _ in range(n_parts):
+            spec = draft.draw()
+            if spec is None or not draft.scatter_one(spec, ISOLATION_M + 0.004):
+                break
+
+    @staticmethod
+    def _lay_clusters(draft: _SceneDraft, kind: str, n_parts: int) -> None:
+        layout = draft.layout
+        n_isolated = int(draft.rng.integers(0, n_parts // 2 + 1)) if kind == "mixed" else 0
+        for _ in range(n_isolated):
+            spec = draft.draw()
+            if spec is not None:
+                draft.scatter_one(spec, ISOLATION_M + 0.004)
+        while len(layout) < n_parts:
+            before = len(layout)
+            size = min(int(draft.rng.integers(2, 5)), n_parts - len(layout))
+            if size < 2:
+                spec = draft.draw()
+                if spec is None or not draft.scatter_one(spec, ISOLATION_M):
                     break
-        return layout
+                continue
+            draft.cluster(size, overlap=(kind == "overlapping"))
+            if len(layout) == before:
+                break
+
+
+_Member = tuple[PartSpec, float, float, float]
+"""A cluster member: its spec, x, y and yaw."""
+
+
+class _SceneDraft:
+    """One layout being drawn by a `SceneMaker`: the parts left per type, and those placed."""
+
+    def __init__(self, maker: SceneMaker, rng: np.random.Generator) -> None:
+        self.maker = maker
+        self.rng = rng
+        self.left = dict(maker.pool)
+        self.names = sorted(self.left)
+        self.layout: list[tuple[str, float, float, float]] = []
+        self.placed: list[tuple[PartSpec, float, float]] = []
+
+    def draw(self) -> PartSpec | None:
+        """A random type among those with parts left (one fewer left), or None when none are."""
+        avail = [n for n in self.names if self.left[n] > 0]
+        if not avail:
+            return None
+        name = avail[int(self.rng.integers(len(avail)))]
+        self.left[name] -= 1
+        return self.maker.library[name]
+
+    def put(self, spec: PartSpec, x: float, y: float, yaw: float) -> None:
+        self.layout.append((spec.name, x, y, yaw))
+        self.placed.append((spec, x, y))
+
+    def scatter_one(self, spec: PartSpec, gap: float) -> bool:
+        """Place `spec` at a random pose inside the tray, `gap` clear of every placed part."""
+        m = self.maker
+        for _ in range(200):
+            yaw = float(self.rng.uniform(0, math.pi))
+            x = m.cx + float(self.rng.uniform(-m.hx, m.hx))
+            y = m.cy + float(self.rng.uniform(-m.hy, m.hy))
+            if m._inside(spec, x, y, yaw) and m._clear(spec, x, y, self.placed, gap):
+                self.put(spec, x, y, yaw)
+                return True
+        return False
+
+    def cluster(self, size: int, overlap: bool) -> None:
+        """Scatter one isolated part, then attach up to `size - 1` more to the cluster's members."""
+        first = self.draw()
+        if first is None or not self.scatter_one(first, ISOLATION_M):
+            return
+        members: list[_Member] = [(first, *self.placed[-1][1:], self.layout[-1][3])]
+        for _ in range(size - 1):
+            spec = self.draw()
+            if spec is None:
+                return
+            self._attach(spec, members, overlap)
+
+    def _attach(self, spec: PartSpec, members: list[_Member], overlap: bool) -> None:
+        """Up to 60 tries to lay `spec` against (or, with `overlap`, into) a random member."""
+        m = self.maker
+        for _ in range(60):
+            base, bx, by, byaw = members[int(self.rng.integers(len(members)))]
+            direction = float(self.rng.uniform(0, 2 * math.pi))
+            yaw = float(self.rng.uniform(0, math.pi))
+            reach = _support_half_m(base, byaw, direction) + _support_half_m(spec, yaw, direction)
+            dist = (
+                reach * float(self.rng.uniform(0.55, 0.75))
+                if overlap
+                else reach + float(self.rng.uniform(0, 1e-3))
+            )
+            x, y = bx + dist * math.cos(direction), by + dist * math.sin(direction)
+            others = [p for p in self.placed if (p[1], p[2]) not in {(q[1], q[2]) for q in members}]
+            if m._inside(spec, x, y, yaw) and m._clear(spec, x, y, others, 0.004):
+                if overlap or _clear_of_members(spec, x, y, yaw, members, base):
+                    self.put(spec, x, y, yaw)
+                    members.append((spec, x, y, yaw))
+                    break
+
+
+def _clear_of_members(
+    spec: PartSpec, x: float, y: float, yaw: float, members: list[_Member], base: PartSpec
+) -> bool:
+    """`spec` at (x, y, yaw) does not reach into any member's footprint but `base`'s (2 % slack)."""
+    return all(
+        math.hypot(x - mx, y - my)
+        >= 0.98
+        * (
+            _support_half_m(m, myaw, math.atan2(y - my, x - mx))
+            + _support_half_m(spec, yaw, math.atan2(y - my, x - mx))
+        )
+        or (m is base)
+        for m, mx, my, myaw in members
+    )
 
 
 def _isolated_parts(gt: np.ndarray, region: np.ndarray, tray_ids: list[int], m_per_px: float) -> list[int]:
@@ -363,35 +405,19 @@ def _score_scene(
     scene: int,
     kind: str,
 ) -> dict[str, Any]:
-    assert cell.sim is not None
-    world = cell.sim.world
-    frame = cell.cameras[TRAY_CAMERA].capture()
-    gt = world.instance_masks(TRAY_CAMERA)
-    states = {s.index: s for s in world.part_states()}
-    tray_ids = [k for k, s in states.items() if s.container == "tray" and (gt == k).any()]
-    gt = np.where(np.isin(gt, tray_ids) & region, gt, -1)
+    """Score one laid-out scene into `tally`; returns the scene's record.
 
-    t0 = time.perf_counter()
-    seg = segment(frame, view, library, classifier=classifier)
-    grasps = detect_grasps(frame, view, seg, cell.gripper, cell.config.gripper, library)
-    tally.detect_ms.append((time.perf_counter() - t0) * 1e3)
+    Steps: capture the tray and its ground truth, segment and detect grasps (timed), score the
+    segmentation against the truth, check recall on isolated parts, then execute the best
+    feasible grasp (if any) and score what it lifted."""
+    assert cell.sim is not None
+    frame, gt, states, tray_ids = _observe_tray(cell, region)
+    seg, grasps = _detect(cell, frame, view, library, classifier, tally)
 
     tally.scenes += 1
     per_kind = tally.kind(kind)
     per_kind["scenes"] += 1
-    tally.count_correct += int(len(seg.instances) == len(tray_ids))
-    matches = _match(seg, gt, tray_ids)
-    tally.gt_parts += len(tray_ids)
-    for k, (idx, iou) in matches.items():
-        tally.iou_sum += iou
-        if idx >= 0 and iou >= 0.5:
-            tally.typed += 1
-            truth, guess = states[k].part, seg.instances[idx].part_type or "none"
-            tally.typed_correct += int(guess == truth)
-            per_kind["typed"] += 1
-            per_kind["typed_correct"] += int(guess == truth)
-            row = tally.confusion.setdefault(truth, {})
-            row[guess] = row.get(guess, 0) + 1
+    _score_segmentation(seg, gt, tray_ids, states, tally, per_kind)
     isolated = _isolated_parts(gt, region, tray_ids, m_per_px)
     best = best_feasible(grasps)
     if isolated:
@@ -408,10 +434,89 @@ def _score_scene(
             record["missed"] = [g.reason for g in grasps]
         return record
     tally.scenes_with_feasible += 1
+    _execute_and_score(cell, best, seg, gt, states, speeds, tick_s, tally, per_kind, record, scene)
+    return record
+
+
+def _observe_tray(cell: Cell, region: np.ndarray) -> tuple[Any, np.ndarray, dict[int, Any], list[int]]:
+    """A tray camera frame, the instance masks of the parts on the tray (others and pixels off
+    the tray region −1), all part states by index, and the indices of the parts seen on the tray."""
+    assert cell.sim is not None
+    world = cell.sim.world
+    frame = cell.cameras[TRAY_CAMERA].capture()
+    gt = world.instance_masks(TRAY_CAMERA)
+    states = {s.index: s for s in world.part_states()}
+    tray_ids = [k for k, s in states.items() if s.container == "tray" and (gt == k).any()]
+    gt = np.where(np.isin(gt, tray_ids) & region, gt, -1)
+    return frame, gt, states, tray_ids
+
+
+def _detect(
+    cell: Cell,
+    frame: Any,
+    view: ContainerView,
+    library: dict[str, PartSpec],
+    classifier: PartClassifier,
+    tally: _Tally,
+) -> tuple[Segmentation, list[Grasp]]:
+    """Segment the frame and detect grasps, timing both into `tally.detect_ms`."""
+    t0 = time.perf_counter()
+    seg = segment(frame, view, library, classifier=classifier)
+    grasps = detect_grasps(frame, view, seg, cell.gripper, cell.config.gripper, library)
+    tally.detect_ms.append((time.perf_counter() - t0) * 1e3)
+    return seg, grasps
+
+
+def _score_segmentation(
+    seg: Segmentation,
+    gt: np.ndarray,
+    tray_ids: list[int],
+    states: dict[int, Any],
+    tally: _Tally,
+    per_kind: dict[str, int],
+) -> None:
+    """Instance count, mask IoU and type (with its confusion row) against the ground truth."""
+    tally.count_correct += int(len(seg.instances) == len(tray_ids))
+    matches = _match(seg, gt, tray_ids)
+    tally.gt_parts += len(tray_ids)
+    for k, (idx, iou) in matches.items():
+        tally.iou_sum += iou
+        if idx >= 0 and iou >= 0.5:
+            tally.typed += 1
+            truth, guess = states[k].part, seg.instances[idx].part_type or "none"
+            tally.typed_correct += int(guess == truth)
+            per_kind["typed"] += 1
+            per_kind["typed_correct"] += int(guess == truth)
+            row = tally.confusion.setdefault(truth, {})
+            row[guess] = row.get(guess, 0) + 1
+
+
+def _grasp_target(seg: Segmentation, gt: np.ndarray, best: Grasp) -> int:
+    """The ground-truth part under most of the grasped instance's pixels (−1 if none)."""
     inst_mask = seg.labels == best.instance
     under = gt[inst_mask]
     under = under[under >= 0]
-    target = int(np.bincount(under).argmax()) if under.size else -1
+    return int(np.bincount(under).argmax()) if under.size else -1
+
+
+def _execute_and_score(
+    cell: Cell,
+    best: Grasp,
+    seg: Segmentation,
+    gt: np.ndarray,
+    states: dict[int, Any],
+    speeds: Speeds,
+    tick_s: float,
+    tally: _Tally,
+    per_kind: dict[str, int],
+    record: dict[str, Any],
+    scene: int,
+) -> None:
+    """Execute the grasp, add what the gripper holds to `record`, and tally the lift (a failure
+    record when it did not hold exactly one part)."""
+    assert cell.sim is not None
+    world = cell.sim.world
+    target = _grasp_target(seg, gt, best)
     tally.executed += 1
     per_kind["executed"] += 1
     try:
@@ -421,6 +526,12 @@ def _score_scene(
         record["error"] = str(exc)
     held = [s.index for s in world.part_states() if s.container == "gripper"]
     record.update(target=target, held=held, part_type=best.part_type, width_mm=round(best.width_m * 1e3, 2))
+    _tally_lift(tally, per_kind, held, target)
+    if len(held) != 1:
+        tally.failures.append(_failure(scene, best, seg, states, held, target, record))
+
+
+def _tally_lift(tally: _Tally, per_kind: dict[str, int], held: list[int], target: int) -> None:
     if len(held) == 1:
         tally.lifted_one += 1
         per_kind["lifted_one"] += 1
@@ -429,22 +540,31 @@ def _score_scene(
         tally.lifted_none += 1
     else:
         tally.lifted_several += 1
-    if len(held) != 1:
-        tally.failures.append(
-            {
-                "scene": scene,
-                "held": len(held),
-                "part_type": best.part_type,
-                "truth": states[target].part if target in states else None,
-                "width_mm": round(best.width_m * 1e3, 2),
-                "yaw_deg": round(math.degrees(best.yaw_rad), 1),
-                "error": record.get("error"),
-                "match_d2": round(seg.instances[best.instance].match_distance2, 2),
-                "tilt_deg": round(math.degrees(seg.instances[best.instance].tilt_rad), 1),
-                "height_mm": round(seg.instances[best.instance].height_m * 1e3, 2),
-            }
-        )
-    return record
+
+
+def _failure(
+    scene: int,
+    best: Grasp,
+    seg: Segmentation,
+    states: dict[int, Any],
+    held: list[int],
+    target: int,
+    record: dict[str, Any],
+) -> dict[str, Any]:
+    """What a grasp that did not lift exactly one part was aiming at, for the summary."""
+    inst = seg.instances[best.instance]
+    return {
+        "scene": scene,
+        "held": len(held),
+        "part_type": best.part_type,
+        "truth": states[target].part if target in states else None,
+        "width_mm": round(best.width_m * 1e3, 2),
+        "yaw_deg": round(math.degrees(best.yaw_rad), 1),
+        "error": record.get("error"),
+        "match_d2": round(inst.match_distance2, 2),
+        "tilt_deg": round(math.degrees(inst.tilt_rad), 1),
+        "height_mm": round(inst.height_m * 1e3, 2),
+    }
 
 
 def _summary(tally: _Tally, scenes: int, seed: int, config_path: Path, wall_s: float) -> dict[str, Any]:
