@@ -147,11 +147,13 @@ def import_cycles(root: Path) -> list[list[str]]:
 
 
 def test_every_import_runs_down_the_layers() -> None:
-    assert direction_violations(REPO) == []
+    bad = direction_violations(REPO)
+    assert not bad, "imports against the layers of docs/architecture.md:\n" + "\n".join(bad)
 
 
 def test_no_import_cycles() -> None:
-    assert import_cycles(REPO) == []
+    cycles = import_cycles(REPO)
+    assert not cycles, "modules that import each other:\n" + "\n".join(" <-> ".join(c) for c in cycles)
 
 
 def test_a_wrong_import_is_caught(tmp_path: Path) -> None:
