@@ -91,18 +91,17 @@ task:
   max_rough_grabs: 3
   singulation_budget: 8
   max_fine_attempts: 4
-  # density (the U-Net of models.density, the default) or depth (the heuristic). In the sim, 400
-  # rough grabs on 150 M5 nuts: the U-Net held 2.71, 4.25 % empty (`cell eval density-grabs`;
-  # docs/density.md, Rough grabs in the sim cell).
+  # density (the U-Net of models.density, the default) or depth (the heuristic). How many parts
+  # its grabs hold: `cell eval density-grabs` (docs/density.md, Rough grabs in the sim cell).
   rough_estimator: density
-  # true: the U-Net averages its prediction with that of the frame turned 180°: 6.3 -> 5.9 % count
-  # error on unseen part types, but 7.25 % empty rough grabs against 4.25 % in the sim, and twice
-  # the network's time (docs/density.md, Half-turn averaging)
+  # true: the U-Net averages its prediction with that of the frame turned 180°: it counts unseen
+  # part types a little better, but its rough grabs came up empty more often in the sim and it
+  # takes twice the network's time (docs/density.md, Half-turn averaging)
   density_half_turn: false
   # true: after a pick the other parts stay on the manipulation tray and the next cycle starts
   # there (no rough grab while the tray has parts; reflow only when the fine stage gives a load
   # up). false: the paper's cycle, leftovers reflowed after every pick (`cell experiment compare`
-  # always runs it so). On 150 M5 nuts: 7.2 s (sim) per cycle over 20 cycles against 15.8 s over 6.
+  # always runs it so). Keeping them roughly halves the sim's cycle time (README, Results).
   keep_tray_leftovers: true
 
 parts_dir: parts
