@@ -1,6 +1,7 @@
 """The run loop: the composition root that builds the cell, the tree and perception, then ticks.
 
-Each cycle: clear the `/cycle` blackboard, tick the tree and advance the clock by one tick
+It sits in the application layer, not the runtime, because it builds the tree (`trees/` stands
+above the runtime). Each cycle: reset the `/cycle` keys of `trees.keys.INITIAL`, tick the tree and advance the clock by one tick
 period until the root finishes (or the cycle's sim-time limit), classify the outcome (from
 ground truth in simulation, from the tree's camera count on hardware), write the cycle log.
 Ctrl-C stops the tree, runs SafeState to completion, keeps the logs, and raises RunInterrupted.
