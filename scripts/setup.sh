@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Installs what the cell controller needs on a fresh Debian machine: Graphviz (tree SVG/PNG
-# dumps), libusb (pyrealsense2 imports it), and the package with its test extras.
+# dumps), libusb (pyrealsense2 imports it), Chromium (the operator station's browser test drives
+# it through Playwright; Playwright's own browser download is never used), and the package with
+# its test extras.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 need=()
-for pkg in graphviz libusb-1.0-0 libegl1 libgl1; do
+for pkg in graphviz libusb-1.0-0 libegl1 libgl1 chromium; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 if [ ${#need[@]} -gt 0 ]; then

@@ -1,16 +1,19 @@
 """The run loop: the composition root that builds the cell, the tree and perception, then ticks.
 
 It sits in the application layer, not the runtime, because it builds the tree (`trees/` stands
-above the runtime). Each cycle: reset the `/cycle` keys of `trees.keys.INITIAL`, tick the tree and advance the clock by one tick
-period until the root finishes (or the cycle's sim-time limit), classify the outcome (from
-ground truth in simulation, from the tree's camera count on hardware), write the cycle log.
-Ctrl-C stops the tree, runs SafeState to completion, keeps the logs, and raises RunInterrupted.
+above the runtime). Each cycle: reset the `/cycle` keys of `trees.keys.INITIAL`, tick the tree
+and advance the clock by one tick period until the root finishes (or the cycle's sim-time
+limit), classify the outcome (from ground truth in simulation, from the tree's camera count on
+hardware), write the cycle log.
+Ctrl-C stops the tree, runs SafeState to completion, keeps the logs, and raises RunInterrupted;
+`CellRun.request_stop()` does the same from another thread (the operator station's "stop now").
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -139,6 +142,10 @@ def resume_options(log_dir: Path, cycles: int | None = None) -> tuple[Path, RunO
     return config, opts
 
 
+class StopRequested(Exception):  # noqa: N818 - a request, like KeyboardInterrupt, not an error
+    """`CellRun.request_stop()` was called: raised after the tick in flight, like Ctrl-C."""
+
+
 class RunInterrupted(CellError):
     def __init__(self, summary: RunSummary) -> None:
         super().__init__("interrupted by the operator: SafeState ran, logs written")
@@ -235,6 +242,7 @@ class CellRun:
         for key in keys.ALL:
             self.blackboard.register_key(key=key, access=py_trees.common.Access.WRITE)
         self.on_operator: Callable[[str], bool] | None = None
+        self.stop_requested = threading.Event()  # set by request_stop() from any thread
         self.tick_log: TickLog | None = None
         self.cycle_log: JsonlWriter | None = None
         if options.log_dir is not None:
@@ -246,6 +254,11 @@ class CellRun:
             (options.log_dir / "run.json").write_text(
                 json.dumps({**meta, "rough_estimator": rough}, indent=2)
             )
+
+    def request_stop(self) -> None:
+        """Stop the cycle in flight after its current tick, as Ctrl-C does: `run_cycle` raises
+        StopRequested (`run` then runs SafeState and raises RunInterrupted). Safe from any thread."""
+        self.stop_requested.set()
 
     def _reset_cycle(self) -> None:
         for key, value in keys.INITIAL.items():
@@ -297,6 +310,9 @@ class CellRun:
             if on_tick is not None:
                 on_tick(stage, cycle)
             self._answer_operator()
+            if self.stop_requested.is_set():
+                self.stop_requested.clear()
+                raise StopRequested
             if self.root.status in (Status.SUCCESS, Status.FAILURE):
                 break
         placed_camera = int(self.blackboard.get(keys.PLACED_COUNT))
@@ -376,7 +392,7 @@ class CellRun:
                     # The cell waits for the operator (the message says what to check); running on
                     # would only repeat the stop.
                     break
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, StopRequested):
             self.safe_state()
             raise RunInterrupted(RunSummary(records, time.perf_counter() - t0, interrupted=True)) from None
         finally:
