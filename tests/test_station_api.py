@@ -6,6 +6,7 @@ stopped by the test (or by its own timeout)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -313,3 +314,24 @@ def test_port_in_use_and_a_bad_config_give_a_clear_message(tmp_path):
     )  # fmt: skip
     assert proc.returncode == 2
     assert "bad.yaml" in proc.stderr
+
+
+def test_a_camera_that_stops_delivering_safe_stops_the_cycle_and_the_server_keeps_answering(tmp_path) -> None:
+    loaded = load_config(CONFIG)
+    data = loaded.config.model_dump(mode="json")
+    data["sim"]["faults"] = {"seed": 0, "camera_timeout": {"at": [0], "repeat": 1000}}
+    faulty = dataclasses.replace(loaded, config=type(loaded.config).model_validate(data))
+    session = Session(faulty, RunOptions(bin_count=10, seed=0)).open()
+    try:
+        client = TestClient(create_app(session, token=TOKEN, runs_dir=tmp_path))
+        assert client.post("/api/start", json={"cycles": 3}, headers=AUTH).status_code == 202
+        assert session.wait_for(DONE, 120)
+        status = client.get("/api/status").json()
+        # the cycle stopped safely and says which device to check; it did not run on blind
+        assert status["state"] == "safe-stopped" and "camera" in status["safe_stop"].lower()
+        assert status["counters"]["cycles"] == 1
+        assert client.get("/api/camera/bin.png").status_code in (200, 404)
+        assert client.get("/api/tree").status_code == 200
+        assert session.runner is not None and session.runner.cell.arm.status().mode is not ArmMode.MOVING
+    finally:
+        session.close()
