@@ -24,6 +24,7 @@ import numpy as np
 import py_trees
 from py_trees.common import Status
 
+from cell.app.environment import environment_differences, environment_record
 from cell.base.config import LoadedConfig
 from cell.base.errors import CellError, CheckpointError
 from cell.runtime.factory import Cell, build_cell
@@ -134,6 +135,9 @@ def resume_options(log_dir: Path, cycles: int | None = None) -> tuple[Path, RunO
     meta = json.loads(meta_path.read_text())
     config = Path(meta.pop("config"))
     meta.pop("rough_estimator", None)
+    recorded = meta.pop("environment", None)
+    if recorded is not None and (differs := environment_differences(recorded, environment_record())):
+        logger.warning("%s was recorded in another environment: %s", log_dir, "; ".join(differs))
     meta["log_dir"] = log_dir
     meta["resume"] = True
     opts = RunOptions(**meta)
@@ -252,7 +256,7 @@ class CellRun:
             self.cycle_log = JsonlWriter(options.log_dir / "cycles.jsonl")
             meta = {**asdict(options), "log_dir": str(options.log_dir), "config": str(loaded.path)}
             (options.log_dir / "run.json").write_text(
-                json.dumps({**meta, "rough_estimator": rough}, indent=2)
+                json.dumps({**meta, "rough_estimator": rough, "environment": environment_record()}, indent=2)
             )
 
     def request_stop(self) -> None:

@@ -16,6 +16,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from cell.app.cli import console, experiment_app
+from cell.app.engines import ADDRESS_HELP, ENGINE_HELP, JOBS_HELP, EngineName, make_engine
 from cell.base.errors import ConfigError
 
 
@@ -91,7 +92,9 @@ def compare(
     speed: Annotated[
         float, typer.Option(min=0.01, max=1.0, help="robot speed fraction (one speed per invocation)")
     ] = 0.3,
-    jobs: Annotated[int, typer.Option(min=1, max=16, help="worker processes (spawned; one cell each)")] = 1,
+    jobs: Annotated[int | None, typer.Option(min=1, help=JOBS_HELP)] = None,
+    engine: Annotated[EngineName, typer.Option(help=ENGINE_HELP)] = EngineName.local,
+    address: Annotated[str | None, typer.Option(help=ADDRESS_HELP)] = None,
     seed: Annotated[int, typer.Option(help="base seed; a pile depends on (seed, part, trial) only")] = 0,
     quick: Annotated[
         bool, typer.Option("--quick", help="smoke test: 2 parts × 1 trial, piles of 20–40 parts")
@@ -123,6 +126,7 @@ def compare(
     from cell.base.parts import load_library
     from cell.runtime.config_loading import load_config
 
+    runner = make_engine(engine.value, jobs=jobs, address=address)
     loaded = load_config(config)
     library = set(load_library(loaded.resolve(loaded.config.parts_dir)))
     # Resolved once here (as CellRun resolves it), so every trial runs the same estimator.
@@ -163,7 +167,7 @@ def compare(
             progress.console.print(f"{new[0].part} #{new[0].trial} ({new[0].bin_count} parts): {line}")
             progress.update(task, advance=1, status="  ".join(f"{s} {n}" for s, n in wins.items()))
 
-        records = run_experiment(protocol, out, jobs=jobs, on_trial=on_trial)
+        records = run_experiment(protocol, out, engine=runner, on_trial=on_trial)
     wall_s = time.perf_counter() - t0
     summary = save_outputs(
         records,

@@ -12,6 +12,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from cell.app.cli import calibrate_app, console, eval_app, synth_app, train_app
+from cell.app.engines import ADDRESS_HELP, ENGINE_HELP, JOBS_HELP, EngineName, make_engine
 from cell.base.config import LoadedConfig
 from cell.base.errors import ConfigError
 from cell.base.parts import PartSpec, load_library
@@ -72,7 +73,9 @@ def synth_density(
             " for count calibrations, not training",
         ),
     ] = 0.0,
-    workers: Annotated[int, typer.Option(min=1, max=2, help="worker processes (at most 2)")] = 2,
+    workers: Annotated[int | None, typer.Option(min=1, help=JOBS_HELP)] = None,
+    engine: Annotated[EngineName, typer.Option(help=ENGINE_HELP)] = EngineName.local,
+    address: Annotated[str | None, typer.Option(help=ADDRESS_HELP)] = None,
     config: Annotated[Path, typer.Option(help="cell config (bin, bin camera, part library)")] = Path(
         "config/sim.yaml"
     ),
@@ -83,6 +86,7 @@ def synth_density(
     from sim_backend.pile_scene import NominalCell
     from sim_backend.random_shapes import RANDOM_FAMILIES
 
+    runner = make_engine(engine.value, jobs=workers, address=address)
     loaded, library = _library(config)
     names = tuple(p.strip() for p in parts.split(",") if p.strip()) or tuple(
         n for n in sorted(library) if n not in HELD_OUT_PARTS
@@ -123,7 +127,7 @@ def synth_density(
     with _progress() as bar:
         task = bar.add_task("rendering scenes", total=scenes)
         records = generate(
-            out, scenes, seed, settings, library, workers=workers, progress=lambda n: bar.advance(task, n)
+            out, scenes, seed, settings, library, engine=runner, progress=lambda n: bar.advance(task, n)
         )
     by_part: dict[str, int] = {}
     for r in records:
@@ -288,6 +292,7 @@ def eval_density(
     import torch
 
     from cell.app.benchmarks import bench_density_ms
+    from cell.app.environment import environment_record
     from perception.density_checkpoint import load_checkpoint
     from perception.density_eval import evaluate
 
@@ -303,6 +308,7 @@ def eval_density(
     )
     result["model"] = str(model)
     result["bench"] = bench_density_ms(dm, threads=threads)
+    result["environment"] = environment_record()
     if as_json:
         typer.echo(json.dumps(result, indent=1))
         return

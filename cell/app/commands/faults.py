@@ -11,6 +11,8 @@ import typer
 from rich.table import Table
 
 from cell.app.cli import console, experiment_app
+from cell.app.engines import ADDRESS_HELP, ENGINE_HELP, JOBS_HELP, EngineName, make_engine
+from cell.app.environment import environment_record
 from cell.app.experiments.faults import CLASSES, SCENARIOS, FaultRun, run_matrix
 from cell.runtime.config_loading import load_config
 
@@ -33,6 +35,9 @@ def faults(
     baseline: Annotated[bool, typer.Option(help="also run each seed without a fault, to compare")] = True,
     json_out: Annotated[bool, typer.Option("--json", help="print one JSON object on stdout")] = False,
     out: Annotated[Path | None, typer.Option(help="write faults.json here")] = None,
+    jobs: Annotated[int | None, typer.Option(min=1, help=JOBS_HELP)] = None,
+    engine: Annotated[EngineName, typer.Option(help=ENGINE_HELP)] = EngineName.local,
+    address: Annotated[str | None, typer.Option(help=ADDRESS_HELP)] = None,
 ) -> None:
     """Inject each fault into a sim cycle: recovered, safe-stopped or crashed; every part counted."""
     result = run_matrix(
@@ -42,8 +47,10 @@ def faults(
         seed=seed,
         bin_count=bin_count,
         baseline=baseline,
+        engine=make_engine(engine.value, jobs=jobs, address=address),
         on_run=lambda r: console.print(_run_line(r), highlight=False),
     )
+    result["environment"] = environment_record()
     table = Table(title="fault × outcome")
     table.add_column("fault")
     for c in CLASSES:

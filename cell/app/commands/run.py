@@ -15,6 +15,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.prompt import Confirm
 
 from cell.app.cli import app, console
+from cell.app.environment import environment_record
 from cell.app.runner import CellRun, CycleRecord, RunInterrupted, RunOptions, RunSummary, resume_options
 from cell.base.errors import CellError
 from cell.runtime.config_loading import load_config
@@ -177,16 +178,21 @@ def _run_and_report(runner: CellRun, json_out: bool, *, unattended: bool = False
     except RunInterrupted as exc:
         console.print(f"[bold yellow]interrupted[/]: {exc}. {_summary_lines(exc.summary)}")
         if json_out:
-            sys.stdout.write(json.dumps(exc.summary.to_json()) + "\n")
+            sys.stdout.write(json.dumps(_json_summary(exc.summary)) + "\n")
         raise typer.Exit(130) from None
     console.print(_summary_lines(summary), highlight=False)
     if log_dir is not None:
         console.print(f"logs: {log_dir / 'ticks.jsonl'}, {log_dir / 'cycles.jsonl'}")
     if json_out:
-        sys.stdout.write(json.dumps(summary.to_json()) + "\n")
+        sys.stdout.write(json.dumps(_json_summary(summary)) + "\n")
     if summary.stopped:
         console.print(f"[bold red]safe-stopped after {len(summary.cycles)} cycle(s)[/]: {summary.stopped}")
         raise typer.Exit(3)
+
+
+def _json_summary(summary: RunSummary) -> dict:
+    """`--json`'s object: the run's summary and the environment it ran in."""
+    return {**summary.to_json(), "environment": environment_record()}
 
 
 def render_tree(strategy: str, fmt: str, cfg_path: Path, *, blackboard: bool = False) -> str | bytes:

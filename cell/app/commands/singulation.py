@@ -12,6 +12,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from cell.app.cli import console, experiment_app
+from cell.app.engines import ADDRESS_HELP, ENGINE_HELP, JOBS_HELP, EngineName, make_engine
 from cell.base.errors import ConfigError
 from perception.singulation import METHODS
 
@@ -32,7 +33,9 @@ def singulation(
     sizes: Annotated[str, typer.Option(help="cluster sizes (parts per cluster)")] = "2,3,4,6,10,20",
     trials: Annotated[int, typer.Option(min=1, help="trials per size and method")] = 5,
     methods: Annotated[str, typer.Option(help="singulation methods")] = ",".join(METHODS),
-    jobs: Annotated[int, typer.Option(min=1, max=16, help="worker processes")] = 1,
+    jobs: Annotated[int | None, typer.Option(min=1, help=JOBS_HELP)] = None,
+    engine: Annotated[EngineName, typer.Option(help=ENGINE_HELP)] = EngineName.local,
+    address: Annotated[str | None, typer.Option(help=ADDRESS_HELP)] = None,
     seed: Annotated[int, typer.Option(help="base seed; each layout is the same for every method")] = 0,
     config: Annotated[Path, typer.Option(help="cell config, every device on the sim backend")] = Path(
         "config/sim.yaml"
@@ -48,6 +51,7 @@ def singulation(
         write_csv,
     )
 
+    runner = make_engine(engine.value, jobs=jobs, address=address)
     method_list = [m.strip() for m in methods.split(",") if m.strip()]
     specs = trial_specs(_ints(sizes, "--sizes"), trials, method_list, seed)
     out.mkdir(parents=True, exist_ok=True)
@@ -62,7 +66,7 @@ def singulation(
             write_csv([result], partial, append=True)  # survives an interrupted run
             progress.advance(task)
 
-        results = run_experiment(config, specs, jobs=jobs, on_result=done)
+        results = run_experiment(config, specs, engine=runner, on_result=done)
     summary = save_outputs(results, out, time.perf_counter() - t0)
     partial.unlink()
     if as_json:

@@ -15,6 +15,10 @@ cycle, on a short task budget so the whole matrix stays small. A run is
 Conservation: the parts in the cell at the cycle's start equal those in the bin, tray, placing
 tray and gripper at its end, plus those on the floor (which the cycle record must report as
 dropped), plus those an empty-bin fault took away.
+
+The runs go through an engine (`cell.app.engines`): in this process, a local pool or a Ray
+cluster; each run builds its own cell, so where it runs does not change it. A run whose worker
+fails twice is recorded as crashed with the engine's error.
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from cell.app.engines import Engine, LocalEngine, Task
 from cell.app.runner import CellRun, RunOptions
+from cell.app.workers import exit_with_parent
 from cell.base.config import CellConfig, LoadedConfig
 from cell.base.errors import CellError
 
@@ -150,6 +156,23 @@ def run_fault(loaded: LoadedConfig, fault: str, *, seed: int, bin_count: int, ro
     return result
 
 
+_LOADED: LoadedConfig | None = None
+_RUN_ARGS: dict[str, Any] = {}
+
+
+def _init_worker(loaded: LoadedConfig, bin_count: int, rough: str) -> None:
+    """Engine initializer (also run in-process with one job): the config this process runs."""
+    global _LOADED, _RUN_ARGS
+    exit_with_parent()
+    _LOADED, _RUN_ARGS = loaded, {"bin_count": bin_count, "rough": rough}
+
+
+def _run_one(spec: tuple[str, int]) -> FaultRun:
+    assert _LOADED is not None, "worker not initialised"
+    fault, seed = spec
+    return run_fault(_LOADED, fault, seed=seed, **_RUN_ARGS)
+
+
 def run_matrix(
     loaded: LoadedConfig,
     *,
@@ -159,27 +182,34 @@ def run_matrix(
     bin_count: int = 40,
     rough: str = "depth",
     baseline: bool = True,
+    jobs: int = 1,
+    engine: Engine | None = None,
     on_run: Callable[[FaultRun], None] | None = None,
 ) -> dict[str, Any]:
-    """Every fault × `cycles_per_fault` runs; the matrix, each run, and whether the targets hold.
-    With `baseline`, the same seeds also run without a fault (`baseline` in the result)."""
+    """Every fault × `cycles_per_fault` runs on `engine` (default: `jobs` local processes); the
+    matrix, each run, and whether the targets hold. With `baseline`, the same seeds also run
+    without a fault (`baseline` in the result). `on_run` is called as each run finishes."""
     names = faults or list(SCENARIOS)
     unknown = sorted(set(names) - set(SCENARIOS))
     if unknown:
         raise CellError(f"unknown fault(s) {', '.join(unknown)}; known: {', '.join(SCENARIOS)}")
+    engine = engine or LocalEngine(jobs)
     t0 = time.perf_counter()
-    runs: list[FaultRun] = []
-    base: list[FaultRun] = []
-    for k in range(cycles_per_fault if baseline else 0):
-        base.append(run_fault(loaded, BASELINE, seed=seed + k, bin_count=bin_count, rough=rough))
+    specs = [(BASELINE, seed + k) for k in range(cycles_per_fault if baseline else 0)]
+    specs += [(fault, seed + k) for fault in names for k in range(cycles_per_fault)]
+    done: list[FaultRun | None] = [None] * len(specs)
+    for outcome in engine.run(Task(_run_one, _init_worker, (loaded, bin_count, rough)), specs):
+        run = outcome.result
+        if not outcome.ok:
+            fault, run_seed = outcome.spec
+            logger.error("%s (seed %d) failed on its worker: %s", fault, run_seed, outcome.error)
+            run = FaultRun(fault=fault, seed=run_seed, outcome="crashed", error=outcome.error)
+        done[outcome.index] = run
         if on_run is not None:
-            on_run(base[-1])
-    for fault in names:
-        for k in range(cycles_per_fault):
-            run = run_fault(loaded, fault, seed=seed + k, bin_count=bin_count, rough=rough)
-            runs.append(run)
-            if on_run is not None:
-                on_run(run)
+            on_run(run)
+    n_base = len(specs) - len(names) * cycles_per_fault
+    base = [r for r in done[:n_base] if r is not None]
+    runs = [r for r in done[n_base:] if r is not None]
     matrix = {f: {c: sum(r.fault == f and r.outcome == c for r in runs) for c in CLASSES} for f in names}
     crashes = sum(r.outcome == "crashed" for r in runs + base)
     unaccounted = sum(abs(r.unaccounted) for r in runs + base)

@@ -75,7 +75,8 @@ def load_compare(folder: Path) -> CompareResult:
     """A compare folder, summarised afresh from its trials.jsonl (so an unfinished run reports what
     it has). Wall time and command come from summary.json when the run finished; otherwise the
     wall time is the elapsed time from protocol.json's creation to the last record."""
-    protocol = Protocol.from_json(read_json(folder / "protocol.json") or {})
+    stored = read_json(folder / "protocol.json") or {}
+    protocol = Protocol.from_json(stored, check_environment=False)
     records = read_records(folder / RESULTS_FILE)
     saved = read_json(folder / SUMMARY_FILE) or {}
     expected = len(trial_specs(protocol)) * len(protocol.strategies)
@@ -93,6 +94,11 @@ def load_compare(folder: Path) -> CompareResult:
     summary["expected_cycles"] = expected
     summary["wall_from"] = "summary.json" if finished else "protocol.json to the last record"
     summary["code_at_start"] = saved.get("code_at_start", "")
+    # The environment the run was made in, not the report's (summarise stores this process's).
+    summary["protocol"]["environment"] = stored.get("environment")
+    summary["environment"] = stored.get("environment")
+    finished_in = (saved.get("protocol") or {}).get("environment")
+    summary["environment_at_end"] = finished_in if finished_in != stored.get("environment") else None
     return CompareResult(folder, summary, records)
 
 
@@ -105,6 +111,12 @@ def _command_of(protocol: Protocol, folder: Path) -> str:
     if protocol.quick:
         args.append("--quick")
     return " ".join(args)
+
+
+def stored_environment(path: Path) -> dict[str, Any] | None:
+    """The `environment` record a result JSON holds (None when it was made before they were kept)."""
+    env = (read_json(path) or {}).get("environment")
+    return env if isinstance(env, dict) else None
 
 
 def _is_singulation(folder: Path) -> bool:

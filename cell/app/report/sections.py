@@ -9,10 +9,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from cell.app.environment import RESULT_PACKAGES
 from cell.app.report.document import Block, Figure, Heading, Para, Table, render_html, render_markdown
 from cell.app.report.figures import cycle_figure, rough_grab_figure, shrink_png, stage_figure, success_figure
 from cell.app.report.formats import num, pct, speed_label
-from cell.app.report.inputs import CompareResult, Inputs, density_json, read_json
+from cell.app.report.inputs import CompareResult, Inputs, density_json, read_json, stored_environment
 from cell.app.report.tables import (
     failure_table,
     per_part_table,
@@ -113,7 +114,52 @@ def build_blocks(inputs: Inputs, *, report_command: str = "") -> list[Block]:
         blocks += _singulation_blocks(inputs.singulation)
     if inputs.density is not None:
         blocks += _density_blocks(inputs.density)
+    blocks += environment_blocks(inputs)
     return blocks
+
+
+ENVIRONMENT_COLUMNS = {"opencv-python-headless": "opencv", "scikit-learn": "sklearn"}
+
+
+def _environment_row(label: str, env: dict | None) -> list[str]:
+    if not env:
+        return [label, "not recorded", *("" for _ in RESULT_PACKAGES), ""]
+    packages = env.get("packages") or {}
+    cpu = env.get("cpu") or {}
+    flags = ", ".join(cpu.get("flags") or [])
+    cpu_text = f"{cpu.get('model', '?')}, {cpu.get('cores', '?')} cores" + (f" ({flags})" if flags else "")
+    return [
+        label,
+        str(env.get("python", "?")),
+        *(str(packages.get(n) or "—") for n in RESULT_PACKAGES),
+        cpu_text,
+    ]
+
+
+def environment_blocks(inputs: Inputs) -> list[Block]:
+    """Which Python, package versions and CPU each result folder was made with (the sim's piles
+    differ between environments, so results from different rows are not comparable trial by trial)."""
+    rows, notes = [], []
+    for res in inputs.compare:
+        rows.append(_environment_row(f"`{res.path}`", res.summary.get("environment")))
+        if res.summary.get("environment_at_end"):
+            rows.append(_environment_row(f"`{res.path}` (finished in)", res.summary["environment_at_end"]))
+            notes.append(f"`{res.path}` was resumed in another environment than it started in.")
+    if inputs.singulation is not None:
+        rows.append(
+            _environment_row(
+                f"`{inputs.singulation}`", stored_environment(inputs.singulation / "summary.json")
+            )
+        )
+    if inputs.density is not None and (jpath := density_json(inputs.density)) is not None:
+        rows.append(_environment_row(f"`{jpath}`", stored_environment(jpath)))
+    header = ["results", "python", *(ENVIRONMENT_COLUMNS.get(n, n) for n in RESULT_PACKAGES), "CPU"]
+    text = (
+        "The environment each result was made in (recorded with it since the lock file; "
+        "`requirements.lock` installs it). The sim's piles differ between environments, so results "
+        "from different rows are not comparable trial by trial."
+    )
+    return [Heading("Environment"), Para(" ".join([text, *notes])), Table(header, rows)]
 
 
 def _protocol_blocks(results: list[CompareResult]) -> list[Block]:

@@ -1,8 +1,12 @@
-"""A folder of synthetic scenes: resume-safe rendering in a worker pool, and its manifest.
+"""A folder of synthetic scenes: resume-safe rendering on an engine, and its manifest.
 
-`generate` renders the scenes a folder still lacks (a scene whose JSON exists is done), in this
-process or in up to two spawned workers that each hold one `scenes.SceneWriter` and end with
-their parent (`cell.app.workers.exit_with_parent`). A folder is rendered with one set of
+`generate` renders the scenes a folder still lacks (a scene whose JSON exists is done), one task
+per scene on an engine (`cell.app.engines`): in this process, in spawned local workers that each
+hold one `scenes.SceneWriter` and end with their parent (`cell.app.workers.exit_with_parent`),
+or on a Ray cluster, whose workers render into a scratch folder of their own and send the
+scene's files back; this process writes them into the folder, the scene's JSON last, so a scene
+is done only once all its files are there. A scene that fails twice is left out (a rerun renders
+it) and `generate` raises once the others are written. A folder is rendered with one set of
 settings: they go to `generator.json` before the first scene, and a resumed or extended run
 with other settings is refused (`_check_same_settings`), so one manifest never mixes two
 distributions. `manifest.json` (every record, the settings and the ground-truth constants) is
@@ -15,14 +19,15 @@ import dataclasses
 import hashlib
 import json
 import logging
+import tempfile
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 
+from cell.app.engines import Engine, LocalEngine, Task
+from cell.app.environment import environment_record
 from cell.app.synth.scenes import DEPTH_UNIT_M, SceneWriter, SynthSettings
 from cell.app.workers import exit_with_parent
-from cell.base.errors import ConfigError
+from cell.base.errors import CellError, ConfigError
 from cell.base.parts import PartSpec
 from perception.density import SIGMA_PER_SIZE
 from sim_backend.pile_truth import COUNTED_FRACTION_RAMP
@@ -35,15 +40,39 @@ GENERATOR_NAME = "sim_backend.synth_density"
 _worker: SceneWriter | None = None
 
 
-def _init_worker(out_dir: str, settings: SynthSettings, library: dict[str, PartSpec]) -> None:
+def _init_worker(out_dir: str | None, settings: SynthSettings, library: dict[str, PartSpec]) -> None:
+    """This process's writer: into `out_dir`, or (None) into a scratch folder of its own."""
     global _worker
     exit_with_parent()
-    _worker = SceneWriter(Path(out_dir), settings, library)
+    folder = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="cell-synth-"))
+    _worker = SceneWriter(folder, settings, library)
 
 
 def _work(args: tuple[int, int]) -> dict:
     assert _worker is not None
     return _worker.write(*args)
+
+
+def _work_returning_files(args: tuple[int, int]) -> tuple[dict, dict[str, bytes]]:
+    """Render a scene into the scratch folder; its record and files (name -> bytes), removed here."""
+    assert _worker is not None
+    record = _worker.write(*args)
+    files = {}
+    for path in sorted(_worker.out_dir.glob(f"{record['stem']}*")):
+        files[path.name] = path.read_bytes()
+        path.unlink()
+    return record, files
+
+
+def _store(out_dir: Path, stem: str, files: dict[str, bytes]) -> None:
+    """Write a scene's files, its JSON last (through a temporary name): the scene is done then."""
+    last = f"{stem}.json"
+    for name, data in files.items():
+        if name != last:
+            (out_dir / name).write_bytes(data)
+    tmp = out_dir / f"{last}.tmp"
+    tmp.write_bytes(files[last])
+    tmp.replace(out_dir / last)
 
 
 def _render(
@@ -52,27 +81,28 @@ def _render(
     seed: int,
     settings: SynthSettings,
     library: dict[str, PartSpec],
-    workers: int,
+    engine: Engine,
     progress: Callable[[int], None] | None,
 ) -> None:
-    """Render the scenes `todo`, in this process (one worker) or in a spawned pool."""
-    if workers == 1:
-        writer = SceneWriter(out_dir, settings, library)
-        for i in todo:
-            writer.write(i, seed)
-            if progress is not None:
-                progress(1)
-        return
-    ctx = get_context("spawn")
-    with ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=ctx,
-        initializer=_init_worker,
-        initargs=(str(out_dir), settings, library),
-    ) as pool:
-        for _ in pool.map(_work, [(i, seed) for i in todo]):
-            if progress is not None:
-                progress(1)
+    """Render the scenes `todo` on `engine`; raises after the others if a scene failed."""
+    if engine.shared_filesystem:
+        task = Task(_work, _init_worker, (str(out_dir), settings, library))
+    else:
+        task = Task(_work_returning_files, _init_worker, (None, settings, library))
+    failed = []
+    for outcome in engine.run(task, [(i, seed) for i in todo]):
+        if not outcome.ok:
+            log.error("scene %d failed: %s", outcome.spec[0], outcome.error)
+            failed.append((outcome.spec[0], outcome.error))
+            continue
+        if not engine.shared_filesystem:
+            record, files = outcome.result
+            _store(out_dir, record["stem"], files)
+        if progress is not None:
+            progress(1)
+    if failed:
+        which = ", ".join(str(i) for i, _ in sorted(failed))
+        raise CellError(f"{len(failed)} scene(s) failed ({which}): {failed[0][1]}; rerun to render them")
 
 
 def generate(
@@ -83,11 +113,14 @@ def generate(
     library: dict[str, PartSpec],
     *,
     workers: int = 2,
+    engine: Engine | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> list[dict]:
     """Render scenes 0…`scenes`-1 into `out_dir` (skipping those already written); write the manifest.
 
     Args:
+        workers: local worker processes, when no `engine` is given.
+        engine: where the scenes are rendered (default: `LocalEngine(workers)`).
         progress: called with the number of scenes finished since the last call (e.g. a bar's update).
 
     Returns:
@@ -97,9 +130,8 @@ def generate(
     todo = [i for i in range(scenes) if not (out_dir / f"scene_{i:05d}.json").exists()]
     if progress is not None and scenes - len(todo):
         progress(scenes - len(todo))
-    workers = max(1, min(workers, 2, len(todo)))
     if todo:
-        _render(out_dir, todo, seed, settings, library, workers, progress)
+        _render(out_dir, todo, seed, settings, library, engine or LocalEngine(workers), progress)
     records = [json.loads((out_dir / f"scene_{i:05d}.json").read_text()) for i in range(scenes)]
     manifest = {
         "generator": GENERATOR_NAME,
@@ -108,6 +140,7 @@ def generate(
         "sigma_per_size": SIGMA_PER_SIZE,
         "counted_fraction_ramp": list(COUNTED_FRACTION_RAMP),
         "depth_unit_m": DEPTH_UNIT_M,
+        "environment": environment_record(),
         "records": records,
     }
     (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=1))

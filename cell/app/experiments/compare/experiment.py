@@ -1,32 +1,36 @@
-"""The compare experiment run into a result folder: resumable, in one process or a worker pool.
+"""The compare experiment run into a result folder: resumable, on any engine (`cell.app.engines`).
 
 The folder holds protocol.json (checked on resume), trials.jsonl (appended trial by trial, so a
 run killed part-way keeps what it finished), and at the end summary.json and trials.csv. Trials
-are handed out trial-major, so a run stopped early still covers every part type.
+are handed out trial-major, so a run stopped early still covers every part type. A trial that
+fails twice on its worker (see `cell.app.engines`) is written as one `error` record per strategy.
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import multiprocessing
+import logging
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from cell.app.engines import Engine, LocalEngine, Task
 from cell.app.experiments.compare.bench import init_worker, run_one
 from cell.app.experiments.compare.protocol import (
     RESULTS_FILE,
     SUMMARY_FILE,
     Protocol,
     TrialRecord,
+    TrialSpec,
     read_records,
     trial_specs,
 )
 from cell.app.experiments.compare.summary import summarise
 from cell.base.errors import CellError
+
+log = logging.getLogger(__name__)
 
 
 def prepare_out(out_dir: Path, protocol: Protocol) -> list[TrialRecord]:
@@ -43,40 +47,59 @@ def prepare_out(out_dir: Path, protocol: Protocol) -> list[TrialRecord]:
     return read_records(out_dir / RESULTS_FILE)
 
 
+def error_records(spec: TrialSpec, protocol: Protocol, error: str) -> list[TrialRecord]:
+    """What a trial that failed on its worker leaves in trials.jsonl: one record per strategy."""
+    return [
+        TrialRecord(
+            strategy=strategy,
+            part=spec.part,
+            trial=spec.trial,
+            seed=spec.seed,
+            bin_count=spec.bin_count,
+            speed=spec.speed,
+            outcome="error",
+            failure="error",
+            reason=error,
+            last_stage="",
+            cycle_s=0.0,
+            wall_s=0.0,
+            cpu_s=0.0,
+            singulations=0,
+            rough_grabs=0,
+            fine_picks=0,
+            placed_truth=-1,
+        )
+        for strategy in protocol.strategies
+    ]
+
+
 def run_experiment(
     protocol: Protocol,
     out_dir: Path,
     *,
     jobs: int = 1,
+    engine: Engine | None = None,
     on_trial: Callable[[list[TrialRecord]], None] | None = None,
 ) -> list[TrialRecord]:
-    """Run the trials not yet in `out_dir/trials.jsonl` (in `jobs` spawned processes when > 1),
-    appending each trial's records as it finishes; returns every record of the protocol."""
+    """Run the trials not yet in `out_dir/trials.jsonl` on `engine` (default: `jobs` local
+    processes), appending each trial's records as it finishes; returns every record of the protocol."""
+    engine = engine or LocalEngine(jobs)
     records = prepare_out(out_dir, protocol)
     done = {f"{r.part}#{r.trial}" for r in records}
     todo = [s for s in trial_specs(protocol) if s.key not in done]
     with (out_dir / RESULTS_FILE).open("a", encoding="utf-8") as fh:
-
-        def keep(new: list[TrialRecord]) -> None:
+        for outcome in engine.run(Task(run_one, init_worker, (protocol.to_json(),)), todo):
+            if outcome.ok:
+                new = outcome.result
+            else:
+                log.error("trial %s failed: %s", outcome.spec.key, outcome.error)
+                new = error_records(outcome.spec, protocol, outcome.error)
             for r in new:
                 fh.write(json.dumps(r.to_json()) + "\n")
             fh.flush()
             records.extend(new)
             if on_trial is not None:
                 on_trial(new)
-
-        if jobs <= 1:
-            init_worker(protocol.to_json())
-            for spec in todo:
-                keep(run_one(spec))
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(
-                max_workers=jobs, mp_context=ctx, initializer=init_worker, initargs=(protocol.to_json(),)
-            ) as ex:
-                futures = [ex.submit(run_one, s) for s in todo]
-                for fut in as_completed(futures):
-                    keep(fut.result())
     order = {s.key: i for i, s in enumerate(trial_specs(protocol))}
     strategies = {s: i for i, s in enumerate(protocol.strategies)}
     return sorted(records, key=lambda r: (order.get(f"{r.part}#{r.trial}", 0), strategies.get(r.strategy, 0)))

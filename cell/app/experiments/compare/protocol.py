@@ -3,7 +3,10 @@ the trial record (one row of trials.jsonl) and how a failure is classified.
 
 The protocol is stored with the results and compared on resume, so everything that changes a
 trial's outcome belongs in it, including the identity of the density weights the two-stage cell
-loads.
+loads. The environment it ran in (Python, package versions, CPU: `environment_record`) is stored
+beside it; it is not part of the comparison, since a new machine may rerun a protocol, but a
+stored protocol read back in another environment warns, naming each difference (the sim's piles
+differ between environments).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from cell.app.environment import environment_differences, environment_record
 from cell.base.config import LoadedConfig
 from cell.base.errors import CheckpointError, ConfigError
 from trees.builders import STRATEGIES
@@ -88,14 +92,34 @@ class Protocol:
             raise ConfigError("the protocol needs at least one part, one trial and one strategy")
 
     def to_json(self) -> dict[str, Any]:
-        return {**asdict(self), "kind": KIND}
+        """The protocol, its kind and the environment of this process (`environment_record`)."""
+        return {**asdict(self), "kind": KIND, "environment": environment_record()}
 
     @classmethod
-    def from_json(cls, data: dict[str, Any]) -> Protocol:
+    def from_json(cls, data: dict[str, Any], *, check_environment: bool = True) -> Protocol:
+        """The protocol of `to_json`'s dict. With `check_environment` (trials are to be run under
+        it: a resume, a worker), a stored environment unlike this process's is logged as a
+        warning that names each difference (`environment_warning`)."""
+        if check_environment and (warning := environment_warning(data)):
+            log.warning("%s", warning)
         fields = {k: v for k, v in data.items() if k in cls.__dataclass_fields__}
         for name in ("parts", "bin_count_range", "strategies"):
             fields[name] = tuple(fields[name])
         return cls(**fields)
+
+
+def environment_warning(data: dict[str, Any]) -> str:
+    """'' when the stored protocol's environment is this one's (or it has none), else a warning
+    naming what differs: its trials will not repeat the stored ones exactly."""
+    differences = environment_differences(data.get("environment"))
+    if not differences:
+        return ""
+    return (
+        "THE ENVIRONMENT DIFFERS from the one these results were made in ("
+        + "; ".join(differences)
+        + "): new trials will not repeat the stored ones exactly (the sim's piles depend on it); "
+        "install requirements.lock (scripts/setup.sh) to match it"
+    )
 
 
 @dataclass(frozen=True)

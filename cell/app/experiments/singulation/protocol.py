@@ -1,22 +1,25 @@
-"""The singulation trials and how they are run: specs and seeds, the action budget, the worker pool.
+"""The singulation trials and how they are run: specs and seeds, the action budget, the engine.
 
 A trial's seed depends on (seed, size, trial) only, so every method sees the same layouts and a
-run's trials do not change with `--jobs` or with the methods chosen.
+run's trials do not change with `--jobs`, the engine or the methods chosen. A trial that fails
+twice on its worker (`cell.app.engines`) is kept as a result whose `stuck` names the error.
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
+from cell.app.engines import Engine, LocalEngine, Task
 from cell.app.experiments.singulation.bench import SingulationBench, TrialResult, TrialSpec
 from cell.app.workers import exit_with_parent
 from cell.base.errors import CellError
 from perception.singulation import METHODS
+
+log = logging.getLogger(__name__)
 
 _BENCH: SingulationBench | None = None
 
@@ -54,22 +57,28 @@ def budget_for(size: int) -> int:
 
 
 def run_experiment(
-    config_path: Path, specs: Sequence[TrialSpec], *, jobs: int = 1, on_result: object = None
+    config_path: Path,
+    specs: Sequence[TrialSpec],
+    *,
+    jobs: int = 1,
+    engine: Engine | None = None,
+    on_result: Callable[[TrialResult], None] | None = None,
 ) -> list[TrialResult]:
-    """Run trials (in `jobs` worker processes when > 1), in spec order."""
+    """Run trials on `engine` (default: `jobs` local processes); `on_result` is called as each
+    finishes; returns them in spec order."""
+    engine = engine or LocalEngine(jobs)
     work = [(s, budget_for(s.size)) for s in specs]
-    callback = on_result if callable(on_result) else None
-    results: list[TrialResult] = []
-    if jobs <= 1:
-        _init_worker(str(config_path))
-        for w in work:
-            results.append(_run_one(w))
-            if callback:
-                callback(results[-1])
-        return results
-    with ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker, initargs=(str(config_path),)) as ex:
-        for r in ex.map(_run_one, work):
-            results.append(r)
-            if callback:
-                callback(r)
-    return results
+    results: list[TrialResult | None] = [None] * len(work)
+    for outcome in engine.run(Task(_run_one, _init_worker, (str(config_path),)), work):
+        result = outcome.result
+        if not outcome.ok:
+            spec = outcome.spec[0]
+            log.error("trial %s failed: %s", spec, outcome.error)
+            error = f"error: {outcome.error}"
+            result = TrialResult(
+                spec.method, spec.size, spec.trial, spec.seed, remaining=spec.size, stuck=error
+            )
+        results[outcome.index] = result
+        if on_result is not None:
+            on_result(result)
+    return [r for r in results if r is not None]

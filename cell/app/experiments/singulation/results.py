@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cell.app.environment import environment_record
 from cell.app.experiments.singulation.bench import TrialResult
 
 CSV_FIELDS = [f for f in TrialResult.__dataclass_fields__ if f != "used"]
@@ -33,7 +34,8 @@ def write_csv(results: Iterable[TrialResult], path: Path, *, append: bool = Fals
 
 
 def summarise(results: Sequence[TrialResult], wall_s: float) -> dict[str, object]:
-    """{method: {size: mean_actions}} plus exhausted / stuck / lost / useless-push counts and wall time."""
+    """{method: {size: mean_actions}} plus exhausted / stuck / lost / useless-push counts, wall time
+    and the environment it ran in."""
     methods = list(dict.fromkeys(r.method for r in results))
     sizes = sorted({r.size for r in results})
     mean: dict[str, dict[str, float]] = {}
@@ -61,6 +63,7 @@ def summarise(results: Sequence[TrialResult], wall_s: float) -> dict[str, object
         "targets": targets(mean),
         "trials": len(results),
         "wall_s": round(wall_s, 1),
+        "environment": environment_record(),
     }
 
 
