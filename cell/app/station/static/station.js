@@ -621,9 +621,10 @@ function setupControls() {
 
 async function listRuns() {
   const sel = $("run-select");
-  const keep = sel.value;
   try {
     const runs = await getJSON("/api/runs");
+    // What is selected when the list arrives (the operator may have chosen while it loaded).
+    const keep = sel.value;
     sel.textContent = "";
     sel.append(el("option", { value: "" }, runs.length ? "run folder…" : "no recorded runs"));
     for (const r of runs) {
