@@ -99,12 +99,13 @@ def run(
         console.print(f"resuming {resume}: {len(runner.previous)} of {options.cycles} cycles already done")
     else:
         runner = CellRun(
-            load_config(config), _options(strategy, cycles or 1, seed, part, bin_count, speed, rough, log_dir)
+            load_config(config),
+            run_options(strategy, cycles or 1, seed, part, bin_count, speed, rough, log_dir),
         )
     _run_and_report(runner, json_out, unattended=unattended)
 
 
-def _options(
+def run_options(
     strategy: Strategy,
     cycles: int,
     seed: int,
@@ -114,6 +115,7 @@ def _options(
     rough: Rough,
     log_dir: Path | None,
 ) -> RunOptions:
+    """The run options the command line names (`cell run`, `cell serve`)."""
     return RunOptions(
         strategy=strategy.value,
         cycles=cycles,

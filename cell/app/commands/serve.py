@@ -22,7 +22,7 @@ from typing import Annotated, Any
 import typer
 
 from cell.app.cli import app, bench_app, console
-from cell.app.commands.run import Rough, Strategy
+from cell.app.commands.run import Rough, Strategy, run_options
 from cell.app.runner import RunOptions
 from cell.base.config import LoadedConfig
 from cell.base.errors import CellError
@@ -69,27 +69,6 @@ def bind_socket(host: str, port: int) -> socket.socket:
     return sock
 
 
-def _options(
-    strategy: Strategy,
-    seed: int,
-    part: str | None,
-    bin_count: int | None,
-    speed: float,
-    rough: Rough,
-    log_dir: Path | None,
-) -> RunOptions:
-    return RunOptions(
-        strategy=strategy.value,
-        cycles=1,
-        seed=seed,
-        part=part,
-        bin_count=bin_count,
-        speed=speed,
-        rough=rough.value,
-        log_dir=log_dir,
-    )
-
-
 def _uvicorn_server(asgi: Any) -> Any:
     import uvicorn
 
@@ -131,7 +110,7 @@ def serve(
     sock = bind_socket(host, port)  # before the cell is built: a port in use fails at once
     try:
         loaded = load_config(config)
-        session = Session(loaded, _options(strategy, seed, part, bin_count, speed, rough, log_dir))
+        session = Session(loaded, run_options(strategy, 1, seed, part, bin_count, speed, rough, log_dir))
         session.open()
     except BaseException:
         sock.close()
@@ -294,7 +273,7 @@ def bench_station(
     loaded = load_config(config)
 
     def options() -> RunOptions:
-        return _options(Strategy.two_stage, seed, None, bin_count, 1.0, Rough.auto, None)
+        return run_options(Strategy.two_stage, 1, seed, None, bin_count, 1.0, Rough.auto, None)
 
     if warmup:
         console.print("[dim]warm-up cycle…[/]")
