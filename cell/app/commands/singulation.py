@@ -41,10 +41,15 @@ def singulation(
         "config/sim.yaml"
     ),
     as_json: Annotated[bool, typer.Option("--json", help="print the summary as JSON on stdout")] = False,
+    resume: Annotated[
+        bool, typer.Option(help="continue an interrupted run in --out: only its missing trials run")
+    ] = False,
 ) -> None:
     """Count singulation actions until a random touching cluster is picked empty, per method."""
     from cell.app.experiments.singulation import (
         TrialResult,
+        TrialSpec,
+        read_csv,
         run_experiment,
         save_outputs,
         trial_specs,
@@ -56,17 +61,33 @@ def singulation(
     specs = trial_specs(_ints(sizes, "--sizes"), trials, method_list, seed)
     out.mkdir(parents=True, exist_ok=True)
     partial = out / "trials.partial.csv"
-    partial.unlink(missing_ok=True)
+    done_before: dict[TrialSpec, TrialResult] = {}
+    if partial.exists() and not resume:
+        raise ConfigError(
+            f"{out} holds an interrupted run ({partial.name}): continue it with --resume, "
+            "or choose another --out"
+        )
+    if resume and partial.exists():
+        done_before = {TrialSpec(r.method, r.size, r.trial, r.seed): r for r in read_csv(partial)}
+        if unknown := set(done_before) - set(specs):
+            raise ConfigError(
+                f"{partial}: {len(unknown)} recorded trial(s) are not trials of these options "
+                "(--sizes, --trials, --methods, --seed): resume with the options it was started with"
+            )
+        write_csv(done_before.values(), partial)  # drops a row a kill cut short
+    todo = [s for s in specs if s not in done_before]
     t0 = time.perf_counter()
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=console) as progress:
-        task = progress.add_task("singulation trials", total=len(specs))
+        task = progress.add_task("singulation trials", total=len(specs), completed=len(done_before))
 
         def done(result: TrialResult) -> None:
             write_csv([result], partial, append=True)  # survives an interrupted run
             progress.advance(task)
 
-        results = run_experiment(config, specs, engine=runner, on_result=done)
+        ran = run_experiment(config, todo, engine=runner, on_result=done) if todo else []
+    by_spec = {**done_before, **{TrialSpec(r.method, r.size, r.trial, r.seed): r for r in ran}}
+    results = [by_spec[s] for s in specs]
     summary = save_outputs(results, out, time.perf_counter() - t0)
     partial.unlink()
     if as_json:

@@ -47,6 +47,7 @@ from cell.app.experiments.singulation.protocol import budget_for, run_experiment
 from cell.app.experiments.singulation.results import (
     CSV_FIELDS,
     plot,
+    read_csv,
     save_outputs,
     summarise,
     targets,
@@ -74,5 +75,6 @@ __all__ = [
     "summarise",
     "targets",
     "trial_specs",
+    "read_csv",
     "write_csv",
 ]

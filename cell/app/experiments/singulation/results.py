@@ -33,6 +33,19 @@ def write_csv(results: Iterable[TrialResult], path: Path, *, append: bool = Fals
             w.writerow(row)
 
 
+def read_csv(path: Path) -> list[TrialResult]:
+    """The trial rows `write_csv` wrote (a row cut short by a kill is dropped)."""
+    types = {name: f.type for name, f in TrialResult.__dataclass_fields__.items()}
+    parse = {"int": int, "float": float, "bool": lambda v: v == "True", "str": str}
+    results = []
+    with path.open(newline="") as fh:
+        for row in csv.DictReader(fh):
+            if None in row.values() or set(row) != set(CSV_FIELDS):
+                continue
+            results.append(TrialResult(**{k: parse[str(types[k])](v) for k, v in row.items()}))
+    return results
+
+
 def summarise(results: Sequence[TrialResult], wall_s: float) -> dict[str, object]:
     """{method: {size: mean_actions}} plus exhausted / stuck / lost / useless-push counts, wall time
     and the environment it ran in."""
