@@ -335,3 +335,29 @@ def test_a_camera_that_stops_delivering_safe_stops_the_cycle_and_the_server_keep
         assert session.runner is not None and session.runner.cell.arm.status().mode is not ArmMode.MOVING
     finally:
         session.close()
+
+
+def test_the_operator_answers_the_cells_request_and_the_cycle_goes_on(tmp_path) -> None:
+    loaded = load_config(CONFIG)
+    data = loaded.config.model_dump(mode="json")
+    data["sim"]["faults"] = {"seed": 0, "empty_bin": {"at": [0]}}
+    empty_bin = dataclasses.replace(loaded, config=type(loaded.config).model_validate(data))
+    session = Session(empty_bin, RunOptions(bin_count=10, seed=0)).open()
+    try:
+        client = TestClient(create_app(session, token=TOKEN, runs_dir=tmp_path))
+        assert client.post("/api/operator", json={"done": True}, headers=AUTH).status_code == 409
+        assert client.post("/api/start", json={"cycles": 1}, headers=AUTH).status_code == 202
+        assert _wait_until(lambda: client.get("/api/status").json()["operator_request"], 120)
+        request = client.get("/api/status").json()["operator_request"]
+        assert "bin" in request.lower()  # the tree says what to do
+        assert client.post("/api/operator", json={"done": True}).status_code == 401
+        assert client.post("/api/operator", json={"done": "yes"}, headers=AUTH).status_code == 422
+        assert client.get("/api/status").json()["state"] == "running"  # still waiting for the answer
+        assert client.post("/api/operator", json={"done": True}, headers=AUTH).status_code == 202
+        assert session.wait_for(DONE, 120)
+        status = client.get("/api/status").json()
+        assert status["operator_request"] == "" and status["state"] == "idle"
+        (record,) = client.get("/api/cycles").json()
+        assert record["outcome"] == "success"  # the refilled bin was picked from
+    finally:
+        session.close()

@@ -78,6 +78,13 @@ class RecoverBody(BaseModel):
     confirm: Literal[True]
 
 
+class OperatorBody(BaseModel):
+    """The operator's answer to the cell's request (`status.operator_request`): done, or cannot."""
+
+    model_config = ConfigDict(extra="forbid")
+    done: bool = Field(strict=True)
+
+
 async def _reply(send: Any, status: int, detail: str, headers: list[tuple[bytes, bytes]] = ()) -> None:  # type: ignore[assignment]
     body = json.dumps({"detail": detail}).encode()
     await send(
@@ -325,6 +332,12 @@ def create_app(
     def stop(body: StopBody) -> dict[str, Any]:
         """Stop after the cycle in flight, or now: stop the tree and run SafeState (vent, retreat)."""
         return session.stop(body.mode)
+
+    @app.post("/api/operator", tags=["control"], status_code=202, dependencies=[Depends(control)])
+    def operator(body: OperatorBody) -> dict[str, Any]:
+        """Answer what the cell asks the operator (`status.operator_request`, e.g. refill the bin):
+        `done` lets the cycle go on; `false` (cannot) safe-stops it. 409 when nothing is asked."""
+        return session.answer_operator(body.done)
 
     @app.post("/api/recover", tags=["control"], dependencies=[Depends(control)])
     def recover(body: RecoverBody) -> dict[str, Any]:

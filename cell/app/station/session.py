@@ -73,6 +73,8 @@ class Session:
         self._stop_after_cycle = threading.Event()
         self._stop_now = threading.Event()
         self._busy = False
+        self.operator_request = ""  # what the tree asks the operator to do, while it waits
+        self._operator_answer: bool | None = None
         self.state = "idle"
         self.stage = "start"
         self.cycle: int | None = None
@@ -150,8 +152,32 @@ class Session:
                 self._busy = False
         return {"state": self.state, "message": message}
 
+    def answer_operator(self, done: bool) -> dict[str, Any]:
+        """The operator's answer to the tree's request (e.g. refill the bin): done, or cannot."""
+        with self._cond:
+            if not self.operator_request:
+                raise Busy("the cell is asking the operator nothing")
+            self._operator_answer = done
+            self._cond.notify_all()
+        return {"state": self.state, "answered": "done" if done else "cannot"}
+
+    def _ask_operator(self, request: str) -> bool:
+        """The run loop's `on_operator`: show the request and wait for the answer (or a stop). The
+        tree stands still meanwhile, as the CLI's prompt does."""
+        with self._cond:
+            self.operator_request, self._operator_answer = request, None
+        self.snapshots.publish("status", self.status())
+        with self._cond:
+            self._cond.wait_for(lambda: self._operator_answer is not None or self._stop_now.is_set())
+            done = bool(self._operator_answer)
+            self.operator_request, self._operator_answer = "", None
+        self.snapshots.publish("status", self.status())
+        return done
+
     def _request_stop_now(self) -> None:
-        self._stop_now.set()
+        with self._cond:
+            self._stop_now.set()
+            self._cond.notify_all()  # an operator prompt stops waiting
         if self.runner is not None:
             self.runner.request_stop()
 
@@ -211,6 +237,7 @@ class Session:
             "part": runner.ctx.part.name if runner is not None else "",
             "log_dir": str(self.options.log_dir) if self.options.log_dir is not None else None,
             "stream_clients": self.snapshots.subscribers,
+            "operator_request": self.operator_request,
         }
 
     def cycle_dicts(self, last: int | None = None) -> list[dict[str, Any]]:
@@ -226,6 +253,7 @@ class Session:
             self.runner.cell.connect()
             self.runner.cell.activate()
             self.runner.tree.setup(ctx=self.runner.ctx)
+            self.runner.on_operator = self._ask_operator
             self.tree_info = tree_description(self.runner.root)
             self.snapshots.publish_snapshot(self.runner.root, cycle=None, stage=self.stage)
         except BaseException as exc:  # noqa: BLE001 - handed to open()'s caller

@@ -232,6 +232,11 @@ function applyStatus(s) {
   live.stageCounters = k.stage_s || {};
   drawCharts();
 
+  // A request to the operator (the tree waits for the answer).
+  const ask = s.operator_request || "";
+  $("ask").hidden = !ask;
+  $("ask-text").textContent = ask;
+
   // Faults and safe stops.
   const banner = $("banner");
   const stopMsg = s.safe_stop || "";
@@ -600,6 +605,8 @@ function setupControls() {
   $("btn-stop-now").addEventListener("click", () => control("/api/stop", { mode: "now" }, "Stop now"));
   $("btn-recover").addEventListener("click", recover);
   $("banner-recover").addEventListener("click", recover);
+  $("ask-done").addEventListener("click", () => control("/api/operator", { done: true }, "Answer: done"));
+  $("ask-cannot").addEventListener("click", () => control("/api/operator", { done: false }, "Answer: cannot"));
   $("token-form").addEventListener("submit", (e) => {
     e.preventDefault();
     const v = $("token-input").value.trim();
