@@ -26,7 +26,7 @@ from __future__ import annotations
 import logging
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -185,10 +185,12 @@ def run_matrix(
     jobs: int = 1,
     engine: Engine | None = None,
     on_run: Callable[[FaultRun], None] | None = None,
+    previous: Mapping[tuple[str, int], FaultRun] | None = None,
 ) -> dict[str, Any]:
     """Every fault × `cycles_per_fault` runs on `engine` (default: `jobs` local processes); the
     matrix, each run, and whether the targets hold. With `baseline`, the same seeds also run
-    without a fault (`baseline` in the result). `on_run` is called as each run finishes."""
+    without a fault (`baseline` in the result). `on_run` is called as each run finishes.
+    `previous`: runs an interrupted matrix finished, by (fault, seed); only the others run."""
     names = faults or list(SCENARIOS)
     unknown = sorted(set(names) - set(SCENARIOS))
     if unknown:
@@ -197,14 +199,17 @@ def run_matrix(
     t0 = time.perf_counter()
     specs = [(BASELINE, seed + k) for k in range(cycles_per_fault if baseline else 0)]
     specs += [(fault, seed + k) for fault in names for k in range(cycles_per_fault)]
-    done: list[FaultRun | None] = [None] * len(specs)
-    for outcome in engine.run(Task(_run_one, _init_worker, (loaded, bin_count, rough)), specs):
+    previous = previous or {}
+    done: list[FaultRun | None] = [previous.get(spec) for spec in specs]
+    todo = [i for i, run in enumerate(done) if run is None]
+    task = Task(_run_one, _init_worker, (loaded, bin_count, rough))
+    for outcome in engine.run(task, [specs[i] for i in todo]) if todo else ():
         run = outcome.result
         if not outcome.ok:
             fault, run_seed = outcome.spec
             logger.error("%s (seed %d) failed on its worker: %s", fault, run_seed, outcome.error)
             run = FaultRun(fault=fault, seed=run_seed, outcome="crashed", error=outcome.error)
-        done[outcome.index] = run
+        done[todo[outcome.index]] = run
         if on_run is not None:
             on_run(run)
     n_base = len(specs) - len(names) * cycles_per_fault
