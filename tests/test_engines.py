@@ -96,6 +96,32 @@ def test_local_engine_retries_once_then_records_the_error():
     assert not outcomes[1].ok and outcomes[1].attempts == 2 and "ValueError" in outcomes[1].error
 
 
+def _double_or_die(spec: tuple[int, str]) -> int:
+    """A trial for the local pool's worker-death tests: "die" kills its worker every time, "once"
+    the first time only (a marker file remembers), anything else doubles the value."""
+    value, how = spec
+    if how == "die" or (how.startswith("once:") and not Path(how[5:]).exists()):
+        if how.startswith("once:"):
+            Path(how[5:]).touch()
+        os._exit(3)
+    return 2 * value
+
+
+def test_a_local_worker_that_dies_costs_its_trial_a_retry_and_nothing_else(tmp_path: Path):
+    specs = [(1, ""), (2, f"once:{tmp_path / 'died'}"), (3, ""), (4, ""), (5, "")]
+    outcomes = sorted(LocalEngine(2).run(Task(_double_or_die), specs), key=lambda o: o.index)
+    assert [o.result for o in outcomes] == [2, 4, 6, 8, 10] and all(o.ok for o in outcomes)
+    assert outcomes[1].attempts == 2  # the trial whose worker died ran once more
+
+
+def test_a_trial_that_always_kills_its_worker_is_recorded_and_the_others_finish():
+    specs = [(1, ""), (2, "die"), (3, ""), (4, ""), (5, ""), (6, "")]
+    outcomes = sorted(LocalEngine(2).run(Task(_double_or_die), specs), key=lambda o: o.index)
+    assert len(outcomes) == len(specs)  # every trial accounted for
+    assert not outcomes[1].ok and "worker process died" in outcomes[1].error
+    assert [o.result for o in outcomes if o.index != 1] == [2, 6, 8, 10, 12]
+
+
 def test_ray_engine_errors_are_clear(monkeypatch: pytest.MonkeyPatch):
     with pytest.raises(CellError, match="--address is for --engine ray"):
         make_engine("local", address="127.0.0.1:1")

@@ -25,8 +25,10 @@ import logging
 import multiprocessing
 import os
 import pickle
+import shutil
 import socket
 import sys
+import tempfile
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -100,6 +102,7 @@ class Outcome(Generic[S]):
     result: Any = None
     error: str = ""
     attempts: int = 1
+    started: bool = field(default=False, repr=False)  # a worker began it (the local pool tracks this)
 
     @property
     def ok(self) -> bool:
@@ -159,31 +162,86 @@ class LocalEngine:
 
     @staticmethod
     def _pool(task: Task, specs: Sequence[S], workers: int) -> Iterator[Outcome[S]]:
+        """Trials on a spawned pool. A trial that raises is retried once. A worker that dies takes
+        its pool with it: the trials that had started then run again one at a time, each alone in
+        a pool of its own, so the one that kills its worker is found (and recorded as failed)
+        without costing the others; those still queued go on in a new pool as if new."""
+        todo = [Outcome(i, spec) for i, spec in enumerate(specs)]
+        while todo:
+            left: list[Outcome[S]] = []
+            yield from LocalEngine._pool_once(task, todo, workers, left)
+            suspects = [out for out in left if out.started]
+            todo = [out for out in left if not out.started]
+            if left and not suspects:
+                raise CellError(
+                    "worker processes die before starting any trial (does their set-up fail?); "
+                    "rerun to resume"
+                )
+            if suspects:
+                log.warning("a worker process died: %d trial(s) run again, each alone", len(suspects))
+            for out in suspects:
+                out.attempts += 1
+                alone: list[Outcome[S]] = []
+                yield from LocalEngine._pool_once(task, [out], 1, alone)
+                if alone:
+                    out.error = "its worker process died, the second time running alone"
+                    log.error("trial %s: %s; recorded as failed", out.spec, out.error)
+                    yield out
+
+    @staticmethod
+    def _pool_once(
+        task: Task, todo: list[Outcome[S]], workers: int, left: list[Outcome[S]]
+    ) -> Iterator[Outcome[S]]:
+        """One pool over `todo`: yields what finishes, and puts what a dead worker left undone in
+        `left` (each marked `started` or not)."""
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(
-            max_workers=workers, mp_context=ctx, initializer=task.init, initargs=task.init_args
-        ) as ex:
-            pending: dict[Future, Outcome[S]] = {
-                ex.submit(task.fn, spec): Outcome(i, spec) for i, spec in enumerate(specs)
-            }
+        starts = Path(tempfile.mkdtemp(prefix="cell-pool-"))  # a marker per trial a worker started
+        with (
+            contextlib.ExitStack() as stack,
+            ProcessPoolExecutor(
+                max_workers=min(workers, len(todo)),
+                mp_context=ctx,
+                initializer=task.init,
+                initargs=task.init_args,
+            ) as ex,
+        ):
+            stack.callback(shutil.rmtree, starts, ignore_errors=True)
+
+            def submit(out: Outcome[S]) -> Future:
+                out.started = False
+                (starts / str(out.index)).unlink(missing_ok=True)
+                return ex.submit(_marked_call, task.fn, str(starts / str(out.index)), out.spec)
+
+            pending: dict[Future, Outcome[S]] = {submit(out): out for out in todo}
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                broken = False
                 for fut in done:
+                    if isinstance(fut.exception(), BrokenProcessPool):
+                        broken = True
+                        continue
                     out = pending.pop(fut)
                     try:
                         out.result, out.error = fut.result(), ""
-                    except BrokenProcessPool as exc:
-                        raise CellError(
-                            f"a worker process died or could not start ({exc}); rerun to resume"
-                        ) from exc
                     except Exception as exc:  # noqa: BLE001 - recorded, or retried once
                         out.error = _error_text(exc)
                         log.warning("trial %s failed (attempt %d): %s", out.spec, out.attempts, out.error)
                         if out.attempts < 2:
                             out.attempts += 1
-                            pending[ex.submit(task.fn, out.spec)] = out
+                            pending[submit(out)] = out
                             continue
                     yield out
+                if broken:
+                    for out in pending.values():
+                        out.started = (starts / str(out.index)).exists()
+                    left.extend(pending.values())
+                    return
+
+
+def _marked_call(fn: Callable[[Any], Any], marker: str, spec: Any) -> Any:
+    """In a pool worker: mark the trial as started (a file), then run it."""
+    Path(marker).touch()
+    return fn(spec)
 
 
 # --- Ray ----------------------------------------------------------------------------------------
