@@ -30,6 +30,16 @@ FAIL_WRITES = (keys.FAULT,)  # fail()
 FAULT_WRITES = (keys.FAULT, keys.SAFE_STOP)  # fault(): fail() and, for a device fault, the safe stop
 
 
+def cancel_motion(name: str, runner: MotionRunner | None) -> None:
+    """Cancel the motion a leaf still runs when the tree interrupts it (`terminate(INVALID)`)."""
+    if runner is None:
+        return
+    try:
+        runner.cancel()
+    except CellError as exc:
+        logger.warning("%s: cancel failed: %s", name, exc)
+
+
 class CellBehaviour(py_trees.behaviour.Behaviour):
     """A leaf with the run's context and a blackboard client on the keys it declares."""
 
@@ -147,8 +157,5 @@ class MotionBehaviour(CellBehaviour):
         return Status.RUNNING
 
     def terminate(self, new_status: Status) -> None:
-        if new_status == Status.INVALID and self.runner is not None:
-            try:
-                self.runner.cancel()
-            except CellError as exc:
-                logger.warning("%s: cancel failed: %s", self.name, exc)
+        if new_status == Status.INVALID:
+            cancel_motion(self.name, self.runner)

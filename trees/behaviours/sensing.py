@@ -16,7 +16,7 @@ from cell.base.geometry import yaw_of_pose
 from cell.base.hal import Pose
 from cell.runtime.motions import MotionRunner, RunState, transfer_to
 from trees import keys, recovery
-from trees.behaviours.base import FAULT_WRITES, STAGE_WRITES, CellBehaviour
+from trees.behaviours.base import FAULT_WRITES, STAGE_WRITES, CellBehaviour, cancel_motion
 from trees.context import camera_of_view
 from trees.geometry import arm_occludes
 
@@ -105,11 +105,8 @@ class Sense(CellBehaviour):
         return Status.RUNNING
 
     def terminate(self, new_status: Status) -> None:
-        if new_status == Status.INVALID and self.runner is not None:
-            try:
-                self.runner.cancel()
-            except CellError as exc:
-                logger.warning("%s: cancel failed: %s", self.name, exc)
+        if new_status == Status.INVALID:
+            cancel_motion(self.name, self.runner)
 
 
 def SenseBin(name: str = "SenseBin") -> Sense:  # noqa: N802 - a behaviour constructor

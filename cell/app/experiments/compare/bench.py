@@ -143,13 +143,9 @@ class CompareBench:
             cpu_s = time.process_time() - cpu0_s
             observer.finish()
             records.append(
-                TrialRecord(
-                    strategy=strategy,
-                    part=spec.part,
-                    trial=spec.trial,
-                    seed=spec.seed,
-                    bin_count=spec.bin_count,
-                    speed=spec.speed,
+                TrialRecord.of_trial(
+                    spec,
+                    strategy,
                     outcome=cycle.outcome,
                     failure=failure_category(cycle.outcome, cycle.fault, cycle.gave_up),
                     reason=cycle.fault or cycle.gave_up,

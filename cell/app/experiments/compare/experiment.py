@@ -50,13 +50,9 @@ def prepare_out(out_dir: Path, protocol: Protocol) -> list[TrialRecord]:
 def error_records(spec: TrialSpec, protocol: Protocol, error: str) -> list[TrialRecord]:
     """What a trial that failed on its worker leaves in trials.jsonl: one record per strategy."""
     return [
-        TrialRecord(
-            strategy=strategy,
-            part=spec.part,
-            trial=spec.trial,
-            seed=spec.seed,
-            bin_count=spec.bin_count,
-            speed=spec.speed,
+        TrialRecord.of_trial(
+            spec,
+            strategy,
             outcome="error",
             failure="error",
             reason=error,

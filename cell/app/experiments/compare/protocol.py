@@ -163,6 +163,19 @@ class TrialRecord:
     placed_at: dict[str, int] = field(default_factory=dict)  # stage -> parts into the placing tray
     dropped_at: dict[str, int] = field(default_factory=dict)  # stage -> parts onto the floor
 
+    @classmethod
+    def of_trial(cls, spec: TrialSpec, strategy: str, **measured: Any) -> TrialRecord:
+        """`strategy`'s record on `spec`'s pile: the spec's fields, and what the cycle measured."""
+        return cls(
+            strategy=strategy,
+            part=spec.part,
+            trial=spec.trial,
+            seed=spec.seed,
+            bin_count=spec.bin_count,
+            speed=spec.speed,
+            **measured,
+        )
+
     @property
     def failed_at(self) -> str:
         """Where the cycle was lost: the stages in which parts entered the placing tray (multi-pick)
