@@ -2,7 +2,10 @@
 
 The same pipeline code runs a live camera (chosen by serial number) or a `.db3` recording
 (`playback_file`), which is how the tests drive it without hardware: frames synthesised on an
-`rs.software_device` are recorded and played back through this pipeline.
+`rs.software_device` are recorded and played back through this pipeline. A recording plays each
+of its framesets once, in the order of their frame numbers, one per capture (see
+`RealSenseCamera._next_playback_frames`), so a recorded sequence pairs frame for frame with the
+captures of whatever drives the camera.
 """
 
 from __future__ import annotations
@@ -79,7 +82,8 @@ class RealSenseCamera(DeviceLifecycle):
         Steps: configure the source (a recording, or the chosen live camera and its two
         streams), start the pipeline, read the device (rewinding a recording, checking the
         serial, taking the depth scale and colour intrinsics; the pipeline stops again if that
-        fails), then reset the frame counters and drop the warm-up frames."""
+        fails), then reset the frame counters and drop the warm-up frames (a live camera's here,
+        a recording's by number at its first capture)."""
         if self._pipe is not None:
             return
         rs = _import_rs()
@@ -180,14 +184,16 @@ class RealSenseCamera(DeviceLifecycle):
         playback.resume()
 
     def _begin_streaming(self, rs: Any, pipe: Any) -> None:
-        """Keep the pipeline, reset the frame counters and drop the warm-up frames."""
+        """Keep the pipeline, reset the frame counters and drop a live camera's warm-up frames
+        (a recording's are dropped by number as it is read: `_next_playback_frames`)."""
         self._pipe = pipe
         self._align = rs.align(rs.stream.color)
         self._frames = 0
         self._dropped = 0
         self._last_frame_number = None
-        for _ in range(self.options.warmup_frames):
-            self._wait()
+        if not self._is_playback():
+            for _ in range(self.options.warmup_frames):
+                self._wait()
         log.info(
             "%s: %s %s (firmware %s) streaming",
             self.name,
@@ -221,8 +227,33 @@ class RealSenseCamera(DeviceLifecycle):
             )
         return frames
 
+    def _next_playback_frames(self) -> Any:
+        """The recording's next frameset: each one once, in the order of its frame number.
+
+        `pipe.start` plays the file in real time until `_rewind_playback` takes, so its first
+        framesets can arrive twice (once from before the rewind) and the first one or two can be
+        lost. The warm-up is the framesets numbered below `warmup_frames` (a recording numbers
+        its frames from 0, as `rs.software_device` recordings and a stream recorded from its
+        start do), and after the first capture a frameset numbered no later than the last one
+        captured is dropped: with `warmup_frames` of 2 or more, capture k returns frame
+        `warmup_frames + k` whatever the race did. With `repeat_playback` the numbers start
+        again at each pass, so nothing is dropped after the first capture."""
+        o = self.options
+        while True:
+            frames = self._wait()
+            color = frames.get_color_frame()
+            if not color:
+                return frames  # capture() reports the incomplete frameset
+            number = int(color.get_frame_number())
+            last = self._last_frame_number
+            if last is None and number < o.warmup_frames:
+                continue
+            if last is not None and number <= last and not o.repeat_playback:
+                continue
+            return frames
+
     def capture(self) -> RGBDFrame:
-        frames = self._wait()
+        frames = self._next_playback_frames() if self._is_playback() else self._wait()
         aligned = self._align.process(frames)
         depth = aligned.get_depth_frame()
         color = aligned.get_color_frame()

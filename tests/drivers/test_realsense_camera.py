@@ -69,10 +69,9 @@ def test_warmup_and_frame_timeout(tmp_path: Path) -> None:
     with camera(path, warmup_frames=4, frame_timeout_s=0.5) as cam:
         numbers = [cam.capture().frame_number, cam.capture().frame_number]
         # Frames are numbered from 0. While playback starts, the driver's rewind races the first
-        # frameset (docs/hardware.md): the warm-up may lose frame 0 or drop one frameset from
-        # before the rewind, so after 4 warm-up frames the first capture is number 2 to 5.
-        # Without the warm-up it would be 0 or 1.
-        assert numbers[0] >= 2 and numbers[1] == numbers[0] + 1, "warm-up dropped, the rest in order"
+        # framesets (frame 0 lost, or one delivered twice); the driver drops the warm-up by
+        # number and never returns a frameset twice, so the captures start at frame 4 exactly.
+        assert numbers == [4, 5], "warm-up dropped by number, the rest in order"
         with pytest.raises(DeviceTimeoutError, match="no frame within"):
             for _ in range(10):
                 numbers.append(cam.capture().frame_number)
