@@ -57,6 +57,8 @@ motion:
   approach_height_m: 0.03
   transfer_height_m: 0.14
   settle_s: 0.05
+  # The pipelined cycle (task.pipelined) rounds the via points of its moveL paths within this.
+  blend_radius_m: 0.02
 
 safety:
   workspace_min_m: [0.25, -0.35, -0.005]
@@ -103,6 +105,9 @@ task:
   # up). false: the paper's cycle, leftovers reflowed after every pick (`cell experiment compare`
   # always runs it so). Keeping them roughly halves the sim's cycle time (README, Results).
   keep_tray_leftovers: true
+  # true: look while the arm moves (frames taken on the way, perception beside the motion,
+  # blended moves; docs/throughput.md). false: the strictly sequential cycle.
+  pipelined: true
 
 # Camera calibration (docs/calibration.md): `cell calibrate cameras` moves a ChArUco board held
 # by the tool through `views` poses under each camera and writes the cameras' poses to a file;

@@ -26,6 +26,7 @@ class RoughGrasp:
     expected_count: float
     score: float
     pixel: tuple[float, float]
+    open_aperture_m: float | None = None  # None: open fully (a grab into the pile); else a lone part's
 
 
 class RoughGraspEstimator(Protocol):

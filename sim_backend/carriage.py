@@ -73,11 +73,59 @@ class Segment:
 
 
 @dataclass
+class BlendedPath:
+    """Consecutive straight segments, each on its own rest-to-rest profile, the next one started
+    while the last is still decelerating: once the carriage is within the via point's blend radius
+    of it (and no sooner than the last segment's deceleration begins). The carriage follows the sum
+    of the segments' displacements, so it rounds each via point within its radius without
+    stopping there, its speed never above the faster segment's; a zero radius stops at the point,
+    as a moveL path with blend radii does on a UR controller."""
+
+    start: np.ndarray
+    segments: list[Segment]
+
+    @property
+    def end_s(self) -> float:
+        return max(seg.profile.end_s for seg in self.segments)
+
+    def point(self, t_s: float) -> tuple[np.ndarray, float]:
+        p, _ = self.point_and_velocity(t_s)
+        return p, 0.0
+
+    def point_and_velocity(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        p = self.start.copy()
+        v = np.zeros_like(p)
+        for seg in self.segments:
+            s, ds = seg.profile.at(t_s)
+            span = seg.end - seg.start
+            p += s * span
+            v += ds * span
+        return p, v
+
+
+def _blend_start_s(profile: Profile, dist_m: float, blend_m: float) -> float:
+    """When the next segment may start: the later of the moment `profile` is within `blend_m` of
+    its end and the start of its deceleration; its end for a zero radius."""
+    if blend_m <= 0.0 or dist_m <= 1e-9:
+        return profile.end_s
+    decel_start = profile.end_s - profile.phases[-1][0]
+    s_target = max(0.0, 1.0 - blend_m / dist_m)
+    lo, hi = profile.t0_s, profile.end_s
+    for _ in range(40):  # s(t) is monotonic: bisect for s(t) = s_target
+        mid = 0.5 * (lo + hi)
+        if profile.at(mid)[0] < s_target:
+            lo = mid
+        else:
+            hi = mid
+    return max(hi, decel_start)
+
+
+@dataclass
 class CarriageState:
     """The arm controller's state (copied by save_state)."""
 
     target: np.ndarray  # commanded [x, y, z, yaw, tilt_x, tilt_y] right now
-    segment: Segment | None = None
+    segment: Segment | BlendedPath | None = None
     traj_end_s: float = 0.0
     settled: bool = True
     blocked: bool = False
@@ -100,14 +148,14 @@ class CarriageController:
     def moving(self) -> bool:
         return self.state.segment is not None or not self.state.settled
 
-    def move_linear(self, goal: np.ndarray, speed_mps: float, accel_mps2: float, now_s: float) -> None:
-        start = self.state.target.copy()
-        goal = _point(goal)
-        goal[3] = start[3] + wrap_angle(goal[3] - start[3])
+    def _linear_rates(
+        self, start: np.ndarray, goal: np.ndarray, speed_mps: float, accel_mps2: float
+    ) -> tuple[float, float]:
+        """Normalised path speed and acceleration of a straight move: the tighter of the linear
+        and the tool-rotation limits (inf for a move of zero length)."""
         dist_m = float(np.linalg.norm(goal[:3] - start[:3]))
         dyaw = abs(goal[3] - start[3])
         dtilt = float(np.linalg.norm(goal[4:] - start[4:]))
-        # Normalised path speed: the tighter of the linear and the tool-rotation limits.
         v_s, a_s = math.inf, math.inf
         if dist_m > 1e-9:
             v_s, a_s = speed_mps / dist_m, accel_mps2 / dist_m
@@ -115,7 +163,49 @@ class CarriageController:
             if turn > 1e-9:
                 v_s = min(v_s, self.max_yaw_rate_radps / turn)
                 a_s = min(a_s, self.max_yaw_accel_radps2 / turn)
+        return v_s, a_s
+
+    def move_linear(self, goal: np.ndarray, speed_mps: float, accel_mps2: float, now_s: float) -> None:
+        start = self.state.target.copy()
+        goal = _point(goal)
+        goal[3] = start[3] + wrap_angle(goal[3] - start[3])
+        v_s, a_s = self._linear_rates(start, goal, speed_mps, accel_mps2)
         self._start(start, goal, v_s, a_s, "linear", now_s)
+
+    def move_path(
+        self,
+        goals: list[np.ndarray],
+        speeds_mps: list[float],
+        accels_mps2: list[float],
+        blends_m: list[float],
+        now_s: float,
+    ) -> None:
+        """moveL through `goals` in one motion, rounding via point k within `blends_m[k]` (see
+        `BlendedPath`; the last point's radius is ignored: the path stops there)."""
+        st = self.state
+        st.blocked = False
+        origin = st.target.copy()
+        start, t0 = origin.copy(), now_s
+        segments: list[Segment] = []
+        for k, goal in enumerate(goals):
+            goal = _point(goal)
+            goal[3] = start[3] + wrap_angle(goal[3] - start[3])
+            v_s, a_s = self._linear_rates(start, goal, speeds_mps[k], accels_mps2[k])
+            if not math.isfinite(v_s):
+                continue  # zero length: nothing to add
+            profile = Profile.trapezoid(t0, v_s, a_s)
+            segments.append(Segment(start, goal, profile, "linear"))
+            dist_m = float(np.linalg.norm(goal[:3] - start[:3]))
+            blend = blends_m[k] if k < len(goals) - 1 else 0.0
+            t0 = _blend_start_s(profile, dist_m, blend)
+            start = goal
+        if not segments:
+            st.target, st.segment, st.settled, st.traj_end_s = start, None, False, now_s
+            return
+        path = BlendedPath(origin, segments)
+        st.segment = path
+        st.settled = False
+        st.traj_end_s = path.end_s
 
     def move_joint(self, goal: np.ndarray, speed: float, accel: float, now_s: float) -> None:
         start = self.state.target.copy()
@@ -149,6 +239,9 @@ class CarriageController:
         seg = st.segment
         if seg is None:
             return
+        if isinstance(seg, BlendedPath):
+            self._stop_path(seg, decel, now_s)
+            return
         s, v = seg.profile.at(now_s)
         span = seg.end - seg.start
         dist_m = float(np.linalg.norm(span[:3]))
@@ -160,6 +253,20 @@ class CarriageController:
         seg.profile = Profile(now_s, s, v, [(v / a_s, -a_s)])
         seg.kind = "stop"
         st.traj_end_s = seg.profile.end_s
+
+    def _stop_path(self, path: BlendedPath, decel: float, now_s: float) -> None:
+        """Decelerate a blended path along its direction of travel right now."""
+        st = self.state
+        p, v = path.point_and_velocity(now_s)
+        speed = float(np.linalg.norm(v[:3])) or float(np.max(np.abs(v[3:])))
+        if speed <= 1e-9:
+            st.segment, st.target, st.traj_end_s = None, p, now_s
+            return
+        dist = speed * speed / (2.0 * decel)
+        end = p + v / speed * dist
+        profile = Profile(now_s, 0.0, speed / dist, [(speed / decel, -decel / dist)])
+        st.segment = Segment(p, end, profile, "stop")
+        st.traj_end_s = profile.end_s
 
     def hold(self, point: np.ndarray, now_s: float) -> None:
         """Abandon any move and hold `point` (after a protective stop); a 4-vector point keeps

@@ -19,7 +19,16 @@ from pydantic import BaseModel, ConfigDict, Field
 from cell.base.devices import DeviceContext, DeviceLifecycle
 from cell.base.errors import DeviceNotConnectedError, ProtectiveStopError, SafetyLimitError
 from cell.base.geometry import rotvec_to_matrix, tool_tilt_rad, yaw_of_pose
-from cell.base.hal import ArmMode, ArmStatus, CameraStatus, Intrinsics, Pose, RegulatorStatus, RGBDFrame
+from cell.base.hal import (
+    ArmMode,
+    ArmStatus,
+    CameraStatus,
+    Intrinsics,
+    PathPoint,
+    Pose,
+    RegulatorStatus,
+    RGBDFrame,
+)
 from sim_backend.sensor_model import (
     SensorModel,
     SurfaceMaterial,
@@ -111,18 +120,36 @@ class SimArm(_Device):
         `_STRAIGHT_TOL_RAD` (a few ulp of a tool-down pose) is tilted, up to `_MAX_TILT_RAD`
         (the cell's safety limit is usually far tighter)."""
         self._ready()
+        _positive(self.name, speed_mps, accel_mps2)
+        self.world.carriage.move_linear(self._goal(pose), speed_mps, accel_mps2, self.world.time_s)
+
+    def move_path(self, points: Sequence[PathPoint]) -> None:
+        """Straight TCP lines through `points` in one motion, each via point rounded within its
+        blend radius (`sim_backend.carriage.BlendedPath`)."""
+        self._ready()
+        for p in points:
+            _positive(self.name, p.speed_mps, p.accel_mps2)
+            if p.blend_m < 0:
+                raise SafetyLimitError(f"{self.name}: blend radius {p.blend_m} m must be >= 0")
+        self.world.carriage.move_path(
+            [self._goal(p.pose) for p in points],
+            [p.speed_mps for p in points],
+            [p.accel_mps2 for p in points],
+            [p.blend_m for p in points],
+            self.world.time_s,
+        )
+
+    def _goal(self, pose: Pose) -> np.ndarray:
+        """A pose as a carriage point (refused when the carriage cannot tilt that far)."""
         tilt = tool_tilt_rad(pose)
         if tilt > _MAX_TILT_RAD:
             raise SafetyLimitError(
                 f"{self.name}: the sim carriage tilts the tool by at most "
                 f"{math.degrees(_MAX_TILT_RAD):.0f}°; pose tilt {math.degrees(tilt):.2f}° cannot be reached"
             )
-        _positive(self.name, speed_mps, accel_mps2)
         if tilt <= _STRAIGHT_TOL_RAD:
-            goal = np.array([pose.x, pose.y, pose.z, yaw_of_pose(pose)])
-        else:
-            goal = np.array([pose.x, pose.y, pose.z, *_yaw_and_tilt(pose)])
-        self.world.carriage.move_linear(goal, speed_mps, accel_mps2, self.world.time_s)
+            return np.array([pose.x, pose.y, pose.z, yaw_of_pose(pose)])
+        return np.array([pose.x, pose.y, pose.z, *_yaw_and_tilt(pose)])
 
     def move_joint(self, q_rad: Sequence[float], speed_radps: float, accel_radps2: float) -> None:
         """Move the carriage axes to q = [x, y, z, yaw, 0, 0]: one synchronised trapezoid whose

@@ -34,7 +34,16 @@ import numpy as np
 from cell.base.config import FaultsConfig, FaultSpec
 from cell.base.devices import DeviceWrapper
 from cell.base.errors import DeviceFaultError, DeviceNotConnectedError, DeviceTimeoutError
-from cell.base.hal import ArmMode, ArmStatus, CameraStatus, Intrinsics, Pose, RegulatorStatus, RGBDFrame
+from cell.base.hal import (
+    ArmMode,
+    ArmStatus,
+    CameraStatus,
+    Intrinsics,
+    PathPoint,
+    Pose,
+    RegulatorStatus,
+    RGBDFrame,
+)
 from sim_backend import truth
 
 if TYPE_CHECKING:
@@ -222,6 +231,16 @@ class FaultyArm(DeviceWrapper):
         start = self.world.carriage_point()[:3].copy()
         goal = np.array([pose.x, pose.y, pose.z])
         self._arm_fault(start, goal)
+
+    def move_path(self, points: Sequence[PathPoint]) -> None:
+        """A blended path: each of its segments may draw a fault as a single move would."""
+        self._check()
+        start = self.world.carriage_point()[:3].copy()
+        self.inner.move_path(points)
+        for p in points:
+            goal = np.array([p.pose.x, p.pose.y, p.pose.z])
+            self._arm_fault(start, goal)
+            start = goal
 
     def _arm_fault(self, start: np.ndarray, goal: np.ndarray) -> None:
         if self._pending is not None:

@@ -29,6 +29,8 @@ FAILURE_KEYS = {keys.FAULT, keys.SAFE_STOP, keys.GAVE_UP}
 # Declared keys a leaf touches only on a path a short cycle need not take, and why.
 CONDITIONAL = {
     ("ChooseSingulation", keys.TRAY_SINGULATIONS): "read from its second push on, to renew the history",
+    ("GrabbedSomething", keys.ROUGH_CANDIDATES): "read when a grab came up empty, to remember where",
+    ("GrabbedSomething", keys.ROUGH_ATTEMPT): "read when a grab came up empty, to remember where",
 }
 
 

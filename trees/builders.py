@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 import py_trees
 from py_trees.behaviour import Behaviour
-from py_trees.composites import Selector, Sequence
+from py_trees.composites import Parallel, Selector, Sequence
 
 from trees import behaviours as b
 from trees import keys, recovery
@@ -75,7 +75,14 @@ def reflow_overflow(tray_empty: Callable[[], bool]) -> Behaviour:
     return Sequence(name="ReflowOverflow", memory=True, children=[sweep, recovery.Overflowed("Overflowed")])
 
 
-def rough_stage(max_rough_grabs: int, tray_empty: Callable[[], bool]) -> Behaviour:
+def _look_at_tray(name: str, pipelined: bool) -> Behaviour:
+    """A look at the manipulation tray for the fine stage: the pipelined cycle needs only that
+    tray clear and exposes as soon as the arm has left it; the sequential one waits at the
+    camera's clear pose with both trays clear."""
+    return b.LookAtTrayOnTheWay(name) if pipelined else b.SenseTray(name)
+
+
+def rough_stage(max_rough_grabs: int, tray_empty: Callable[[], bool], pipelined: bool = False) -> Behaviour:
     """Sense the bin, estimate (or have the operator refill it), grab, spread the grab on the tray
     and look at it; retried at the next candidate when a grab brought nothing."""
     return py_trees.decorators.Retry(
@@ -89,11 +96,18 @@ def rough_stage(max_rough_grabs: int, tray_empty: Callable[[], bool]) -> Behavio
                 Selector(
                     name="EstimateOrRefill",
                     memory=True,
-                    children=[b.EstimateRoughGrasp("EstimateRoughGrasp"), recovery.OperatorRefillsBin()],
+                    children=[
+                        b.EstimateRoughGrasp("EstimateRoughGrasp"),
+                        # A part dragged off a wall: FAILURE, so the attempt looks at the bin again.
+                        py_trees.decorators.SuccessIsFailure(
+                            name="ThenLookAgain", child=b.DragFromWall("DragFromWall")
+                        ),
+                        recovery.OperatorRefillsBin(),
+                    ],
                 ),
                 b.RoughGrab("RoughGrab"),
                 b.PlaceOnTray("PlaceOnTray"),
-                b.SenseTray("LookAtTray"),
+                _look_at_tray("LookAtTray", pipelined),
                 b.DetectGrasps("DetectOnTray"),
                 Selector(
                     name="TrayOverflow",
@@ -103,15 +117,19 @@ def rough_stage(max_rough_grabs: int, tray_empty: Callable[[], bool]) -> Behavio
                         reflow_overflow(tray_empty),
                     ],
                 ),
-                b.TrayHasParts("GrabbedSomething?"),
+                b.GrabbedSomething("GrabbedSomething?"),
             ],
         ),
     )
 
 
-def fine_stage(max_fine_iterations: int, placed: Callable[[], bool]) -> Behaviour:
+def fine_stage(max_fine_iterations: int, placed: Callable[[], bool], pipelined: bool = False) -> Behaviour:
     """Pick one part with a collision-free grasp, else choose a push and push; look again; until
-    the target is placed, the tray is empty or the singulation budget is spent (all SUCCESS)."""
+    the target is placed, the tray is empty or the singulation budget is spent (all SUCCESS).
+
+    Pipelined, the look after a pick is taken while the arm is still over the placing tray, and
+    the grasp detection on it runs while the arm goes back over the manipulation tray, where the
+    placing tray, now clear, is looked at and counted (a `Parallel` that needs both)."""
     pick = Sequence(
         name="Pick",
         memory=True,
@@ -127,15 +145,35 @@ def fine_stage(max_fine_iterations: int, placed: Callable[[], bool]) -> Behaviou
             b.Push("Push"),
         ],
     )
-    fine_iteration = Sequence(
-        name="FineIteration",
-        memory=True,
-        children=[
-            Selector(name="PickOrSingulate", memory=True, children=[pick, singulate]),
+    if pipelined:
+        look_again: list[Behaviour] = [
+            b.LookAtTrayOnTheWay("SenseTray"),
+            Parallel(
+                name="PerceiveOnTheWay",
+                policy=py_trees.common.ParallelPolicy.SuccessOnAll(synchronise=True),
+                children=[
+                    b.DetectGrasps("DetectGrasps"),
+                    Sequence(
+                        name="VerifyOnTheWay",
+                        memory=True,
+                        children=[
+                            b.LookAtPlacingOnTheWay("LookAtPlacing"),
+                            b.VerifyPlaced("VerifyPlaced", frame_key=keys.PLACING_FRAME),
+                        ],
+                    ),
+                ],
+            ),
+        ]
+    else:
+        look_again = [
             b.SenseTray("SenseTray"),
             b.DetectGrasps("DetectGrasps"),
             b.VerifyPlaced("VerifyPlaced"),
-        ],
+        ]
+    fine_iteration = Sequence(
+        name="FineIteration",
+        memory=True,
+        children=[Selector(name="PickOrSingulate", memory=True, children=[pick, singulate]), *look_again],
     )
     return py_trees.decorators.FailureIsSuccess(
         name="FineStageEnds",
@@ -152,10 +190,14 @@ def two_stage_tree(
     max_fine_iterations: int,
     cycle_timeout_s: float,
     keep_tray_leftovers: bool = False,
+    pipelined: bool = False,
 ) -> Behaviour:
     """The paper's cycle. With `keep_tray_leftovers` a cycle first looks at the manipulation
     tray and, when parts are left there from the previous cycle, goes straight to the fine stage;
-    the leftovers are reflowed only when the fine stage gives a tray load up, not after a pick."""
+    the leftovers are reflowed only when the fine stage gives a tray load up, not after a pick.
+    `pipelined` (see `fine_stage`): the frames are taken on the way, and a cycle that starts with
+    the previous cycle's look at the tray still current (nothing touched the tray since) starts
+    from it."""
     bb = _reader("two-stage conditions", keys.PLACED_COUNT, keys.TRAY_COUNT)
 
     def placed() -> bool:
@@ -164,8 +206,8 @@ def two_stage_tree(
     def tray_empty() -> bool:
         return int(bb.get(keys.TRAY_COUNT)) == 0
 
-    rough = rough_stage(max_rough_grabs, tray_empty)
-    fine = fine_stage(max_fine_iterations, placed)
+    rough = rough_stage(max_rough_grabs, tray_empty, pipelined)
+    fine = fine_stage(max_fine_iterations, placed, pipelined)
     # One pass: a part a sweep missed is found by the next look at the tray (every tray load is
     # looked at after PlaceOnTray), so a look to confirm the tray is empty would only cost time
     # (the arm leaves the camera's view and comes back).
@@ -175,15 +217,16 @@ def two_stage_tree(
         children=[b.SenseTray("SenseLeftovers"), b.DetectGrasps("FindLeftovers"), b.Reflow("Reflow")],
     )
     if keep_tray_leftovers:
-        leftovers = Sequence(
-            name="UseLeftovers",
+        look: Behaviour = Sequence(
+            name="LookAtLeftovers",
             memory=True,
-            children=[
-                b.SenseTray("LookForLeftovers"),
-                b.DetectGrasps("DetectLeftovers"),
-                b.TrayHasParts("Leftovers?"),
-            ],
+            children=[_look_at_tray("LookForLeftovers", pipelined), b.DetectGrasps("DetectLeftovers")],
         )
+        if pipelined:
+            look = Selector(
+                name="LastLookOrLook", memory=True, children=[b.TrayLookCurrent("LastLookHolds?"), look]
+            )
+        leftovers = Sequence(name="UseLeftovers", memory=True, children=[look, b.TrayHasParts("Leftovers?")])
         rough = Selector(name="LeftoversOrRough", memory=True, children=[leftovers, rough])
         reflow = Selector(
             name="ReflowUnlessPlaced",
@@ -246,6 +289,7 @@ def build_tree(
     max_fine_attempts: int,
     cycle_timeout_s: float = 240.0,
     keep_tray_leftovers: bool = False,
+    pipelined: bool = False,
 ) -> Behaviour:
     if strategy == "two-stage":
         return two_stage_tree(
@@ -254,6 +298,7 @@ def build_tree(
             max_fine_iterations=max_fine_attempts + singulation_budget,
             cycle_timeout_s=cycle_timeout_s,
             keep_tray_leftovers=keep_tray_leftovers,
+            pipelined=pipelined,
         )
     if strategy == "one-stage":
         return one_stage_tree(

@@ -26,6 +26,10 @@ class CycleContext:
         rng: seeded randomness (Algorithm 1 samples a cluster).
         target_count: parts to place per cycle.
         singulation_method: policy ChooseSingulation uses (default Algorithm 1).
+        failed_grabs_xy: where rough grabs came up empty since the pile last changed (a grab
+            that brought parts, or a drag from a wall, forgets them): the estimate skips them.
+        dragged_xy: where parts were dragged from the walls this run: a part still there is not
+            dragged again (the drag could not move it).
     """
 
     cell: Cell
@@ -37,6 +41,8 @@ class CycleContext:
     target_count: int = 1
     singulation_method: str = "algorithm1"
     stats: dict[str, float] = field(default_factory=dict)
+    failed_grabs_xy: list[tuple[float, float]] = field(default_factory=list)
+    dragged_xy: list[tuple[float, float]] = field(default_factory=list)
 
     @property
     def library(self) -> dict[str, PartSpec]:

@@ -7,7 +7,10 @@ NAMESPACE = "/cycle"
 BIN_FRAME = "/cycle/bin_frame"  # RGBDFrame of the bin
 ROUGH_CANDIDATES = "/cycle/rough_candidates"  # list[RoughGrasp], best first
 ROUGH_ATTEMPT = "/cycle/rough_attempt"  # int: rough grabs tried this cycle
+WALL_PARTS = "/cycle/wall_parts"  # list[perception.rough_lone.WallPart]: parts against the bin walls
 TRAY_FRAME = "/cycle/tray_frame"  # RGBDFrame of the manipulation tray (and placing tray)
+PLACING_FRAME = "/cycle/placing_frame"  # RGBDFrame the pipelined cycle verifies the placing tray on
+TRAY_LOOK_CURRENT = "/cycle/tray_look_current"  # bool: nothing touched the tray since it was last seen
 TRAY_SEGMENTATION = "/cycle/tray_segmentation"  # perception.segmentation.Segmentation
 GRASPS = "/cycle/grasps"  # list[Grasp] on the tray (feasible first)
 SELECTED_GRASP = "/cycle/selected_grasp"  # Grasp | None
@@ -29,7 +32,10 @@ ALL = [
     BIN_FRAME,
     ROUGH_CANDIDATES,
     ROUGH_ATTEMPT,
+    WALL_PARTS,
     TRAY_FRAME,
+    PLACING_FRAME,
+    TRAY_LOOK_CURRENT,
     TRAY_SEGMENTATION,
     GRASPS,
     SELECTED_GRASP,
@@ -64,4 +70,11 @@ INITIAL = {
     OPERATOR_REQUEST: "",
     OPERATOR_REPLY: "",
     SELECTED_GRASP: None,
+    TRAY_LOOK_CURRENT: False,
+    WALL_PARTS: [],
 }
+
+CARRIED_WHEN_PIPELINED = (TRAY_COUNT, SELECTED_GRASP, TRAY_LOOK_CURRENT)
+"""Keys the pipelined cycle carries into the next cycle: the look at the tray taken after the
+last pick still holds when nothing touched the tray since (`TRAY_LOOK_CURRENT`), so the next
+cycle starts from it instead of looking again."""

@@ -76,14 +76,18 @@ def safe_stops(exc: CellError) -> bool:
     return isinstance(exc, DeviceError)
 
 
-def valid_depth_fraction(frame: RGBDFrame) -> float:
-    return float(np.count_nonzero(frame.depth_m > 0)) / frame.depth_m.size
+def valid_depth_fraction(frame: RGBDFrame, region: np.ndarray | None = None) -> float:
+    """The fraction of valid depth pixels, over the whole frame or over `region` (a bool mask)."""
+    valid = frame.depth_m > 0
+    if region is None:
+        return float(np.count_nonzero(valid)) / valid.size
+    return float(np.count_nonzero(valid & region)) / max(1, int(np.count_nonzero(region)))
 
 
 def resumed(runner: MotionRunner) -> MotionRunner:
     """A runner for the step `runner` is on and the rest (to re-send a step a device dropped)."""
     index = max(runner._index, 0)  # noqa: SLF001 - the runner's cursor; MotionRunner has no accessor
-    return MotionRunner(runner.cell, runner.steps[index:], name=runner.name)
+    return MotionRunner(runner.cell, runner.steps[index:], name=runner.name, blend_m=runner.blend_m)
 
 
 class SafeStopGuard(py_trees.decorators.Decorator):
@@ -117,15 +121,23 @@ class OperatorRefillsBin(py_trees.behaviour.Behaviour):
         # All read and written: it clears the empty-bin reason and the reply once answered.
         for key in (keys.GAVE_UP, keys.OPERATOR_REQUEST, keys.OPERATOR_REPLY, keys.SAFE_STOP, keys.STAGE):
             self.bb.register_key(key=key, access=Access.WRITE)
+        self.bb.register_key(key=keys.FAULT, access=Access.READ)
+
+    def _left_unreachable(self) -> str:
+        """The estimate's words when it saw parts it cannot reach ('' when the bin looked empty)."""
+        fault = str(self.bb.get(keys.FAULT))
+        return fault.split("no rough grasp: ", 1)[1] if "left in the bin, none reachable" in fault else ""
 
     def update(self) -> Status:
-        if self.bb.get(keys.GAVE_UP) != "bin looks empty":
+        if self.bb.get(keys.GAVE_UP) != "bin looks empty":  # trees.behaviours.rough.EMPTY_BIN
             return Status.FAILURE
         reply = str(self.bb.get(keys.OPERATOR_REPLY))
+        left = self._left_unreachable()
         if not reply:
-            self.bb.set(keys.OPERATOR_REQUEST, self.REQUEST, overwrite=True)
+            request = f"{left}: move them to the middle of the bin or refill it" if left else self.REQUEST
+            self.bb.set(keys.OPERATOR_REQUEST, request, overwrite=True)
             self.bb.set(keys.STAGE, "waiting for the operator", overwrite=True)
-            self.feedback_message = f"paused: {self.REQUEST}"
+            self.feedback_message = f"paused: {request}"
             return Status.RUNNING
         self.bb.set(keys.OPERATOR_REQUEST, "", overwrite=True)
         self.bb.set(keys.OPERATOR_REPLY, "", overwrite=True)
@@ -133,12 +145,17 @@ class OperatorRefillsBin(py_trees.behaviour.Behaviour):
             self.bb.set(keys.GAVE_UP, "", overwrite=True)
             self.feedback_message = "bin refilled: sensing again"
             return Status.FAILURE
-        self.bb.set(
-            keys.SAFE_STOP,
-            "empty bin: no part left to pick (unattended run, nobody to refill it). Refill the bin, "
-            "then resume the run",
-            overwrite=True,
-        )
+        if left:
+            stop = (
+                f"bin cleared as far as the gripper reaches: {left} (unattended run, nobody to move "
+                "them). Move them to the middle of the bin or refill it, then resume the run"
+            )
+        else:
+            stop = (
+                "empty bin: no part left to pick (unattended run, nobody to refill it). Refill the bin, "
+                "then resume the run"
+            )
+        self.bb.set(keys.SAFE_STOP, stop, overwrite=True)
         self.feedback_message = "unattended: safe stop"
         return Status.FAILURE
 

@@ -241,6 +241,7 @@ class CellRun:
             singulation_budget=cfg.task.singulation_budget,
             max_fine_attempts=cfg.task.max_fine_attempts,
             keep_tray_leftovers=cfg.task.keep_tray_leftovers,
+            pipelined=cfg.task.pipelined,
             cycle_timeout_s=options.cycle_timeout_s,
         )
         self.tree = py_trees.trees.BehaviourTree(self.root)
@@ -249,6 +250,7 @@ class CellRun:
         for key in keys.ALL:
             self.blackboard.register_key(key=key, access=py_trees.common.Access.WRITE)
         self.on_operator: Callable[[str], bool] | None = None
+        self.on_tick_duration: Callable[[float], None] | None = None  # each tick's wall seconds
         self.stop_requested = threading.Event()  # set by request_stop() from any thread
         self.tick_log: TickLog | None = None
         self.cycle_log: JsonlWriter | None = None
@@ -267,17 +269,20 @@ class CellRun:
         StopRequested (`run` then runs SafeState and raises RunInterrupted). Safe from any thread."""
         self.stop_requested.set()
 
-    def _reset_cycle(self) -> None:
+    def _reset_cycle(self, first: bool = True) -> None:
+        carried = keys.CARRIED_WHEN_PIPELINED if self.loaded.config.task.pipelined and not first else ()
         for key, value in keys.INITIAL.items():
-            self.blackboard.set(key, value, overwrite=True)
+            if key not in carried:
+                self.blackboard.set(key, value, overwrite=True)
 
     def _tick(self, cycle: int) -> None:
         t0 = time.perf_counter()
         self.tree.tick()
+        duration_s = time.perf_counter() - t0
+        if self.on_tick_duration is not None:
+            self.on_tick_duration(duration_s)
         if self.tick_log is not None:
-            self.tick_log.tick_done(
-                cycle=cycle, time_s=self.cell.clock.now_s(), duration_s=time.perf_counter() - t0
-            )
+            self.tick_log.tick_done(cycle=cycle, time_s=self.cell.clock.now_s(), duration_s=duration_s)
         self.cell.clock.advance(self.cell.config.sim.tick_s)
 
     def _outcome(
@@ -303,7 +308,7 @@ class CellRun:
         if world is not None:
             world.clear_placing_tray()
         floor_before = world.count_in("floor") if world is not None else 0
-        self._reset_cycle()
+        self._reset_cycle(first=cycle == len(self.previous))
         self.tree.root.stop(Status.INVALID)
         t_sim0, t_wall0 = self.cell.clock.now_s(), time.perf_counter()
         saw_parts = False
@@ -379,9 +384,11 @@ class CellRun:
         on_tick: Callable[[str, int], None] | None = None,
         on_cycle: Callable[[CycleRecord], None] | None = None,
         on_operator: Callable[[str], bool] | None = None,
+        until: Callable[[CycleRecord], bool] | None = None,
     ) -> RunSummary:
         """Run the remaining cycles. `on_operator(request)`: ask the operator (True when done);
-        None for an unattended run, where a request to the operator safe-stops the cycle."""
+        None for an unattended run, where a request to the operator safe-stops the cycle.
+        `until(record)`: True ends the run after that cycle (e.g. once the bin is cleared)."""
         t0 = time.perf_counter()
         self.on_operator = on_operator
         records = list(self.previous)
@@ -398,6 +405,8 @@ class CellRun:
                 if record.outcome == "safe-stopped":
                     # The cell waits for the operator (the message says what to check); running on
                     # would only repeat the stop.
+                    break
+                if until is not None and until(record):
                     break
         except (KeyboardInterrupt, StopRequested):
             self.safe_state()

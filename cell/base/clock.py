@@ -12,6 +12,8 @@ from typing import Protocol
 
 
 class Clock(Protocol):
+    simulated: bool  # True: time passes only in advance() (work done between ticks takes none)
+
     def now_s(self) -> float: ...
 
     def advance(self, dt_s: float) -> None:
@@ -20,6 +22,8 @@ class Clock(Protocol):
 
 
 class WallClock:
+    simulated = False
+
     def __init__(self) -> None:
         self._t0 = time.monotonic()
         self._next = self._t0
@@ -43,6 +47,8 @@ class Steppable(Protocol):
 class SimClock:
     """Sim time is physics time. With `realtime=True` (sim mixed with real devices) it also
     keeps pace with the wall clock."""
+
+    simulated = True
 
     def __init__(self, world: Steppable, *, realtime: bool = False) -> None:
         self.world = world

@@ -92,6 +92,13 @@ class MotionConfig(_Model):
     approach_height_m: float = Field(gt=0.0, le=0.5, description="height above a surface to start descents")
     transfer_height_m: float = Field(gt=0.0, le=1.0, description="TCP height for moves between stations")
     settle_s: float = Field(default=0.05, ge=0.0, le=2.0, description="dwell after a move before acting")
+    blend_radius_m: float = Field(
+        default=0.02,
+        ge=0.0,
+        le=0.05,
+        description="how far from a via point the pipelined cycle's moveL paths may round it"
+        " (at most half the shorter neighbouring segment); 0 stops at every via point",
+    )
 
 
 class SafetyLimits(_Model):
@@ -322,6 +329,19 @@ class CalibrationError(_Model):
     seed: int = Field(default=0, description="which cell: the error's directions")
 
 
+class ComputeLatency(_Model):
+    """Sim seconds the perception leaves take (`cell.runtime.background`): on a simulated clock a
+    computation costs the cycle this, not the wall time it took here. Set them to what `cell
+    bench perception` measures on the cell's computer."""
+
+    fine_detection_s: float = Field(
+        default=0.04, ge=0.0, le=5.0, description="segmentation + grasp detection of one tray frame"
+    )
+    rough_estimate_s: float = Field(
+        default=0.1, ge=0.0, le=5.0, description="the density model and the footprint search on a bin frame"
+    )
+
+
 class SimConfig(_Model):
     seed: int = 0
     bin_part: str = "m5_nut"
@@ -339,6 +359,7 @@ class SimConfig(_Model):
     )
     calibration_error: CalibrationError = CalibrationError()
     sensing_latency_s: float = Field(default=0.1, ge=0.0, le=2.0, description="sim time a capture takes")
+    compute_latency_s: ComputeLatency = ComputeLatency()
     faults: FaultsConfig | None = None
 
     @field_validator("camera_profiles")
@@ -385,6 +406,13 @@ class TaskConfig(_Model):
         default=False,
         description="after a pick, leave the other parts on the manipulation tray for the next"
         " cycle (which starts there) instead of reflowing them into the bin, as the paper does",
+    )
+    pipelined: bool = Field(
+        default=False,
+        description="look while the arm moves: frames are taken from wherever the arm leaves the"
+        " camera's view clear instead of after a detour to the camera's clear pose, perception runs"
+        " beside the motion, and consecutive moves blend (docs/throughput.md); false: the strictly"
+        " sequential cycle",
     )
 
 

@@ -174,6 +174,17 @@ class CameraStatus:
     frames_dropped: int = 0
 
 
+@dataclass(frozen=True)
+class PathPoint:
+    """One via point of a blended moveL path: the pose, the segment's speed and acceleration
+    towards it, and the radius within which the path may round it (0: stop there)."""
+
+    pose: Pose
+    speed_mps: float
+    accel_mps2: float
+    blend_m: float = 0.0
+
+
 @runtime_checkable
 class Arm(Protocol):
     """A robot arm with UR RTDE semantics. Moves start and return at once; poll `is_moving`."""
@@ -184,6 +195,11 @@ class Arm(Protocol):
 
     def move_linear(self, pose: Pose, speed_mps: float, accel_mps2: float) -> None:
         """Start a straight-line TCP move to `pose`; returns immediately."""
+        ...
+
+    def move_path(self, points: Sequence[PathPoint]) -> None:
+        """Start straight-line TCP moves through `points` as one motion, each via point rounded
+        within its blend radius (UR's moveL path); returns immediately."""
         ...
 
     def move_joint(self, q_rad: Sequence[float], speed_radps: float, accel_radps2: float) -> None:

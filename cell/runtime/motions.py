@@ -17,10 +17,11 @@ from dataclasses import dataclass, field
 from cell.base.config import Container
 from cell.base.errors import CellError, DeviceTimeoutError
 from cell.base.geometry import pose_from_xyz_yaw
-from cell.base.hal import Pose
+from cell.base.hal import PathPoint, Pose
 from cell.runtime.factory import Cell
 from perception.push_geometry import PushPlan
 from perception.rough import RoughGrasp
+from perception.rough_lone import WallDrag
 
 
 @dataclass(frozen=True)
@@ -57,14 +58,21 @@ class RunState(enum.Enum):
 
 @dataclass
 class MotionRunner:
-    """Runs `steps` on `cell` without blocking. Errors from devices propagate from `poll()`."""
+    """Runs `steps` on `cell` without blocking. Errors from devices propagate from `poll()`.
+
+    With `blend_m` > 0, consecutive MoveL steps (and the gripper commands between them that do
+    not wait) go to the arm as one moveL path whose via points are rounded within `blend_m`
+    (at most half the shorter neighbouring segment), so the arm does not stop at each: the
+    gripper commands are sent as the path starts."""
 
     cell: Cell
     steps: Sequence[Step]
     name: str = "motion"
+    blend_m: float = 0.0
     _index: int = -1
     _step_started_s: float = 0.0
     _started: bool = field(default=False, repr=False)
+    _path_end: int = field(default=-1, repr=False)
 
     @property
     def current(self) -> Step | None:
@@ -72,6 +80,7 @@ class MotionRunner:
 
     def start(self) -> None:
         self._index = -1
+        self._path_end = -1
         self._started = True
         self._next()
 
@@ -79,13 +88,53 @@ class MotionRunner:
         self._index += 1
         step = self.current
         self._step_started_s = self.cell.clock.now_s()
+        if self._index <= self._path_end:
+            return  # part of the path in flight: already sent
         if isinstance(step, MoveL):
-            self.cell.arm.move_linear(step.pose, step.speed_mps, step.accel_mps2)
+            path = self._path_from(self._index) if self.blend_m > 0 else []
+            if len(path) > 1:
+                self._start_path(path)
+            else:
+                self.cell.arm.move_linear(step.pose, step.speed_mps, step.accel_mps2)
         elif isinstance(step, SetPressure):
             self.cell.gripper.set_pressure(step.pressure_kpa)
 
+    def _path_from(self, index: int) -> list[int]:
+        """Indices of the MoveL steps from `index` that one path can run: MoveLs with only
+        non-waiting gripper commands between them."""
+        out = []
+        for k in range(index, len(self.steps)):
+            step = self.steps[k]
+            if isinstance(step, MoveL):
+                out.append(k)
+            elif not (isinstance(step, SetPressure) and not step.wait):
+                break
+        return out
+
+    def _start_path(self, indices: list[int]) -> None:
+        moves = [self.steps[k] for k in indices]
+        assert all(isinstance(m, MoveL) for m in moves)
+        here = self.cell.arm.tcp_pose()
+        points = [here, *(m.pose for m in moves)]  # type: ignore[union-attr]
+        lengths = [
+            math.dist((a.x, a.y, a.z), (b.x, b.y, b.z)) for a, b in zip(points[:-1], points[1:], strict=True)
+        ]
+        path = []
+        for j, m in enumerate(moves):
+            last = j == len(moves) - 1
+            blend = 0.0 if last else min(self.blend_m, lengths[j] / 2, lengths[j + 1] / 2)
+            path.append(PathPoint(m.pose, m.speed_mps, m.accel_mps2, blend))  # type: ignore[union-attr]
+        for k in range(indices[0], indices[-1] + 1):
+            step = self.steps[k]
+            if isinstance(step, SetPressure):
+                self.cell.gripper.set_pressure(step.pressure_kpa)
+        self.cell.arm.move_path(path)
+        self._path_end = indices[-1]
+
     def _step_done(self, step: Step) -> bool:
         elapsed = self.cell.clock.now_s() - self._step_started_s
+        if self._index < self._path_end:
+            return True  # a via point of the path in flight: the path's last step waits for it
         if isinstance(step, MoveL):
             return not self.cell.arm.is_moving()
         if isinstance(step, SetPressure):
@@ -130,6 +179,7 @@ class Speeds:
     accel_mps2: float
     approach_mps: float
     push_mps: float
+    blend_m: float = 0.0  # the runners' blend radius (`MotionRunner`); 0 in the sequential cycle
 
     @classmethod
     def from_cell(cls, cell: Cell, fraction: float) -> Speeds:
@@ -141,6 +191,7 @@ class Speeds:
             accel_mps2=m.accel_mps2 * fraction,
             approach_mps=m.approach_speed_mps * fraction,
             push_mps=m.push_speed_mps,
+            blend_m=m.blend_radius_m if cell.config.task.pipelined else 0.0,
         )
 
 
@@ -214,23 +265,51 @@ def rough_grab_steps(
     part_size_m: float,
     speeds: Speeds,
 ) -> list[Step]:
-    """A rough grab: open fully, descend into the pile at `grasp`, close fully, lift.
+    """A rough grab: open fully (or as wide as a lone part's grasp planned), descend into the pile
+    at `grasp`, close fully, lift.
 
     The slow descent starts three part lengths higher than a fine pick's: the open fingers' landing
     zones may sit over taller parts of the heap than the grasp point itself."""
     g = cell.gripper
+    aperture = g.max_aperture_m if grasp.open_aperture_m is None else grasp.open_aperture_m
     return grasp_steps(
         cell,
         grasp.x_m,
         grasp.y_m,
         grasp.yaw_rad,
         grasp_z_m=grasp.tip_z_m,
-        open_pressure_kpa=g.pressure_for_aperture(g.max_aperture_m),
+        open_pressure_kpa=g.pressure_for_aperture(aperture),
         close_pressure_kpa=g.pressure_for_aperture(g.min_aperture_m),
         speeds=speeds,
         label="rough",
         approach_height_m=cell.config.motion.approach_height_m + part_size_m * 3,
     )
+
+
+def wall_drag_steps(cell: Cell, drag: WallDrag, *, speeds: Speeds) -> list[Step]:
+    """Execute a `perception.rough_lone.WallDrag`: open fully over the bin, lower the wall-side
+    fingertip onto the part, close (the finger drags it inwards), rise closed (opening down there
+    would push it back)."""
+    g = cell.gripper
+    m = cell.config.motion
+    x, y, yaw = drag.x_m, drag.y_m, drag.yaw_rad
+    open_kpa = g.pressure_for_aperture(g.max_aperture_m)
+    return [
+        *transfer_to(cell, x, y, yaw, speeds),
+        SetPressure(open_kpa, wait=False, label="drag: open"),
+        MoveL(
+            _at(x, y, drag.tip_z_m + m.approach_height_m, yaw),
+            speeds.travel_mps,
+            speeds.accel_mps2,
+            "drag: approach",
+        ),
+        SetPressure(open_kpa, wait=True, label="drag: wait open"),
+        MoveL(
+            _at(x, y, drag.tip_z_m, yaw), speeds.approach_mps, speeds.accel_mps2, "drag: lower onto the part"
+        ),
+        SetPressure(g.pressure_for_aperture(g.min_aperture_m), wait=True, label="drag: close"),
+        MoveL(_at(x, y, m.transfer_height_m, yaw), speeds.approach_mps * 2, speeds.accel_mps2, "drag: rise"),
+    ]
 
 
 def release_steps(

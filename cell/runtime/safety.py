@@ -12,7 +12,7 @@ from cell.base.config import SafetyLimits
 from cell.base.devices import DeviceWrapper
 from cell.base.errors import SafetyLimitError
 from cell.base.geometry import tool_tilt_rad
-from cell.base.hal import Arm, ArmStatus, Pose, PressureRegulator, RegulatorStatus
+from cell.base.hal import Arm, ArmStatus, PathPoint, Pose, PressureRegulator, RegulatorStatus
 
 
 class SafeArm(DeviceWrapper):
@@ -46,6 +46,16 @@ class SafeArm(DeviceWrapper):
         self.check_pose(pose)
         self._check_speed(speed_mps, accel_mps2, self.limits.max_speed_mps, "m/s")
         self.inner.move_linear(pose, speed_mps, accel_mps2)
+
+    def move_path(self, points: Sequence[PathPoint]) -> None:
+        """Every via point inside the workspace and every segment within the speed limits; a path
+        rounds its corners within the blend radii, so the radius is bounded by the workspace too."""
+        for p in points:
+            self.check_pose(p.pose)
+            self._check_speed(p.speed_mps, p.accel_mps2, self.limits.max_speed_mps, "m/s")
+            if not 0.0 <= p.blend_m <= 0.1:
+                raise SafetyLimitError(f"blend radius {p.blend_m} m outside [0, 0.1] m")
+        self.inner.move_path(points)
 
     def move_joint(self, q_rad: Sequence[float], speed_radps: float, accel_radps2: float) -> None:
         self._check_speed(speed_radps, accel_radps2, self.limits.max_joint_speed_radps, "rad/s")

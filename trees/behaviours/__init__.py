@@ -1,9 +1,9 @@
 """The leaves of the trees, one verb each, never blocking a tick, grouped by stage.
 
     base         CellBehaviour (context, declared blackboard keys) and MotionBehaviour
-    sensing      Sense, SenseBin, SenseTray
-    rough        EstimateRoughGrasp, RoughGrab, PlaceOnTray
-    fine         DetectGrasps, HasGrasp, TrayHasParts, TargetPlaced, FinePick, PlaceInOutput,
+    sensing      Sense, SenseBin, SenseTray, LookAtTrayOnTheWay, LookAtPlacingOnTheWay
+    rough        EstimateRoughGrasp, RoughGrab, PlaceOnTray, GrabbedSomething, DragFromWall
+    fine         DetectGrasps, HasGrasp, TrayHasParts, TrayLookCurrent, TargetPlaced, FinePick, PlaceInOutput,
                  VerifyPlaced
     singulation  SingulationBudgetLeft, ChooseSingulation, Push
     reflow       Reflow
@@ -20,20 +20,23 @@ from trees.behaviours.fine import (
     PlaceInOutput,
     TargetPlaced,
     TrayHasParts,
+    TrayLookCurrent,
     VerifyPlaced,
 )
 from trees.behaviours.reflow import Reflow
-from trees.behaviours.rough import EstimateRoughGrasp, PlaceOnTray, RoughGrab
+from trees.behaviours.rough import DragFromWall, EstimateRoughGrasp, GrabbedSomething, PlaceOnTray, RoughGrab
 from trees.behaviours.safe_state import SafeState
-from trees.behaviours.sensing import Sense, SenseBin, SenseTray
+from trees.behaviours.sensing import LookAtPlacingOnTheWay, LookAtTrayOnTheWay, Sense, SenseBin, SenseTray
 from trees.behaviours.singulation import ChooseSingulation, Push, SingulationBudgetLeft
 
 __all__ = [
     "CellBehaviour",
     "ChooseSingulation",
     "DetectGrasps",
+    "DragFromWall",
     "EstimateRoughGrasp",
     "FinePick",
+    "GrabbedSomething",
     "HasGrasp",
     "MotionBehaviour",
     "PlaceInOutput",
@@ -43,10 +46,13 @@ __all__ = [
     "RoughGrab",
     "SafeState",
     "Sense",
+    "LookAtPlacingOnTheWay",
+    "LookAtTrayOnTheWay",
     "SenseBin",
     "SenseTray",
     "SingulationBudgetLeft",
     "TargetPlaced",
     "TrayHasParts",
+    "TrayLookCurrent",
     "VerifyPlaced",
 ]

@@ -94,9 +94,21 @@ class MotionBehaviour(CellBehaviour):
     times (trees.recovery); any other fault fails the leaf."""
 
     stage_name = "moving"
+    touches_tray = False  # True: the motion may move parts on the manipulation tray
     WRITES = (*STAGE_WRITES, *FAULT_WRITES)
 
-    def __init__(self, name: str, *, reads: Iterable[str] = (), writes: Iterable[str] = ()) -> None:
+    def __init__(
+        self,
+        name: str,
+        *,
+        reads: Iterable[str] = (),
+        writes: Iterable[str] = (),
+        touches_tray: bool | None = None,
+    ) -> None:
+        if touches_tray is not None:
+            self.touches_tray = touches_tray
+        # A motion that may move parts on the tray makes the last look at it stale.
+        writes = (*writes, keys.TRAY_LOOK_CURRENT) if self.touches_tray else tuple(writes)
         super().__init__(name, reads=reads, writes=writes)
         self.runner: MotionRunner | None = None
         self._error = ""
@@ -115,12 +127,14 @@ class MotionBehaviour(CellBehaviour):
     def initialise(self) -> None:
         self.runner, self._error, self._exc, self._retries = None, "", None, 0
         self.stage(self.stage_name)
+        if self.touches_tray:
+            self.set(keys.TRAY_LOOK_CURRENT, False)
         try:
             steps = self.plan()
             if isinstance(steps, str):
                 self._error = steps
                 return
-            self.runner = MotionRunner(self.ctx.cell, steps, name=self.name)
+            self.runner = MotionRunner(self.ctx.cell, steps, name=self.name, blend_m=self.ctx.speeds.blend_m)
             self.runner.start()
             self.on_start()
         except CellError as exc:

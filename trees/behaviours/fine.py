@@ -14,6 +14,7 @@ from typing import Any
 from py_trees.common import Status
 
 from cell.base.errors import CellError
+from cell.runtime.background import BackgroundCall
 from cell.runtime.motions import Step, grasp_steps, release_steps
 from trees import keys
 from trees.behaviours.base import FAIL_WRITES, STAGE_WRITES, CellBehaviour, MotionBehaviour
@@ -46,22 +47,35 @@ class DetectGrasps(CellBehaviour):
         self.view_name = view_name
         self.frame_key = frame_key
         self.best_guess = best_guess
+        self._call: BackgroundCall[tuple[Any, list[Any]]] | None = None
 
-    def update(self) -> Status:
-        from perception.grasps import best_feasible, detect_grasps
-        from perception.segmentation import segment
-
+    def initialise(self) -> None:
         self.stage(f"detect grasps ({self.view_name})")
         ctx = self.ctx
-        frame = self.get(self.frame_key)
+        self._call = BackgroundCall(
+            ctx.cell.clock,
+            _segment_and_detect,
+            self.get(self.frame_key),
+            ctx.views[self.view_name],
+            ctx.known_parts,
+            ctx.cell.gripper,
+            ctx.cell.config.gripper,
+            modelled_s=ctx.cell.config.sim.compute_latency_s.fine_detection_s,
+        )
+
+    def update(self) -> Status:
+        from perception.grasps import best_feasible
+
+        if self._call is None or not self._call.ready():
+            self.feedback_message = "segmenting, detecting grasps"
+            return Status.RUNNING
         try:
-            view = ctx.views[self.view_name]
-            seg = segment(frame, view, ctx.known_parts)
-            grasps = detect_grasps(
-                frame, view, seg, ctx.cell.gripper, ctx.cell.config.gripper, ctx.known_parts
-            )
+            seg, grasps = self._call.result()
         except CellError as exc:
             return self.fail(str(exc))
+        finally:
+            self._call = None
+        view = self.ctx.views[self.view_name]
         best = best_feasible(grasps)
         if best is None and self.best_guess:
             best = self._best_guess(grasps, view)
@@ -72,6 +86,11 @@ class DetectGrasps(CellBehaviour):
         n_ok = sum(1 for g in grasps if g.feasible)
         self.feedback_message = f"{len(seg.instances)} parts, {n_ok} feasible grasps"
         return Status.SUCCESS
+
+    def terminate(self, new_status: Status) -> None:
+        if new_status == Status.INVALID and self._call is not None:
+            self._call.cancel()
+            self._call = None
 
     def _best_guess(self, grasps: list[Any], view: Any) -> Any:
         """The best-scored grasp whose open fingers stay clear of the walls (clutter allowed)."""
@@ -85,6 +104,37 @@ class DetectGrasps(CellBehaviour):
 
         candidates = [gr for gr in grasps if clear_of_walls(gr)]
         return max(candidates, key=lambda gr: gr.score) if candidates else None
+
+
+def _segment_and_detect(
+    frame: Any, view: Any, known_parts: dict[str, Any], gripper: Any, gripper_config: Any
+) -> tuple[Any, list[Any]]:
+    """The fine stage's perception of one frame (runs on the perception thread)."""
+    from perception.grasps import detect_grasps
+    from perception.segmentation import segment
+
+    seg = segment(frame, view, known_parts)
+    return seg, detect_grasps(frame, view, seg, gripper, gripper_config, known_parts)
+
+
+def _count_in(frame: Any, view: Any, known_parts: dict[str, Any]) -> int:
+    from perception.segmentation import segment
+
+    return len(segment(frame, view, known_parts).instances)
+
+
+class TrayLookCurrent(CellBehaviour):
+    """SUCCESS when the last look at the tray still holds: nothing touched the tray since (the
+    pipelined cycle then starts from it instead of looking again)."""
+
+    READS = (keys.TRAY_LOOK_CURRENT,)
+
+    def update(self) -> Status:
+        ok = bool(self.get(keys.TRAY_LOOK_CURRENT))
+        self.feedback_message = (
+            "the last look at the tray holds" if ok else "the tray changed since the last look"
+        )
+        return Status.SUCCESS if ok else Status.FAILURE
 
 
 class HasGrasp(CellBehaviour):
@@ -131,7 +181,7 @@ class FinePick(MotionBehaviour):
     WRITES = (*MotionBehaviour.WRITES, keys.FINE_PICKS)
 
     def __init__(self, name: str, on_pile: bool = False) -> None:
-        super().__init__(name, reads=(keys.TRAY_SEGMENTATION,) if on_pile else ())
+        super().__init__(name, reads=(keys.TRAY_SEGMENTATION,) if on_pile else (), touches_tray=not on_pile)
         self.on_pile = on_pile
 
     def plan(self) -> list[Step] | str:
@@ -176,21 +226,43 @@ class PlaceInOutput(MotionBehaviour):
 
 
 class VerifyPlaced(CellBehaviour):
-    """Count the parts in the placing tray on the latest tray-camera frame (it sees both trays)."""
+    """Count the parts in the placing tray on a tray-camera frame (by default the latest one of
+    the tray camera, which sees both trays; the pipelined cycle takes a frame of its own)."""
 
-    READS = (keys.TRAY_FRAME,)
     WRITES = (*STAGE_WRITES, *FAIL_WRITES, keys.PLACED_COUNT)
 
-    def update(self) -> Status:
-        from perception.segmentation import segment
+    def __init__(self, name: str = "VerifyPlaced", frame_key: str = keys.TRAY_FRAME) -> None:
+        super().__init__(name, reads=(frame_key,))
+        self.frame_key = frame_key
+        self._call: BackgroundCall[int] | None = None
 
+    def initialise(self) -> None:
         self.stage("verify placed")
-        frame = self.get(keys.TRAY_FRAME)
+        ctx = self.ctx
+        self._call = BackgroundCall(
+            ctx.cell.clock,
+            _count_in,
+            self.get(self.frame_key),
+            ctx.views["placing"],
+            ctx.known_parts,
+            modelled_s=ctx.cell.config.sim.compute_latency_s.fine_detection_s / 2,
+        )
+
+    def update(self) -> Status:
+        if self._call is None or not self._call.ready():
+            self.feedback_message = "counting the placing tray"
+            return Status.RUNNING
         try:
-            seg = segment(frame, self.ctx.views["placing"], self.ctx.known_parts)
+            n = self._call.result()
         except CellError as exc:
             return self.fail(str(exc))
-        n = len(seg.instances)
+        finally:
+            self._call = None
         self.set(keys.PLACED_COUNT, n)
         self.feedback_message = f"{n} part(s) in the placing tray (target {self.ctx.target_count})"
         return Status.SUCCESS
+
+    def terminate(self, new_status: Status) -> None:
+        if new_status == Status.INVALID and self._call is not None:
+            self._call.cancel()
+            self._call = None

@@ -23,6 +23,7 @@ class Reflow(MotionBehaviour):
     (the fingers' width is the blade), from behind the parts to past the open edge."""
 
     stage_name = "reflow"
+    touches_tray = True
     READS = (keys.TRAY_SEGMENTATION,)
 
     def plan(self) -> list[Step] | str:

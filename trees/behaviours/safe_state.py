@@ -20,6 +20,7 @@ class SafeState(MotionBehaviour):
     """Vent the gripper and retreat home. Used on failure and on interrupt."""
 
     stage_name = "safe state"
+    touches_tray = True  # it may retreat through the tray: look again after it
 
     def plan(self) -> list[Step] | str:
         cell = self.ctx.cell

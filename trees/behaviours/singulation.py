@@ -84,6 +84,7 @@ class Push(MotionBehaviour):
     """Run the planned push and count it, for the cycle and for this tray load."""
 
     stage_name = "singulate"
+    touches_tray = True
     READS = (keys.PUSH_PLAN,)
     WRITES = (*MotionBehaviour.WRITES, keys.SINGULATIONS, keys.TRAY_SINGULATIONS)
 
