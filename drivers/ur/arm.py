@@ -40,7 +40,7 @@ from cell.base.errors import (
     DeviceTimeoutError,
     ProtectiveStopError,
 )
-from cell.base.hal import ArmMode, ArmStatus, Pose
+from cell.base.hal import ArmMode, ArmStatus, PathPoint, Pose
 from drivers.ur.dashboard import Dashboard, probe_rtde
 from drivers.ur.options import URArmOptions
 
@@ -342,6 +342,24 @@ class URArm(DeviceLifecycle):
 
     def move_linear(self, pose: Pose, speed_mps: float, accel_mps2: float) -> None:
         self._start("moveL", pose.as_list(), speed_mps, accel_mps2)
+
+    def move_path(self, points: Sequence[PathPoint]) -> None:
+        """One moveL through `points` with their blend radii (ur_rtde's path form of moveL: rows
+        of [x, y, z, rx, ry, rz, speed, accel, blend])."""
+        self._check_alive()
+        self._raise_if_stopped()
+        rows = [[*p.pose.as_list(), p.speed_mps, p.accel_mps2, p.blend_m] for p in points]
+        if not rows or not all(math.isfinite(v) for row in rows for v in row):
+            raise DeviceFaultError(f"moveL path {rows} refused: empty or not finite", device=self.name)
+        self._op_id_before = self._call(
+            "async status", self._rtde_c.getAsyncOperationProgressEx
+        ).operationId()
+        if not self._call("moveL path", self._rtde_c.moveL, rows, True):
+            raise self._refused("moveL path")
+        self._move_kind = "moveL"
+        self._move_started_s = time.monotonic()
+        self._seen_running = False
+        self._done_after_ts = None
 
     def move_joint(self, q_rad: Sequence[float], speed_radps: float, accel_radps2: float) -> None:
         if len(q_rad) != 6:
