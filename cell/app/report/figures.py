@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from cell.app.experiments.clearing import TARGET_PICKS_PER_HOUR, ClearingRecord, picks_per_hour_curve
 from cell.app.experiments.compare import TARGET_CYCLE_S
 from cell.app.report.inputs import CompareResult
 
@@ -156,4 +157,22 @@ def stage_figure(results: Sequence[CompareResult]) -> bytes:
     ax.set_title("where the cycle time goes", fontsize=10)
     ax.legend(fontsize=7, ncol=2, bbox_to_anchor=(1.01, 1), loc="upper left")
     ax.grid(axis="y", alpha=0.3)
+    return _png(fig)
+
+
+def clearing_figure(records: Sequence[ClearingRecord]) -> bytes:
+    """Picks per hour (over the last 10 cycles) against the parts left in the cell, one line per
+    clearing, with the target."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for r in records:
+        rem, rate = picks_per_hour_curve(r)
+        ax.plot(rem, rate, lw=1, alpha=0.8, label=f"{r.part} seed {r.seed} ({r.cycle})")
+    ax.axhline(TARGET_PICKS_PER_HOUR, color="k", ls="--", lw=1, label="target")
+    ax.invert_xaxis()
+    ax.set_xlabel("parts left in the bin and on the tray")
+    ax.set_ylabel("picks per hour (last 10 cycles, sim)")
+    ax.set_title("bin clearing: picks per hour as the bin empties", fontsize=10)
+    ax.legend(fontsize=6, ncol=2)
+    ax.grid(alpha=0.3)
     return _png(fig)
