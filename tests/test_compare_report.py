@@ -286,10 +286,30 @@ def _synthetic_results(root: Path) -> None:
         }
     }
     (dens / "density_eval.json").write_text(json.dumps({"per_part": per_part, "model": "models/density.pt"}))
+    _synthetic_clearing(root / "clear")
     fig, ax = plt.subplots(figsize=(2, 2))
     ax.imshow([[0.0, 1.0], [1.0, 0.0]])
     fig.savefig(dens / "density_eval.png")
     plt.close(fig)
+
+
+def _synthetic_clearing(out: Path) -> None:
+    """A `cell experiment clear` folder with one hand-made clearing of 5 parts (one left)."""
+    from cell.app.experiments.clearing import ClearingRecord, ClearProtocol, LeftPart
+    from cell.app.experiments.clearing import prepare_out as prepare_clear
+
+    protocol = ClearProtocol(parts=("m5_nut",), seeds=(0,), count=5, speed=1.0, config="config/sim.yaml")
+    prepare_clear(out, protocol)
+    rec = ClearingRecord(
+        part="m5_nut", seed=0, cycle="pipelined", count=5, speed=1.0, picks=4, fine_picks=4,
+        multi_picks=0, cycles=5, sim_s=20.0, wall_s=10.0, rough_grabs=2, empty_rough_grabs=0,
+        singulations=0, dropped=0, dropped_at={},
+        left=[LeftPart("bin", 0.45, -0.196, 4.0, "against the bin wall (4 mm from it)")],
+        ended="bin cleared as far as the gripper reaches", stage_s={"fine pick": 8.0},
+        remaining_after=[4, 3, 2, 1, 1], time_after_s=[4.0, 8.0, 12.0, 16.0, 20.0],
+        picks_after=[1, 2, 3, 4, 4], outcomes=["success"] * 4 + ["safe-stopped"],
+    )  # fmt: skip
+    (out / "clearings.jsonl").write_text(json.dumps(rec.to_json()) + "\n")
 
 
 @pytest.fixture(scope="module")
@@ -336,8 +356,11 @@ def test_report_markdown_tables_and_figures(report_dir: Path):
     captions = [c for c in re.findall(r"^\*(.+)\*$", md, flags=re.M) if "Made by" in c]
     assert len(captions) == 4
     assert all("cell experiment compare --speed 0.3" in c and "seed 7" in c for c in captions)
+    # the bin clearing found beside them: 4 picks in 20 sim s = 720 per hour, the part left and why
+    assert "## Bin clearing" in md and "| pipelined | m5_nut | 720 | 100.0 % | 1 | 0 |" in md
+    assert "against the bin wall" not in md and "bin cleared as far as the gripper reaches; 1 left" in md
     names = re.findall(r"\]\(figures/([^)]+)\)", md)
-    assert len(names) == 6
+    assert len(names) == 7
     for name in names:
         assert (report_dir / "figures" / name).read_bytes().startswith(PNG_MAGIC)
 
@@ -361,7 +384,7 @@ def test_targets_table_judges_each_target_at_its_speed():
 def test_report_html_is_self_contained(report_dir: Path):
     page = (report_dir / "report.html").read_text()
     images = re.findall(r'src="data:image/png;base64,([^"]+)"', page)
-    assert len(images) == 6  # 4 compare figures, the singulation figure, the density figure
+    assert len(images) == 7  # 4 compare figures, the singulation, density and clearing figures
     assert all(base64.b64decode(i).startswith(PNG_MAGIC) for i in images)
     assert "figures/" not in page and "<table>" in page and "92.5 %" in page
     assert "<code>cell experiment compare --speed 0.3</code>" in page

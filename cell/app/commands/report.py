@@ -33,15 +33,21 @@ def report(
             help="folder (or file) with the JSON of `cell eval density --json` (default: found beside)"
         ),
     ] = None,
+    clearing: Annotated[
+        list[Path] | None,
+        typer.Option(help="`cell experiment clear` folder(s) (default: those found beside DIR's results)"),
+    ] = None,
 ) -> None:
-    """Table II beside the paper, per-part breakdown, plots, shortfalls; singulation and density if found."""
+    """Table II beside the paper, per-part breakdown, plots, shortfalls; singulation, density and
+    bin clearing if found."""
     from cell.app.report import find_inputs, write_report
 
-    inputs = find_inputs(results, singulation=singulation, density=density)
+    inputs = find_inputs(results, singulation=singulation, density=density, clearing=clearing)
     md, page = write_report(
         inputs, out or results / "report", report_command=shlex.join(["cell", *sys.argv[1:]])
     )
     found = [f"{len(inputs.compare)} compare folder(s)"]
     found.append(f"singulation {inputs.singulation}" if inputs.singulation else "no singulation results")
     found.append(f"density {inputs.density}" if inputs.density else "no density results")
+    found.append(f"{len(inputs.clearing)} clearing folder(s)")
     console.print(f"wrote {md} and {page} ({'; '.join(found)})")

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from cell.app.experiments.clearing import KIND as CLEAR_KIND
 from cell.app.experiments.compare import (
     DEFAULT_PARTS,
     KIND,
@@ -68,6 +69,7 @@ class Inputs:
     compare: list[CompareResult]
     singulation: Path | None = None
     density: Path | None = None
+    clearing: list[Path] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 
 
@@ -132,6 +134,12 @@ def stored_environment(path: Path) -> dict[str, Any] | None:
     return env if isinstance(env, dict) else None
 
 
+def is_clearing(folder: Path) -> bool:
+    """A `cell experiment clear` folder (its protocol.json says so)."""
+    s = read_json(folder / "protocol.json")
+    return s is not None and s.get("kind") == CLEAR_KIND
+
+
 def _is_singulation(folder: Path) -> bool:
     s = read_json(folder / "summary.json")
     return s is not None and "mean_actions" in s
@@ -151,9 +159,15 @@ def density_json(folder: Path) -> Path | None:
     return None
 
 
-def find_inputs(root: Path, *, singulation: Path | None = None, density: Path | None = None) -> Inputs:
-    """Compare folders at `root` or just below it; singulation / density folders given, or found
-    beside them (`root/*`, `root/../*`)."""
+def find_inputs(
+    root: Path,
+    *,
+    singulation: Path | None = None,
+    density: Path | None = None,
+    clearing: list[Path] | None = None,
+) -> Inputs:
+    """Compare folders at `root` or just below it; singulation / density / clearing folders
+    given, or found beside them (`root/*`, `root/../*`)."""
     if not root.is_dir():
         raise CellError(f"{root}: no such folder (write one with `cell experiment compare --out DIR`)")
     folders = (
@@ -179,4 +193,11 @@ def find_inputs(root: Path, *, singulation: Path | None = None, density: Path | 
         inputs.density = density
     else:
         inputs.density = next((p for p in neighbours if density_json(p) is not None), None)
+    if clearing:
+        bad = [str(p) for p in clearing if not is_clearing(p)]
+        if bad:
+            raise CellError(f"--clearing {', '.join(bad)}: no protocol.json of `cell experiment clear` there")
+        inputs.clearing = list(clearing)
+    else:
+        inputs.clearing = [p for p in neighbours if is_clearing(p)]
     return inputs

@@ -96,6 +96,86 @@ def _singulation_blocks(path: Path) -> list[Block]:
     return blocks
 
 
+def _clearing_blocks(path: Path) -> list[Block]:
+    """Bin clearing: per cycle kind and part, MPPH, success per pick, parts left and dropped,
+    with the targets, why each clearing ended, and the picks-per-hour plot."""
+    from cell.app.experiments.clearing import (
+        RESULTS_FILE,
+        TARGET_MAX_LEFT,
+        TARGET_PICKS_PER_HOUR,
+        TARGET_SUCCESS_PER_PICK,
+        ClearProtocol,
+        read_clearings,
+        summarise,
+    )
+    from cell.app.report.figures import clearing_figure
+
+    stored = read_json(path / "protocol.json") or {}
+    protocol = ClearProtocol.from_json(stored)
+    records = read_clearings(path / RESULTS_FILE)
+    saved = read_json(path / "summary.json") or {}
+    summary = summarise(records, protocol, float(saved.get("wall_s", 0.0)), str(saved.get("command", "")))
+    rows = []
+    for kind in protocol.cycles:
+        k = summary.get(kind)
+        if k is None:
+            continue
+        for part, e in k["per_part"].items():
+            rows.append(
+                [
+                    kind,
+                    part,
+                    num(e["mpph"], ".0f"),
+                    pct(e["success_per_pick"]),
+                    str(max(e["left"])),
+                    str(sum(e["dropped"])),
+                ]
+            )
+        rows.append(
+            [
+                f"**{kind}**",
+                "**all**",
+                num(k["mpph"], ".0f"),
+                pct(k["success_per_pick"]),
+                str(k["max_left"]),
+                str(k["dropped"]),
+            ]
+        )
+    blocks: list[Block] = [
+        Heading("Bin clearing"),
+        Para(
+            f"From `{path}` (`{summary['command'] or 'cell experiment clear'}`): {len(records)} "
+            f"clearings of {protocol.count} parts at {protocol.speed:.0%} speed, seeds "
+            f"{', '.join(map(str, protocol.seeds))}. MPPH: successful picks per hour of sim time over "
+            f"whole clearings. Targets: ≥ {TARGET_PICKS_PER_HOUR:.0f} picks per hour, success per pick "
+            f"≥ {pct(TARGET_SUCCESS_PER_PICK)}, ≤ {TARGET_MAX_LEFT} parts left per clearing, none dropped."
+        ),
+        Table(["cycle", "part", "MPPH", "success / pick", "most left", "dropped"], rows),
+    ]
+    if "pipelined_over_sequential" in summary:
+        blocks.append(
+            Para(
+                "Pipelined over sequential picks per hour, same piles: "
+                f"{summary['pipelined_over_sequential']:.2f}."
+            )
+        )
+    ended = [
+        f"{r.part} seed {r.seed} ({r.cycle}): {r.ended}; {len(r.left)} left"
+        for r in records
+        if r.ended != "cleared" or r.left
+    ]
+    if ended:
+        blocks.append(Heading("Clearings that left parts", 3))
+        blocks += [Para(e) for e in ended]
+    if records:
+        blocks.append(
+            Figure(
+                "clearing.png", clearing_figure(records), f"Picks per hour as the bin empties, from `{path}`."
+            )
+        )
+    return blocks
+
+
 def build_blocks(inputs: Inputs, *, report_command: str = "") -> list[Block]:
     """The report's blocks in order: the protocol of each run, the headline tables and the
     shortfalls, the figures, the wall time, each run's detail, then singulation and density."""
@@ -114,6 +194,8 @@ def build_blocks(inputs: Inputs, *, report_command: str = "") -> list[Block]:
         blocks += _singulation_blocks(inputs.singulation)
     if inputs.density is not None:
         blocks += _density_blocks(inputs.density)
+    for folder in inputs.clearing:
+        blocks += _clearing_blocks(folder)
     blocks += environment_blocks(inputs)
     return blocks
 
