@@ -68,6 +68,12 @@ RECEIVE_VARIABLES = [
 SDK_ERRORS = (RuntimeError, ValueError, OSError)
 # A new async operation may not show in the status word yet when moveL returns.
 ASYNC_START_GRACE_S = 0.5
+# ur_rtde's limits on a path entry (it raises ValueError "not within [lo;hi]" naming neither the
+# point nor the value): speed m/s, acceleration m/s², blend radius m.
+PATH_LIMITS = {"speed_mps": (0.0, 3.0), "accel_mps2": (0.0, 150.0), "blend_m": (0.0, 2.0)}
+# ur_rtde's moveL path re-uploads the control script and then waits, without a timeout, for it
+# to run; its own bound for a control script to start is 5 s.
+PATH_START_TIMEOUT_S = 5.0
 
 
 def _import_sdk() -> tuple[Any, Any]:
@@ -86,6 +92,7 @@ class URArm(DeviceLifecycle):
     """A UR arm (CB3 or e-Series) behind the HAL Arm protocol. Moves are async moveL / moveJ."""
 
     Options = URArmOptions
+    path_start_timeout_s: float = PATH_START_TIMEOUT_S
 
     def __init__(self, name: str, options: URArmOptions) -> None:
         self.name = name
@@ -344,22 +351,84 @@ class URArm(DeviceLifecycle):
         self._start("moveL", pose.as_list(), speed_mps, accel_mps2)
 
     def move_path(self, points: Sequence[PathPoint]) -> None:
-        """One moveL through `points` with their blend radii (ur_rtde's path form of moveL: rows
-        of [x, y, z, rx, ry, rz, speed, accel, blend])."""
+        """One moveL through `points`, each via point rounded within its blend radius (the last
+        point's radius is sent as 0: the path stops there).
+
+        ur_rtde's path form of moveL (`moveL(rows, True)`, rows [x, y, z, rx, ry, rz, speed,
+        accel, blend]) sends no registers: it stops the control script (any move in progress
+        ends with it), uploads the script again with one `movel(p[...], a=, v=, r=)` line per
+        point injected into `exec_move_path()`, the numbers printed with 6 significant digits
+        (pi arrives as 3.14159), and then starts the path in the script's move thread. The
+        call returns once the path started, after the upload: it takes longer than a moveL.
+
+        Raises:
+            DeviceFaultError: a value that is not finite or outside ur_rtde's limits (naming
+                the point and the value; nothing is sent), or the controller refused the path.
+            DeviceTimeoutError: the uploaded script did not start within
+                `path_start_timeout_s`. ur_rtde would wait forever, and would run the path
+                whenever a control script next runs: the control interface is dropped, so the
+                arm needs `cell recover`.
+        """
         self._check_alive()
         self._raise_if_stopped()
-        rows = [[*p.pose.as_list(), p.speed_mps, p.accel_mps2, p.blend_m] for p in points]
-        if not rows or not all(math.isfinite(v) for row in rows for v in row):
-            raise DeviceFaultError(f"moveL path {rows} refused: empty or not finite", device=self.name)
-        self._op_id_before = self._call(
-            "async status", self._rtde_c.getAsyncOperationProgressEx
-        ).operationId()
-        if not self._call("moveL path", self._rtde_c.moveL, rows, True):
+        rows = self._path_rows(points)
+        rtde_c = self._rtde_c
+        outcome: list[Any] = []
+
+        def send() -> None:
+            try:
+                outcome.append(rtde_c.moveL(rows, True))
+            except SDK_ERRORS as exc:
+                outcome.append(exc)
+
+        worker = threading.Thread(target=send, name=f"{self.name} moveL path", daemon=True)
+        worker.start()
+        worker.join(self.path_start_timeout_s)
+        if worker.is_alive():
+            self._rtde_c = None
+            self._move_kind = ""
+            self._fault = "moveL path: the re-uploaded control script did not start"
+            self._disconnect(rtde_c, "control")
+            raise DeviceTimeoutError(
+                f"moveL path: the control script ur_rtde re-uploaded did not start within "
+                f"{self.path_start_timeout_s} s (refused, or did not compile); control dropped, "
+                "run `cell recover`",
+                device=self.name,
+            )
+        if isinstance(outcome[0], BaseException):
+            raise DeviceFaultError(f"moveL path failed: {outcome[0]}", device=self.name) from None
+        if not outcome[0]:
             raise self._refused("moveL path")
         self._move_kind = "moveL"
         self._move_started_s = time.monotonic()
         self._seen_running = False
         self._done_after_ts = None
+        # The re-uploaded script counts its async operations from 0 again (the path is 1 or 2):
+        # an id read before the call would be the old script's.
+        self._op_id_before = 0
+
+    def _path_rows(self, points: Sequence[PathPoint]) -> list[list[float]]:
+        """ur_rtde's rows for `points`, or DeviceFaultError naming the first bad value."""
+        if not points:
+            raise DeviceFaultError("moveL path refused: no points", device=self.name)
+        rows = []
+        for k, p in enumerate(points):
+            blend = p.blend_m if k < len(points) - 1 else 0.0
+            values = [float(v) for v in (*p.pose.as_list(), p.speed_mps, p.accel_mps2, blend)]
+            for what, v in zip(("x", "y", "z", "rx", "ry", "rz", *PATH_LIMITS), values, strict=True):
+                if not math.isfinite(v):
+                    problem = "is not finite"
+                elif what in PATH_LIMITS and not PATH_LIMITS[what][0] <= v <= PATH_LIMITS[what][1]:
+                    problem = "is outside [{}, {}]".format(*PATH_LIMITS[what])
+                elif what in ("speed_mps", "accel_mps2") and v == 0.0:
+                    problem = "must be > 0"
+                else:
+                    continue
+                raise DeviceFaultError(
+                    f"moveL path refused: point {k} {what} = {v} {problem}", device=self.name
+                )
+            rows.append(values)
+        return rows
 
     def move_joint(self, q_rad: Sequence[float], speed_radps: float, accel_radps2: float) -> None:
         if len(q_rad) != 6:

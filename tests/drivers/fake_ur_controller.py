@@ -8,6 +8,23 @@ the script port 30003. It does not run URScript: it plays the part of ur_rtde's 
 stand-in robot: the TCP goes in a straight line to the target at the commanded speed, and the
 joints are a "Cartesian robot" (q == TCP pose), so moveJ and moveL stay consistent.
 
+Async moves and the status word: like the real script, an async move runs in a move thread that
+starts one cycle after the command is acknowledged, so for one RTDE period the status word still
+shows the previous operation. The word is written as the script's
+`write_async_progress_register` does (operation id in bits 24-30, a 7-bit write counter in bits
+16-22, bit 15 running, progress in bits 0-14), and both counters restart at 0 whenever the
+control script is uploaded.
+
+Paths: ur_rtde's path form of moveL / moveJ (`moveL([[x, y, z, rx, ry, rz, v, a, r], ...])`)
+does not use registers for the points. It stops the control script (command 255), uploads it
+again with the path written into `exec_move_path()` at the line `# inject move path`
+(`signal_async_progress(i)` before each `movel(p[...],a=..,v=..,r=..)`, the numbers printed with
+6 significant digits) and then sends command 45 (move path; `input_int_register_1` 1 for async).
+The fake parses those lines from the uploaded script and runs them as consecutive straight moves
+at each segment's speed, through the via points (corners are not rounded: the time model and
+the end pose are what a driver sees). A path with a number URScript cannot read (`nan`, `inf`)
+fails to compile, as on a controller: the script does not start.
+
 Why a subprocess: ur_rtde's constructors hold the GIL, so a fake in the test process deadlocks.
 
 Programs: besides ur_rtde's control script the controller runs one program at a time, as a
@@ -19,7 +36,9 @@ command `fake stopped programs` lists them, so a test can prove that a program w
 interrupted.
 
 Test hooks (not UR commands): the dashboard command `fake protective stop` or SIGUSR1 triggers
-a protective stop, as a collision would; `fake stopped programs` answers the stop log.
+a protective stop, as a collision would; `fake stopped programs` answers the stop log;
+`fake refuse next script` makes the next script upload fail to start, as a script the
+controller cannot compile (or refuses) does.
 
 Run by hand: `python tests/drivers/fake_ur_controller.py` (ports are fixed by ur_rtde).
 """
@@ -29,6 +48,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import re
 import signal
 import socket
 import struct
@@ -49,6 +69,9 @@ SERIAL_NUMBER = "20235500001"
 # ur_rtde's handshake values in output_int_register_0
 READY, DONE = 1, 2
 CMD_MOVEJ, CMD_MOVEL, CMD_PROTECTIVE_STOP, CMD_STOPL, CMD_STOPJ, CMD_STOP_SCRIPT = 1, 3, 31, 33, 34, 255
+CMD_MOVE_PATH = 45
+# What ur_rtde's Path::toScriptCode writes into exec_move_path(), one line per path entry.
+PATH_LINE = re.compile(r"^\s*(movel|movej)\((p?)\[([^\]]*)\]\s*,\s*a=([^,]+),\s*v=([^,]+),\s*r=([^)]+)\)\s*$")
 ROBOT_MODE_RUNNING = 7
 SAFETY_NORMAL, SAFETY_PROTECTIVE_STOP = 1, 3
 RUNTIME_STOPPED, RUNTIME_PLAYING = 1, 2
@@ -133,20 +156,89 @@ def package(kind: str, payload: bytes = b"") -> bytes:
     return struct.pack(">HB", 3 + len(payload), ord(kind)) + payload
 
 
+@dataclass(frozen=True)
+class PathEntry:
+    """One `movel` / `movej` line of an injected path."""
+
+    kind: str  # "moveL" or "moveJ"
+    target: list[float]
+    accel: float
+    speed: float
+    blend: float
+
+
+def parse_move_path(script: str) -> list[PathEntry]:
+    """The entries ur_rtde injected into `exec_move_path()` (none for the plain control script).
+
+    Raises:
+        ValueError: a line URScript would not compile (a non-finite number, an unknown move).
+    """
+    lines = script.splitlines()
+    try:
+        first = next(i for i, line in enumerate(lines) if line.strip() == "def exec_move_path():")
+    except StopIteration:
+        return []
+    entries = []
+    for line in lines[first + 1 :]:
+        text = line.strip()
+        if text == "end":
+            break
+        if not text or text.startswith(("#", "textmsg(", "signal_async_progress(")):
+            continue
+        m = PATH_LINE.match(line)
+        if m is None:
+            raise ValueError(f"exec_move_path: cannot run {text!r}")
+        kind, _pose_prefix, target_text, *params = m.groups()
+        numbers = [float(v) for v in target_text.split(",")] + [float(v) for v in params]
+        if not all(math.isfinite(v) for v in numbers) or len(numbers) != 9:
+            raise ValueError(f"exec_move_path: syntax error in {text!r}")
+        entries.append(PathEntry("moveL" if kind == "movel" else "moveJ", numbers[:6], *numbers[6:]))
+    return entries
+
+
+def move_duration_s(kind: str, start: list[float], target: list[float], speed: float) -> float:
+    """The fake's time model: constant speed (m/s for moveL, rad/s for the leading joint)."""
+    if kind == "moveL":
+        dist = math.dist(start[:3], target[:3])
+        if dist < 1e-9:
+            dist = math.dist(start[3:], target[3:])  # pure reorientation at `speed` rad/s
+    else:
+        dist = max(abs(a - b) for a, b in zip(start, target, strict=True))
+    return dist / max(speed, 1e-6)
+
+
 @dataclass
 class Motion:
+    """Straight moves through `targets`, one after the other (one target for a single move)."""
+
     start: list[float]
-    target: list[float]
+    targets: list[list[float]]
+    durations_s: list[float]
     t0_s: float
-    duration_s: float
     asynchronous: bool
+    is_path: bool = False
+
+    def segment(self, now_s: float) -> int:
+        """The index of the segment that runs at `now_s` (the last one once finished)."""
+        elapsed = now_s - self.t0_s
+        for i, d in enumerate(self.durations_s):
+            if elapsed < d:
+                return i
+            elapsed -= d
+        return len(self.durations_s) - 1
 
     def at(self, now_s: float) -> list[float]:
-        f = 1.0 if self.duration_s <= 0 else min(1.0, (now_s - self.t0_s) / self.duration_s)
-        return [a + (b - a) * f for a, b in zip(self.start, self.target, strict=True)]
+        elapsed, start = now_s - self.t0_s, self.start
+        for target, d in zip(self.targets, self.durations_s, strict=True):
+            if elapsed < d:  # (so d > 0)
+                f = elapsed / d
+                return [a + (b - a) * f for a, b in zip(start, target, strict=True)]
+            elapsed -= d
+            start = target
+        return list(self.targets[-1])
 
     def finished(self, now_s: float) -> bool:
-        return now_s - self.t0_s >= self.duration_s
+        return now_s - self.t0_s >= sum(self.durations_s)
 
 
 @dataclass
@@ -157,11 +249,15 @@ class Controller:
     t0_s: float = field(default_factory=time.monotonic)
     pose: list[float] = field(default_factory=lambda: [0.45, -0.035, 0.25, math.pi, 0.0, 0.0])
     motion: Motion | None = None
+    pending: Motion | None = None  # an async move whose move thread starts on the next cycle
+    progress_written: int = 0  # the last `signal_async_progress` value of the running path
+    path: list[PathEntry] = field(default_factory=list)  # exec_move_path() of the uploaded script
     program_running: bool = False  # ur_rtde's control script
     loaded_program: str = ""
     user_program_running: bool = False  # `loaded_program`, started with the dashboard's `play`
     stopped_programs: list[str] = field(default_factory=list)
     protective_stop: bool = False
+    refuse_scripts: int = 0  # test hook: this many next uploads do not start
     regs_in: dict[str, object] = field(default_factory=dict)
     out_int: dict[int, int] = field(default_factory=lambda: {0: 0, 1: 0, 2: 0})
     async_op_id: int = 0
@@ -233,10 +329,14 @@ class Controller:
         return [zero] * int(fmt[0]) if fmt[0].isdigit() else zero
 
     # --- the control script -----------------------------------------------------------------
-    def _set_async(self, running: bool) -> None:
-        self.async_change_count = (self.async_change_count + 1) & 0xFF
-        word = (self.async_op_id & 0x7F) << 24 | self.async_change_count << 16
-        self.out_int[2] = word | (0x8000 if running else 0)
+    def _write_async(self, value: int) -> None:
+        """The script's `write_async_progress_register`: 0 starts a new operation, > 0 is its
+        progress, < 0 means it finished."""
+        self.async_change_count = 0 if self.async_change_count >= 127 else self.async_change_count + 1
+        if value == 0:
+            self.async_op_id = 0 if self.async_op_id >= 127 else self.async_op_id + 1
+        word = self.async_op_id << 24 | self.async_change_count << 16
+        self.out_int[2] = word + (min(value, 32767) + 0x8000 if value >= 0 else 0)
 
     def on_input(self, values: dict[str, object]) -> None:
         """One RTDE input package; every one is processed, in order (a stop must never be lost)."""
@@ -252,6 +352,8 @@ class Controller:
             return
         if cmd in (CMD_MOVEL, CMD_MOVEJ):
             self._start_move(cmd)
+        elif cmd == CMD_MOVE_PATH:
+            self._start_path()
         elif cmd in (CMD_STOPL, CMD_STOPJ):
             self._finish_motion()
             self.out_int[0] = DONE
@@ -269,37 +371,80 @@ class Controller:
         target = [float(self.regs_in.get(f"input_double_register_{i}", 0.0)) for i in range(6)]  # type: ignore[arg-type]
         speed = float(self.regs_in.get("input_double_register_6", 0.1))  # type: ignore[arg-type]
         asynchronous = int(self.regs_in.get("input_int_register_1", 0)) == 1  # type: ignore[call-overload]
+        kind = "moveL" if cmd == CMD_MOVEL else "moveJ"
         self._finish_motion()
-        if cmd == CMD_MOVEL:
-            dist = math.dist(self.pose[:3], target[:3])
-            if dist < 1e-9:
-                dist = math.dist(self.pose[3:], target[3:])  # pure reorientation at `speed` rad/s
-        else:
-            dist = max(abs(a - b) for a, b in zip(self.pose, target, strict=True))
-        duration = dist / max(speed, 1e-6)
-        log.info(
-            "%s to %s at %.3f (%.2f s)", "moveL" if cmd == CMD_MOVEL else "moveJ", target, speed, duration
-        )
-        self.motion = Motion(list(self.pose), target, self.now_s(), duration, asynchronous)
-        if asynchronous:
-            self.async_op_id = (self.async_op_id + 1) & 0x7F
-            self._set_async(True)
+        duration = move_duration_s(kind, self.pose, target, speed)
+        log.info("%s to %s at %.3f (%.2f s)", kind, target, speed, duration)
+        self._begin(Motion(list(self.pose), [target], [duration], self.now_s(), asynchronous))
+
+    def _start_path(self) -> None:
+        """Command 45: run exec_move_path(), in a move thread if async, else in the main loop."""
+        asynchronous = int(self.regs_in.get("input_int_register_1", 0)) == 1  # type: ignore[call-overload]
+        self._finish_motion()
+        start, targets, durations = list(self.pose), [], []
+        log.info("moveL path of %d points (%s)", len(self.path), "async" if asynchronous else "sync")
+        for e in self.path:
+            durations.append(move_duration_s(e.kind, start, e.target, e.speed))
+            targets.append(e.target)
+            log.info(
+                "%s path to %s at %.3f a=%.3f r=%.4f (%.2f s)",
+                e.kind,
+                e.target,
+                e.speed,
+                e.accel,
+                e.blend,
+                durations[-1],
+            )
+            start = e.target
+        if not targets:  # an empty exec_move_path(): nothing moves, nothing is signalled
             self.out_int[0] = DONE
+            return
+        self._begin(Motion(list(self.pose), targets, durations, self.now_s(), asynchronous, is_path=True))
+
+    def _begin(self, motion: Motion) -> None:
+        if motion.asynchronous:
+            # `move_thrd = run move_thread()`, then the command is acknowledged; the thread
+            # signals its start on the next cycle.
+            self.pending = motion
+            self.out_int[0] = DONE
+        else:
+            self._run(motion)
+
+    def _run(self, motion: Motion) -> None:
+        motion.t0_s = self.now_s()
+        if motion.asynchronous:
+            self._write_async(0)  # move_thread: signal_async_operation_started()
+        if motion.is_path:
+            self._write_async(0)  # exec_move_path(): signal_async_progress(0)
+            self.progress_written = 0
+        self.motion = motion
 
     def _finish_motion(self) -> None:
+        """The running move ends here (stop, a new command, the script stopping)."""
+        if self.pending is not None:
+            self.pending = None
+            self._write_async(-1)  # stop_async_move() killed the thread before it ran
         if self.motion is None:
             return
         self.pose = self.motion.at(self.now_s())
         if self.motion.asynchronous:
-            self._set_async(False)
+            self._write_async(-1)
         self.motion = None
 
     def step(self) -> None:
+        if self.pending is not None:
+            motion, self.pending = self.pending, None
+            self._run(motion)
         if self.motion is None:
             return
         now = self.now_s()
         self.pose = self.motion.at(now)
+        if self.motion.is_path:
+            while self.progress_written < self.motion.segment(now):
+                self.progress_written += 1
+                self._write_async(self.progress_written)  # signal_async_progress(i)
         if self.motion.finished(now):
+            # A sync path never signals its end: exec_move_path() has no finished signal.
             sync = not self.motion.asynchronous
             self._finish_motion()
             if sync:
@@ -320,11 +465,25 @@ class Controller:
         self.protective_stop = False
         return "Protective stop releasing"
 
-    def script_uploaded(self) -> None:
+    def script_uploaded(self, script: str) -> None:
         if self.protective_stop:
             log.warning("script ignored: protective stop")
             return
         self.stop_programs("a script upload")
+        if self.refuse_scripts > 0:
+            self.refuse_scripts -= 1
+            log.warning("script refused (fake refuse next script)")
+            return
+        try:
+            self.path = parse_move_path(script)
+        except ValueError as exc:
+            log.warning("script does not compile: %s", exc)
+            self.path = []
+            return
+        # The script's globals start again: async_wr_count = 0, async_op_id = 0, and the main
+        # loop begins with reset_async_progress().
+        self.async_op_id = self.async_change_count = 0
+        self._write_async(-1)
         self.program_running = True
         self.out_int[0] = READY
 
@@ -484,6 +643,9 @@ def _serve_dashboard(ctl: Controller, conn: socket.socket) -> None:
                     reply(ctl.program_state())
                 elif low == "fake stopped programs":
                     reply(",".join(ctl.stopped_programs))
+                elif low == "fake refuse next script":
+                    ctl.refuse_scripts += 1
+                    reply("fake: the next script upload will not start")
                 elif low == "fake protective stop":
                     ctl.trigger_protective_stop()
                     reply("fake: protective stop triggered")
@@ -509,7 +671,7 @@ def _serve_script(ctl: Controller, conn: socket.socket) -> None:
             if buf.rstrip().endswith("end") and buf.lstrip().startswith(("def ", "sec ")):
                 log.info("script received (%d bytes)", len(buf))
                 with ctl.lock:
-                    ctl.script_uploaded()
+                    ctl.script_uploaded(buf)
                 buf = ""
 
 

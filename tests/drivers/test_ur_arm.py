@@ -5,6 +5,8 @@ The fake runs in a subprocess on the fixed UR ports, so these tests are `serial`
 
 from __future__ import annotations
 
+import math
+import re
 import socket
 import threading
 import time
@@ -15,12 +17,13 @@ import pytest
 
 from cell.base.config import SafetyLimits
 from cell.base.errors import (
+    DeviceFaultError,
     DeviceNotConnectedError,
     DeviceTimeoutError,
     ProtectiveStopError,
     SafetyLimitError,
 )
-from cell.base.hal import ArmMode, Pose
+from cell.base.hal import ArmMode, PathPoint, Pose
 from cell.runtime.safety import SafeArm
 from drivers.ur.arm import URArm
 from tests.drivers.conftest import UR_PORTS, FakeUR, port_listening, wait_until
@@ -93,6 +96,86 @@ def test_move_joint_ends_at_target(arm: URArm) -> None:
     arm.move_joint(q, 1.0, 2.0)
     wait_still(arm)
     assert np.allclose(arm.joint_positions(), q, atol=1e-6)
+
+
+def path_log(fake_ur: FakeUR) -> list[list[float]]:
+    """The fake's `moveL path to [...] at v a=.. r=..` lines: pose, speed, accel, blend."""
+    line = re.compile(r"moveL path to \[([^\]]*)\] at (\S+) a=(\S+) r=(\S+)")
+    return [
+        [float(v) for v in m.group(1).split(",")] + [float(v) for v in m.groups()[1:]]
+        for m in line.finditer(fake_ur.log_path.read_text())
+    ]
+
+
+def test_move_path_runs_the_via_points_in_order(arm: URArm, fake_ur: FakeUR) -> None:
+    points = [
+        PathPoint(Pose(0.50, -0.035, 0.25, np.pi, 0.0, 0.0), 0.5, 1.2, 0.02),
+        PathPoint(Pose(0.50, 0.05, 0.25, np.pi, 0.0, 0.0), 0.5, 1.2, 0.02),
+        PathPoint(Pose(0.55, 0.05, 0.20, np.pi, 0.0, 0.0), 0.4, 1.0, 0.02),  # the last radius is sent as 0
+    ]
+    fake_time_s = (0.05 + 0.085) / 0.5 + math.dist((0.50, 0.05, 0.25), (0.55, 0.05, 0.20)) / 0.4
+    t0 = time.monotonic()
+    arm.move_path(points)
+    assert arm.is_moving()
+    assert arm.status().mode is ArmMode.MOVING
+    wait_still(arm, timeout_s=10.0)
+    assert time.monotonic() - t0 > 0.9 * fake_time_s, "is_moving() turned False before the path ended"
+    final = arm.tcp_pose().as_list()
+    assert np.allclose(final[:3], [0.55, 0.05, 0.20], atol=1e-6)
+    # ur_rtde writes the path into URScript with 6 significant digits: pi arrives as 3.14159.
+    assert np.allclose(final[3:], [np.pi, 0.0, 0.0], atol=5e-6)
+    sent = path_log(fake_ur)
+    assert len(sent) == 3, sent
+    for row, p in zip(sent, points, strict=True):
+        assert np.allclose(row[:6], p.pose.as_list(), atol=5e-6)
+    assert [row[6:] for row in sent] == [[0.5, 1.2, 0.02], [0.5, 1.2, 0.02], [0.4, 1.0, 0.0]]
+    assert arm.status().mode is ArmMode.IDLE
+    # The path re-uploaded the control script; single moves go on working after it.
+    arm.move_linear(HOME, 0.5, 1.0)
+    assert arm.is_moving()
+    wait_still(arm)
+    assert np.allclose(arm.tcp_pose().as_list(), HOME.as_list(), atol=1e-6)
+
+
+def test_move_path_refuses_bad_values_and_sends_nothing(arm: URArm, fake_ur: FakeUR) -> None:
+    via = PathPoint(Pose(0.50, -0.035, 0.25, np.pi, 0.0, 0.0), 0.5, 1.2, 0.02)
+    end = Pose(0.55, 0.05, 0.20, np.pi, 0.0, 0.0)
+    with pytest.raises(DeviceFaultError, match=r"point 1 y = nan is not finite"):
+        arm.move_path([via, PathPoint(Pose(0.55, math.nan, 0.20, np.pi, 0.0, 0.0), 0.5, 1.2)])
+    with pytest.raises(DeviceFaultError, match=r"point 1 speed_mps = inf is not finite"):
+        arm.move_path([via, PathPoint(end, math.inf, 1.2)])
+    with pytest.raises(DeviceFaultError, match=r"point 0 blend_m = -0.01 is outside \[0.0, 2.0\]"):
+        arm.move_path([PathPoint(via.pose, 0.5, 1.2, -0.01), PathPoint(end, 0.5, 1.2)])
+    with pytest.raises(DeviceFaultError, match=r"point 0 accel_mps2 = 0.0 must be > 0"):
+        arm.move_path([PathPoint(end, 0.5, 0.0)])
+    with pytest.raises(DeviceFaultError, match="no points"):
+        arm.move_path([])
+    assert not arm.is_moving()
+    log = fake_ur.log_path.read_text()
+    assert log.count("script received") == 1, "only activate() uploaded the control script"
+    assert "moveL path" not in log
+    assert np.allclose(arm.tcp_pose().as_list(), HOME.as_list(), atol=1e-9)
+
+
+def test_move_path_whose_script_does_not_start_drops_control(arm: URArm, fake_ur: FakeUR) -> None:
+    """ur_rtde waits forever for the re-uploaded script, then runs the path once a script runs."""
+    arm.path_start_timeout_s = 1.0
+    assert fake_ur.dashboard("fake refuse next script").startswith("fake")
+    t0 = time.monotonic()
+    with pytest.raises(DeviceTimeoutError, match="cell recover"):
+        arm.move_path([PathPoint(Pose(0.55, 0.05, 0.20, np.pi, 0.0, 0.0), 0.5, 1.2)])
+    assert time.monotonic() - t0 < 5.0
+    status = arm.status()
+    assert status.mode is ArmMode.FAULT and not status.active and "did not start" in status.fault
+    assert not arm.is_moving()
+    arm.recover()  # a fresh control interface: the stuck call's path must never run
+    assert arm.status().mode is ArmMode.IDLE
+    time.sleep(0.5)
+    assert "moveL path" not in fake_ur.log_path.read_text()
+    assert np.allclose(arm.tcp_pose().as_list(), HOME.as_list(), atol=1e-9)
+    arm.move_linear(Pose(0.50, -0.035, 0.25, np.pi, 0.0, 0.0), 0.5, 1.0)
+    wait_still(arm)
+    assert arm.tcp_pose().x == pytest.approx(0.50, abs=1e-6)
 
 
 def test_stop_abandons_the_move_midway(arm: URArm) -> None:
