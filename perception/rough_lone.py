@@ -31,6 +31,7 @@ class WallPart:
     x_m: float
     y_m: float
     top_m: float  # height of its top above the floor
+    radius_m: float  # half its silhouette's length: how far it reaches from its centre
     walls: tuple[tuple[float, float, float], ...]  # (distance_m, inward normal x, inward normal y)
 
 
@@ -99,7 +100,9 @@ def lone_part_grasps(
         )
     # Against a wall: no yaw lets even the closed fingers and the body clear it.
     wall_parts = [
-        _wall_part(view, inst.centre_base_m[0], inst.centre_base_m[1], inst.height_m)
+        _wall_part(
+            view, inst.centre_base_m[0], inst.centre_base_m[1], inst.height_m, inst.descriptor.length_mm / 2e3
+        )
         for inst in seg.instances
         if not any(
             body_clears_walls(view, inst.centre_base_m[0], inst.centre_base_m[1], yaw, 0.0, gripper_config)
@@ -109,7 +112,7 @@ def lone_part_grasps(
     return LonePartSearch(parts_seen=len(seg.instances), grasps=out, wall_parts=wall_parts)
 
 
-def _wall_part(view: ContainerView, x_m: float, y_m: float, top_m: float) -> WallPart:
+def _wall_part(view: ContainerView, x_m: float, y_m: float, top_m: float, radius_m: float) -> WallPart:
     cx, cy, _ = view.floor_center_m
     hx, hy = view.inner_size_m[0] / 2, view.inner_size_m[1] / 2
     walls = [
@@ -118,7 +121,7 @@ def _wall_part(view: ContainerView, x_m: float, y_m: float, top_m: float) -> Wal
         (hy - (y_m - cy), 0.0, -1.0),
         (hy + (y_m - cy), 0.0, 1.0),
     ]
-    return WallPart(float(x_m), float(y_m), float(top_m), tuple(sorted(walls)))
+    return WallPart(float(x_m), float(y_m), float(top_m), float(radius_m), tuple(sorted(walls)))
 
 
 @dataclass(frozen=True)
@@ -150,7 +153,7 @@ def plan_wall_drag(
     g = gripper_config
     body_len, body_wid = g.body_footprint_m
     finger_off = open_aperture_m / 2 + g.finger_thickness_m / 2  # gripper centre to a finger's centre
-    part_r = max(0.5 * part.top_m, 0.0015)  # at least half its height reaches out from its centre
+    part_r = part.radius_m
     cx, cy, _ = view.floor_center_m
     hx, hy = view.inner_size_m[0] / 2, view.inner_size_m[1] / 2
     for dist_m, nx, ny in part.walls[:2]:

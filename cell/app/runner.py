@@ -227,7 +227,11 @@ class CellRun:
         self.rough_name = rough
         self.ctx = CycleContext(
             cell=self.cell,
-            speeds=Speeds.from_cell(self.cell, options.speed),
+            speeds=Speeds.from_cell(
+                self.cell,
+                options.speed,
+                blend_m=cfg.motion.blend_radius_m if cfg.task.pipelined else 0.0,
+            ),
             part=self.cell.library[part_name],
             rough=make_rough_estimator(self.cell, rough),
             views=container_views(self.cell),

@@ -182,7 +182,9 @@ class Speeds:
     blend_m: float = 0.0  # the runners' blend radius (`MotionRunner`); 0 in the sequential cycle
 
     @classmethod
-    def from_cell(cls, cell: Cell, fraction: float) -> Speeds:
+    def from_cell(cls, cell: Cell, fraction: float, *, blend_m: float = 0.0) -> Speeds:
+        """`blend_m`: the motion runners' blend radius (the pipelined cycle's `motion.blend_radius_m`;
+        0 stops at every via point, as the experiments that time single motions need)."""
         if not 0.0 < fraction <= 1.0:
             raise CellError(f"speed fraction {fraction} must be in (0, 1]")
         m = cell.config.motion
@@ -191,7 +193,7 @@ class Speeds:
             accel_mps2=m.accel_mps2 * fraction,
             approach_mps=m.approach_speed_mps * fraction,
             push_mps=m.push_speed_mps,
-            blend_m=m.blend_radius_m if cell.config.task.pipelined else 0.0,
+            blend_m=blend_m,
         )
 
 
@@ -232,7 +234,9 @@ def grasp_steps(
 ) -> list[Step]:
     """Travel over (x, y), open, descend to `grasp_z_m` (fingertip height), close, lift.
 
-    The slow descent starts `approach_height_m` (default: the config's) above the grasp height."""
+    The slow descent starts `approach_height_m` (default: the config's) above the grasp height.
+    With blending (`speeds.blend_m` > 0) the steps end once the part has broken free: the move
+    that follows rises from there in the same blended path as its travel."""
     m = cell.config.motion
     z_a = grasp_z_m + (m.approach_height_m if approach_height_m is None else approach_height_m)
     return [
@@ -252,8 +256,17 @@ def grasp_steps(
             speeds.accel_mps2,
             f"{label}: break free",
         ),
-        MoveL(
-            _at(x, y, m.transfer_height_m, yaw), speeds.approach_mps * 2, speeds.accel_mps2, f"{label}: lift"
+        *(
+            []
+            if speeds.blend_m > 0
+            else [
+                MoveL(
+                    _at(x, y, m.transfer_height_m, yaw),
+                    speeds.approach_mps * 2,
+                    speeds.accel_mps2,
+                    f"{label}: lift",
+                )
+            ]
         ),
     ]
 

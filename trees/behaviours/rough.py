@@ -207,7 +207,10 @@ class DragFromWall(MotionBehaviour):
 
         ctx = self.ctx
         for part in self.get(keys.WALL_PARTS) or []:
-            if _near(part.x_m, part.y_m, ctx.dragged_xy, DRAGGED_RADIUS_M):
+            tries = sum(
+                1 for px, py in ctx.dragged_xy if math.hypot(part.x_m - px, part.y_m - py) < DRAGGED_RADIUS_M
+            )
+            if tries >= MAX_DRAGS_AT_A_SPOT:
                 continue
             drag = plan_wall_drag(
                 ctx.views["bin"], part, ctx.cell.config.gripper, ctx.cell.gripper.max_aperture_m
@@ -227,4 +230,6 @@ class DragFromWall(MotionBehaviour):
 
 
 DRAGGED_RADIUS_M = 0.004
-"""A wall part this close to where a part was dragged from is not dragged again."""
+MAX_DRAGS_AT_A_SPOT = 2
+"""A wall part within `DRAGGED_RADIUS_M` of where drags were tried this many times is left: the
+drag cannot move it (the finger only grazes it, or it is wedged)."""
