@@ -27,6 +27,7 @@ class RoughGrasp:
     score: float
     pixel: tuple[float, float]
     open_aperture_m: float | None = None  # None: open fully (a grab into the pile); else a lone part's
+    close_aperture_m: float | None = None  # None: close fully; else a lone part's width less the squeeze
 
 
 class RoughGraspEstimator(Protocol):

@@ -96,6 +96,9 @@ def lone_part_grasps(
                 score=g.score,
                 pixel=g.center_px,
                 open_aperture_m=g.open_aperture_m,
+                # As the fine pick closes: a rigid part pinched to the fingers' full close is
+                # squeezed into them and flies when they open.
+                close_aperture_m=max(g.width_m - gripper_config.squeeze_m, gripper.min_aperture_m),
             )
         )
     # Against a wall: no yaw lets even the closed fingers and the body clear it.

@@ -279,7 +279,7 @@ def rough_grab_steps(
     speeds: Speeds,
 ) -> list[Step]:
     """A rough grab: open fully (or as wide as a lone part's grasp planned), descend into the pile
-    at `grasp`, close fully, lift.
+    at `grasp`, close fully (a lone part: as the fine pick closes on it), lift.
 
     The slow descent starts three part lengths higher than a fine pick's: the open fingers' landing
     zones may sit over taller parts of the heap than the grasp point itself."""
@@ -292,7 +292,9 @@ def rough_grab_steps(
         grasp.yaw_rad,
         grasp_z_m=grasp.tip_z_m,
         open_pressure_kpa=g.pressure_for_aperture(aperture),
-        close_pressure_kpa=g.pressure_for_aperture(g.min_aperture_m),
+        close_pressure_kpa=g.pressure_for_aperture(
+            g.min_aperture_m if grasp.close_aperture_m is None else grasp.close_aperture_m
+        ),
         speeds=speeds,
         label="rough",
         approach_height_m=cell.config.motion.approach_height_m + part_size_m * 3,

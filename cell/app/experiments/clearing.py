@@ -65,7 +65,7 @@ class ClearProtocol:
     config: str
     cycles: tuple[str, ...] = ("pipelined",)
     camera_profile: str = ""
-    stall_cycles: int = 3
+    stall_cycles: int = 5
     max_cycles: int = 0  # 0: three cycles per part in the bin, plus 20
     cycle_timeout_s: float = 240.0
 
