@@ -208,6 +208,7 @@ def render_tree(strategy: str, fmt: str, cfg_path: Path, *, blackboard: bool = F
         singulation_budget=cfg.task.singulation_budget,
         max_fine_attempts=cfg.task.max_fine_attempts,
         keep_tray_leftovers=cfg.task.keep_tray_leftovers,
+        pipelined=cfg.task.pipelined,
     )
     if fmt in ("ascii", "unicode") and blackboard:
         return access_tree(root, unicode=fmt == "unicode")
