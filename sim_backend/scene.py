@@ -40,7 +40,7 @@ GROUND_Z_M = -0.005
 # tunnelled through a 5 mm slab in a rough grab; under a 300-part pour thin washers were pushed
 # through a 20 mm one (a box pushes a part out through its nearer face).
 BIN_FLOOR_M = 0.1
-TRAY_FLOOR_M = 0.03
+TRAY_FLOOR_M = 0.01
 CARRIAGE_MASS_KG = 0.5
 FINGER_MASS_KG = 0.005
 LIFT_RANGE_M = 0.004

@@ -61,7 +61,9 @@ def test_a_leaf_cannot_write_a_key_it_did_not_declare() -> None:
         recovery.TrayFits().bb.set(keys.GAVE_UP, "not its key")
 
 
-def _tree(strategy: str, keep_tray_leftovers: bool = True) -> py_trees.behaviour.Behaviour:
+def _tree(
+    strategy: str, keep_tray_leftovers: bool = True, pipelined: bool = False
+) -> py_trees.behaviour.Behaviour:
     return build_tree(
         strategy,
         target_count=1,
@@ -69,13 +71,15 @@ def _tree(strategy: str, keep_tray_leftovers: bool = True) -> py_trees.behaviour
         singulation_budget=3,
         max_fine_attempts=3,
         keep_tray_leftovers=keep_tray_leftovers,
+        pipelined=pipelined,
     )
 
 
 @pytest.mark.parametrize("strategy", ["two-stage", "one-stage"])
 @pytest.mark.parametrize("keep", [True, False])
-def test_no_leaf_holds_every_key(strategy: str, keep: bool) -> None:
-    for na in node_access(_tree(strategy, keep)):
+@pytest.mark.parametrize("pipelined", [True, False])
+def test_no_leaf_holds_every_key(strategy: str, keep: bool, pipelined: bool) -> None:
+    for na in node_access(_tree(strategy, keep, pipelined)):
         assert set(na.reads).isdisjoint(na.writes), na.node.name
         assert set(na.reads) | set(na.writes) != set(keys.ALL), na.node.name
 
@@ -144,7 +148,8 @@ def test_cell_tree_shows_what_each_leaf_reads_and_writes(strategy: str) -> None:
     )
     assert result.exit_code == 0, result.output
     printed = _printed_access(result.stdout)
-    tree = _tree(strategy, load_config(CONFIG).config.task.keep_tray_leftovers)
+    task = load_config(CONFIG).config.task
+    tree = _tree(strategy, task.keep_tray_leftovers, task.pipelined)
     for na in node_access(tree):
         if na.is_leaf or na.reads or na.writes:
             assert printed[na.node.name] == (set(na.reads), set(na.writes)), na.node.name

@@ -82,6 +82,16 @@ def _look_at_tray(name: str, pipelined: bool) -> Behaviour:
     return b.LookAtTrayOnTheWay(name) if pipelined else b.SenseTray(name)
 
 
+def _current_look(name: str, sense: Behaviour, detect: Behaviour, pipelined: bool) -> Behaviour:
+    """Look at the tray and detect; pipelined, only when the last look no longer holds (something
+    touched the tray since): the look taken after a pick shows what is left, so the next cycle and
+    the reflow start from it."""
+    look = Sequence(name=name, memory=True, children=[sense, detect])
+    if not pipelined:
+        return look
+    return Selector(name=f"{name}IfChanged", memory=True, children=[b.TrayLookCurrent(f"{name}Holds?"), look])
+
+
 def rough_stage(max_rough_grabs: int, tray_empty: Callable[[], bool], pipelined: bool = False) -> Behaviour:
     """Sense the bin, estimate (or have the operator refill it), grab, spread the grab on the tray
     and look at it; retried at the next candidate when a grab brought nothing."""
@@ -214,18 +224,20 @@ def two_stage_tree(
     reflow = Sequence(
         name="ReflowPass",
         memory=True,
-        children=[b.SenseTray("SenseLeftovers"), b.DetectGrasps("FindLeftovers"), b.Reflow("Reflow")],
+        children=[
+            _current_look(
+                "LeftoversLook", b.SenseTray("SenseLeftovers"), b.DetectGrasps("FindLeftovers"), pipelined
+            ),
+            b.Reflow("Reflow"),
+        ],
     )
     if keep_tray_leftovers:
-        look: Behaviour = Sequence(
-            name="LookAtLeftovers",
-            memory=True,
-            children=[_look_at_tray("LookForLeftovers", pipelined), b.DetectGrasps("DetectLeftovers")],
+        look = _current_look(
+            "LookAtLeftovers",
+            _look_at_tray("LookForLeftovers", pipelined),
+            b.DetectGrasps("DetectLeftovers"),
+            pipelined,
         )
-        if pipelined:
-            look = Selector(
-                name="LastLookOrLook", memory=True, children=[b.TrayLookCurrent("LastLookHolds?"), look]
-            )
         leftovers = Sequence(name="UseLeftovers", memory=True, children=[look, b.TrayHasParts("Leftovers?")])
         rough = Selector(name="LeftoversOrRough", memory=True, children=[leftovers, rough])
         reflow = Selector(
