@@ -93,10 +93,8 @@ def clean_depth_m(depth_m: np.ndarray, color: np.ndarray | None = None) -> np.nd
     d = np.ascontiguousarray(depth_m, dtype=np.float32)
     valid = d > 0
     if not valid.all() and valid.any():
-        holes = np.nonzero(~valid)
-        from_left = _fill_from_left(d, valid, holes)
-        mirrored = (holes[0], d.shape[1] - 1 - holes[1])
-        from_right = _fill_from_left(d[:, ::-1], valid[:, ::-1], mirrored)
+        holes = set_pixels(~valid)
+        from_left, from_right = _fill_from_sides(d, holes)
         # 0 where a row has no valid pixel on that side
         far = np.maximum(from_left, from_right)
         near = np.where((from_left > 0) & (from_right > 0), np.minimum(from_left, from_right), far)
@@ -126,13 +124,43 @@ def _floor_coloured(
     return np.einsum("ij,ij->i", diff, diff) < np.float32(_FLOOR_COLOUR_DN**2)
 
 
-def _fill_from_left(d: np.ndarray, valid: np.ndarray, at: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """For the pixels `at` (rows, columns): the value of the nearest valid pixel to their left on
-    their row, 0 where there is none."""
-    cols = np.where(valid, np.arange(d.shape[1], dtype=np.int32)[None, :], np.int32(-1))
-    np.maximum.accumulate(cols, axis=1, out=cols)
-    src = cols[at]
-    return np.where(src >= 0, d[at[0], np.maximum(src, 0)], np.float32(0.0))
+def _fill_from_sides(d: np.ndarray, holes: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """For the invalid pixels `holes` (rows, columns in raster order, every invalid pixel of `d`):
+    the value of the nearest valid pixel to their left and to their right on their row, 0 where
+    there is none.
+
+    The holes of a row come in runs of consecutive columns; the pixels just outside a run are
+    valid (or off the row), so a run's two values are read once and repeated over its pixels."""
+    rows, cols = holes
+    n = rows.size
+    if n == 0:
+        empty = np.zeros(0, np.float32)
+        return empty, empty
+    starts_run = np.empty(n, bool)
+    starts_run[0] = True
+    np.not_equal(cols[1:], cols[:-1] + 1, out=starts_run[1:])
+    starts_run[1:] |= rows[1:] != rows[:-1]
+    first = np.flatnonzero(starts_run)
+    last = np.r_[first[1:], n] - 1
+    run_rows = rows[first]
+    left, right = cols[first] - 1, cols[last] + 1
+    width = d.shape[1]
+    zero = np.float32(0.0)
+    from_left = np.where(left >= 0, d[run_rows, np.maximum(left, 0)], zero)
+    from_right = np.where(right < width, d[run_rows, np.minimum(right, width - 1)], zero)
+    run_px = np.diff(np.r_[first, n])
+    return np.repeat(from_left, run_px), np.repeat(from_right, run_px)
+
+
+def set_pixels(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of the set pixels of a bool image, in raster order: `np.nonzero`, by
+    OpenCV's scan (several times faster on a sparse mask)."""
+    found = cv2.findNonZero(mask.view(np.uint8))
+    if found is None:
+        empty = np.zeros(0, np.intp)
+        return empty, empty
+    found = found.reshape(-1, 2).astype(np.intp)
+    return found[:, 1], found[:, 0]
 
 
 def _fill_small_holes(fg: np.ndarray, max_hole_px: int) -> np.ndarray:
@@ -142,7 +170,9 @@ def _fill_small_holes(fg: np.ndarray, max_hole_px: int) -> np.ndarray:
     labels are counted and, when all of them are holes, filled with one comparison.
     (`connectedComponentsWithStats` costs 5× `connectedComponents` here; a full-image bincount
     and lookup more than the rest together.)"""
-    n, lab = cv2.connectedComponents((~fg).view(np.uint8), connectivity=4)
+    # 16-bit labels (the faster) when there cannot be more components: at most one per two pixels
+    ltype = cv2.CV_16U if fg.size <= 2 * (2**16 - 1) else cv2.CV_32S
+    n, lab = cv2.connectedComponentsWithAlgorithm((~fg).view(np.uint8), 4, ltype, cv2.CCL_DEFAULT)
     if n <= 2 and n > 1 and _touches_border(lab, 1):
         return fg
     border = np.zeros(n, bool)
@@ -226,7 +256,7 @@ def _seed_markers(
         return out, empty, empty
     # The highest pixel of each peak plateau represents it (the peaks' own pixels only: a
     # few hundred of the crop's).
-    ys, xs = np.nonzero(peaks)
+    ys, xs = set_pixels(peaks)
     ids = peak_lab[ys, xs]
     vals = dist[ys, xs]
     order = np.lexsort((-vals, ids))
@@ -276,7 +306,9 @@ def _flood(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray) -> np.ndarray:
     at a neck the boundary follows the neck. (OpenCV's `watershed` ranks pixels by colour
     difference, not by the relief, so it does not cut at the saddle of a distance map.)
     """
-    lab = markers.astype(np.float32)
+    # labels as OpenCV dilates them exactly: uint16 where they fit (the faster), else float32
+    lab = markers.astype(np.uint16 if int(markers.max(initial=0)) < 2**16 else np.float32)
+    grown = np.empty_like(lab)
     cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
     top = int(math.ceil(float(dist.max())))
     dist_fg = np.where(fg, dist, np.float32(-1.0))
@@ -288,7 +320,8 @@ def _flood(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray) -> np.ndarray:
                 break
             # Allowed pixels take their largest 4-neighbour label; those with none stay 0, so
             # copying over all allowed pixels is the same as over the newly reached ones.
-            np.copyto(lab, cv2.dilate(lab, cross), where=allowed)
+            cv2.dilate(lab, cross, dst=grown)
+            np.copyto(lab, grown, where=allowed)
             allowed &= lab == 0
             now = np.count_nonzero(allowed)
             if now == left:
@@ -311,7 +344,7 @@ def _assign(
     Returns the labels and the blobs holding several seeds (ascending): the flood keeps every
     seed, so exactly the blobs of several labels."""
     n_blobs = int(blobs.max()) + 1
-    sy, sx = np.nonzero(markers) if seeded_at is None else seeded_at  # seeds are sparse
+    sy, sx = set_pixels(markers > 0) if seeded_at is None else seeded_at  # seeds are sparse
     seed_ids = markers[sy, sx]
     stride = int(seed_ids.max(initial=0)) + 1
     keys = np.unique(blobs[sy, sx].astype(np.int64) * stride + seed_ids)
@@ -322,14 +355,63 @@ def _assign(
     blob_to_seed[pairs[single, 0]] = pairs[single, 1]
     lab = blob_to_seed[blobs]  # blob 0 (off the foreground) maps to 0
     multi = np.nonzero(seeds_per_blob > 1)[0]
-    if multi.size and boxes is None:
-        boxes = ndimage.find_objects(blobs)
-    for b in multi:
-        sl = boxes[b - 1]
-        inside = blobs[sl] == b
-        flooded = _flood(np.where(inside, markers[sl], 0), dist[sl], fg[sl] & inside)
-        lab[sl][inside] = flooded[inside]
+    if multi.size:
+        if boxes is None:
+            boxes = ndimage.find_objects(blobs)
+        _flood_blobs(lab, markers, dist, fg, blobs, [(int(b), boxes[b - 1]) for b in multi])
     return lab, multi
+
+
+def _flood_blobs(
+    lab: np.ndarray,
+    markers: np.ndarray,
+    dist: np.ndarray,
+    fg: np.ndarray,
+    blobs: np.ndarray,
+    boxed: list[tuple[int, tuple[slice, slice] | None]],
+) -> None:
+    """`_flood` each blob of `boxed` (blob, its box) in its box and write its labels into `lab`.
+
+    The boxes are laid out on one sheet, one background row or column apart, and flooded
+    together: blobs are 8-connected components, so no blob touches another's pixels, and a blob
+    whose flood has settled (or whose top lies below the current level) stays as it is while the
+    others go on, so each blob's labels are those of its own flood, for the cost of one (the
+    flood's dozens of passes of small array operations are paid once, not once per blob)."""
+    tiles = []
+    for b, sl in boxed:
+        assert sl is not None
+        tiles.append((sl, blobs[sl] == b))
+    at, (height_px, width_px) = _pack(np.array([inside.shape for _, inside in tiles]))
+    m_all = np.zeros((height_px, width_px), np.int32)
+    d_all = np.zeros((height_px, width_px), np.float32)
+    f_all = np.zeros((height_px, width_px), bool)
+    placed = []
+    for (sl, inside), (y, x) in zip(tiles, at.tolist(), strict=True):
+        tile = (slice(y, y + inside.shape[0]), slice(x, x + inside.shape[1]))
+        m_all[tile] = np.where(inside, markers[sl], 0)
+        d_all[tile] = dist[sl]
+        f_all[tile] = fg[sl] & inside
+        placed.append((sl, inside, tile))
+    flooded = _flood(m_all, d_all, f_all)
+    for sl, inside, tile in placed:
+        lab[sl][inside] = flooded[tile][inside]
+
+
+def _pack(shapes_px: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+    """Top-left corners (N×2 rows, columns) for boxes of `shapes_px` (N×2 heights, widths) laid
+    in shelves, tallest first, one empty row and column between any two; and the sheet's shape."""
+    heights, widths = shapes_px[:, 0], shapes_px[:, 1]
+    shelf_px = max(int(widths.max()), int(math.sqrt(float((heights * widths).sum())) * 1.25))
+    at = np.zeros((len(shapes_px), 2), np.int64)
+    y = x = shelf_h = sheet_w = 0
+    for i in np.argsort(-heights, kind="stable").tolist():
+        if x and x + widths[i] > shelf_px:
+            y, x, shelf_h = y + shelf_h + 1, 0, 0
+        at[i] = (y, x)
+        x += int(widths[i]) + 1
+        shelf_h = max(shelf_h, int(heights[i]))
+        sheet_w = max(sheet_w, x - 1)
+    return at, (y + shelf_h, sheet_w)
 
 
 @dataclass(frozen=True)

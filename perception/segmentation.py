@@ -42,7 +42,14 @@ from scipy import ndimage
 from cell.base.geometry import pixel_to_plane
 from cell.base.hal import RGBDFrame
 from cell.base.parts import PartSpec
-from perception.depth_instances import DepthInstances, depth_instances, height_map_m, label_boxes, view_cache
+from perception.depth_instances import (
+    DepthInstances,
+    depth_instances,
+    height_map_m,
+    label_boxes,
+    set_pixels,
+    view_cache,
+)
 from perception.part_types import Descriptor, PartClassifier, TypeMatch
 from perception.views import ContainerView
 
@@ -300,15 +307,41 @@ def _merge_by_library(
         in_blob = blobs[sl] == b
         seeds = [int(v) for v in np.unique(sub[in_blob]) if v > 0]
         masks = {v: sub == v for v in seeds}
-        fits = {v: fit(masks[v], sl) for v in seeds}
-        d2 = {v: f[0] for v, f in fits.items()}
-        top = {v: f[1] for v, f in fits.items()}
-        measured = {v: f[2] for v, f in fits.items()}
-        if _merge_whole(sub, in_blob, sl, seeds, d2, top, fit, measures):
+        top = {v: _top_m(h_crop[sl][masks[v]]) for v in seeds}
+        fits = _PieceFits(masks, sl, fit)
+        if _merge_whole(sub, in_blob, sl, seeds, top, fits.d2, fit, measures):
             continue
+        d2 = {v: fits.d2(v) for v in seeds}
+        measured = {v: fits.measure(v) for v in seeds}
         _merge_pairs(sub, sl, seeds, masks, d2, top, measured, fit)
         if measures is not None:
             measures.update((v, (sl, measured[v])) for v in seeds)
+
+
+class _PieceFits:
+    """The `_library_fit` of each seed's piece of one blob, made when first asked for: a blob
+    merged whole needs the fit of one unrecognised piece only."""
+
+    def __init__(
+        self,
+        masks: dict[int, np.ndarray],
+        sl: tuple[slice, slice],
+        fit: Callable[[np.ndarray, tuple[slice, slice]], tuple[float, float, _Measure]],
+    ) -> None:
+        self._masks, self._sl, self._fit = masks, sl, fit
+        self._done: dict[int, tuple[float, float, _Measure]] = {}
+
+    def _of(self, seed: int) -> tuple[float, float, _Measure]:
+        done = self._done.get(seed)
+        if done is None:
+            done = self._done[seed] = self._fit(self._masks[seed], self._sl)
+        return done
+
+    def d2(self, seed: int) -> float:
+        return self._of(seed)[0]
+
+    def measure(self, seed: int) -> _Measure:
+        return self._of(seed)[2]
 
 
 def _multi_seed_blobs(lab: np.ndarray, blobs: np.ndarray) -> list[int]:
@@ -340,16 +373,16 @@ def _merge_whole(
     in_blob: np.ndarray,
     sl: tuple[slice, slice],
     seeds: list[int],
-    d2: dict[int, float],
     top: dict[int, float],
+    fitted_d2: Callable[[int], float],
     fit: Callable[[np.ndarray, tuple[slice, slice]], tuple[float, float, _Measure]],
     measures: dict[int, tuple[tuple[slice, slice], _Measure]] | None,
 ) -> bool:
     """Step 3: relabel the whole blob as its first seed when it is a part cut into several pieces
-    (a bolt's head split in two, plus its shank); whether it did."""
-    if len(seeds) > 2 and any(math.isinf(d2[v]) for v in seeds):
-        steps_m = max(top.values()) - min(top.values())
-        if steps_m <= _MAX_MERGE_STEP_M:
+    (a bolt's head split in two, plus its shank); whether it did. `fitted_d2(seed)` is the
+    piece's `_library_fit` distance (inf: it matches no part), asked for only as far as needed."""
+    if len(seeds) > 2 and max(top.values()) - min(top.values()) <= _MAX_MERGE_STEP_M:
+        if any(math.isinf(fitted_d2(v)) for v in seeds):
             whole_d2, _, whole = fit(in_blob, sl)
             if whole_d2 <= _SPLIT_MAX_D2:
                 sub[in_blob] = seeds[0]
@@ -370,16 +403,27 @@ def _merge_pairs(
     fit: Callable[[np.ndarray, tuple[slice, slice]], tuple[float, float, _Measure]],
 ) -> None:
     """Step 4: best merge first (the largest gain over the pieces apart), until none gains;
-    `sub`, `seeds` and the per-seed dicts are updated in place."""
+    `sub`, `seeds` and the per-seed dicts are updated in place.
+
+    Whether two pieces touch and the fit of their union are kept from round to round: a merge
+    changes one piece and removes another, so only their pairs are measured again."""
     kernel = np.ones((3, 3), np.uint8)
+    grown: dict[int, np.ndarray] = {}  # each piece's mask dilated by one pixel
+    unions: dict[tuple[int, int], tuple[float, float, _Measure] | None] = {}  # None: not touching
     while len(seeds) > 1:
         best: tuple[float, int, int, float, float, _Measure] | None = None
         for a, c in [(a, c) for i, a in enumerate(seeds) for c in seeds[i + 1 :]]:
             if abs(top[a] - top[c]) > _MAX_MERGE_STEP_M:
                 continue
-            if not (cv2.dilate(masks[a].view(np.uint8), kernel).view(bool) & masks[c]).any():
+            if (a, c) not in unions:
+                if a not in grown:
+                    grown[a] = cv2.dilate(masks[a].view(np.uint8), kernel).view(bool)
+                touching = bool((grown[a] & masks[c]).any())
+                unions[a, c] = fit(masks[a] | masks[c], sl) if touching else None
+            fitted = unions[a, c]
+            if fitted is None:
                 continue
-            union, union_top, union_measure = fit(masks[a] | masks[c], sl)
+            union, union_top, union_measure = fitted
             if math.isinf(d2[a] + d2[c]) and abs(top[a] - top[c]) <= _SAME_TOP_M and math.isinf(union):
                 # Two unrecognised fragments at one height: pieces of one part (a bolt's
                 # head cut in two) before they join what completes them.
@@ -396,6 +440,9 @@ def _merge_pairs(
         sub[masks[c]] = a
         masks[a] = masks[a] | masks.pop(c)
         seeds.remove(c)
+        grown.pop(a, None)
+        grown.pop(c, None)
+        unions = {pair: u for pair, u in unions.items() if a not in pair and c not in pair}
 
 
 def _split_by_library(
@@ -468,11 +515,16 @@ class _Measure:
     min_rect_px: tuple[float, float, float]  # cv2.minAreaRect's width, height, angle (deg)
 
 
+def _top_m(heights: np.ndarray) -> float:
+    """A piece's height: the 95th percentile (lower rank) of its pixels' heights, robust to noise."""
+    k = int(0.95 * (heights.size - 1))
+    return float(np.partition(heights, k)[k])
+
+
 def _measure(sub: np.ndarray, sl: tuple[slice, slice], h_crop: np.ndarray, view: ContainerView) -> _Measure:
     heights = h_crop[sl][sub]
-    k = int(0.95 * (heights.size - 1))
-    height = float(np.partition(heights, k)[k])
-    contours, _ = cv2.findContours(sub.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    height = _top_m(heights)
+    contours, _ = cv2.findContours(sub.view(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     contour = max(contours, key=len).reshape(-1, 2)
     (_, _), (rw, rh), rect_angle_deg = cv2.minAreaRect(contour)
     # Pixel scale at the part's mid-height plane (the silhouette's widest section for most parts).
@@ -518,7 +570,7 @@ def _occluded_all(labels: np.ndarray, h_crop: np.ndarray, tops_m: list[float]) -
     # Pixels whose 3×3 neighbourhood holds another label (a superset of the outlines that
     # touch another instance).
     edge = (cv2.dilate(lab16, kernel) != cv2.erode(lab16, kernel)) & (labels >= 0)
-    ys, xs = np.nonzero(edge)
+    ys, xs = set_pixels(edge)
     if ys.size == 0:
         return [False] * n
     qy = ys[:, None] + _NEIGHBOURS_8[None, :, 0]

@@ -22,6 +22,7 @@ with the same seed repeats them exactly.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -33,6 +34,8 @@ from cell.base.hal import Intrinsics
 # MuJoCo's material shininess in [0, 1] is the Phong exponent over 128.
 _PHONG_EXPONENT_PER_SHININESS = 128.0
 _COLOUR_NOISE_BANK_PAD_PX = 64
+# Above this spread of disparities (px) the occlusion test scans whole rows instead of a window.
+_MAX_OCCLUSION_WINDOW_PX = 96
 
 
 @dataclass(frozen=True)
@@ -111,33 +114,36 @@ class SensorModel:
         if p.is_ideal and self.noise_scale == 1.0:
             return rgb, depth_m
         valid = depth_m > 0
+        all_valid = bool(valid.all())
         highlight = None
         if material is not None and self.needs_material:
-            highlight = self._highlight(depth_m, material)
+            highlight = self._highlight(depth_m, valid, material)
         out = depth_m.astype(np.float32, copy=True)
         if p.flying_pixel_fraction > 0:
-            self._fly(out, valid)
+            self._fly(out, valid, all_valid)
         if p.baseline_m > 0 and p.subpixel_rms_px > 0:
-            out += self._grain() * self.depth_rms_m(out).astype(np.float32)
+            out += self._grain() * self.depth_rms_m(out).astype(np.float32, copy=False)
         invalid = ~valid
         if p.baseline_m > 0:
-            invalid |= self._occluded(depth_m, p.baseline_m)
+            invalid |= self._occluded(depth_m, p.baseline_m, valid, all_valid)
         if p.emitter_offset_m > p.baseline_m:
             # a projector between the imagers casts its shadow inside the imagers' occlusion band
-            invalid |= self._occluded(depth_m, p.emitter_offset_m)
+            invalid |= self._occluded(depth_m, p.emitter_offset_m, valid, all_valid)
         if highlight is not None:
-            ys, xs, intensity = highlight
+            flat, intensity = highlight
             soft = p.highlight_softness
             chance = np.clip((intensity - p.highlight_saturation) / soft + 0.5, 0.0, 1.0)
             hit = self.rng.random(len(chance)) < chance
-            invalid[ys[hit], xs[hit]] = True
+            invalid.reshape(-1)[np.compress(hit, flat)] = True
         if p.dropout_fraction > 0:
             n = self.rng.binomial(invalid.size, p.dropout_fraction)
             invalid.reshape(-1)[self.rng.integers(0, invalid.size, n)] = True
         if p.depth_unit_m > 0:
             unit = np.float32(p.depth_unit_m)
-            out = np.round(out / unit) * unit
-        out[invalid] = 0.0
+            np.divide(out, unit, out=out)
+            np.round(out, out=out)
+            out *= unit
+        np.copyto(out, np.float32(0.0), where=invalid)
         return self._colour(rgb, highlight), out
 
     # ------------------------------------------------------------------ depth
@@ -159,68 +165,99 @@ class SensorModel:
         inner = up[grain:-grain, grain:-grain]
         return float(1.0 / inner.std())
 
-    def _occluded(self, depth_m: np.ndarray, offset_m: float) -> np.ndarray:
+    def _occluded(
+        self, depth_m: np.ndarray, offset_m: float, valid: np.ndarray, all_valid: bool
+    ) -> np.ndarray:
         """Pixels hidden from a viewpoint `offset_m` along +u: on each row, a pixel is hidden when
-        some pixel to its right lands at or left of it in that view (it is in front)."""
+        some pixel to its right lands at or left of it in that view (it is in front), more than
+        half a pixel left; every invalid pixel is marked too.
+
+        A pixel u lands at u − disparity(u), so one to its right can only land half a pixel left
+        of it when it lies less than the frame's spread of disparities to its right: the minimum
+        over that window (an erosion) decides as the minimum over the whole rest of the row does."""
         with np.errstate(divide="ignore"):
-            shifted = self._cols - np.float32(self.intrinsics.fx * offset_m) / depth_m
-        shifted[depth_m <= 0] = np.inf
-        # the minimum over the pixels strictly to the right, on a contiguous mirrored copy
-        mirrored = np.ascontiguousarray(shifted[:, ::-1])
-        np.minimum.accumulate(mirrored, axis=1, out=mirrored)
-        right_min = np.empty_like(shifted)
-        right_min[:, :-1] = mirrored[:, -2::-1]
-        right_min[:, -1] = np.inf
+            disparity_px = np.float32(self.intrinsics.fx * offset_m) / depth_m
+        shifted = self._cols - disparity_px
+        if all_valid:
+            lo_px, hi_px, _, _ = cv2.minMaxLoc(disparity_px)
+        else:
+            shifted[~valid] = np.inf
+            seen = disparity_px[valid]
+            if seen.size == 0:
+                return np.ones(depth_m.shape, bool)
+            lo_px, hi_px = float(seen.min()), float(seen.max())
+        # the window: pixels u+1 … u+reach (u itself never hides itself); 2 px spare for rounding
+        reach_px = int(math.ceil(hi_px - lo_px)) + 2
+        if reach_px < _MAX_OCCLUSION_WINDOW_PX:
+            window = np.ones((1, reach_px + 1), np.uint8)
+            right_min = cv2.erode(shifted, window, anchor=(0, 0), borderType=cv2.BORDER_CONSTANT)
+        else:  # disparities spread over much of the row: the running minimum of the whole row
+            mirrored = np.ascontiguousarray(shifted[:, ::-1])
+            np.minimum.accumulate(mirrored, axis=1, out=mirrored)
+            right_min = np.empty_like(shifted)
+            right_min[:, :-1] = mirrored[:, -2::-1]
+            right_min[:, -1] = np.inf
         return right_min <= shifted - np.float32(0.5)
 
-    def _fly(self, depth_m: np.ndarray, valid: np.ndarray) -> None:
+    def _fly(self, depth_m: np.ndarray, valid: np.ndarray, all_valid: bool) -> None:
         """In place: a share of the pixels at a depth edge read a mix of the two sides' depths."""
         p = self.profile
         kernel = np.ones((3, 3), np.uint8)
         hi = cv2.dilate(depth_m, kernel)
-        if valid.all():  # a render sees a surface everywhere: no invalid neighbour to leave out
+        if all_valid:  # a render sees a surface everywhere: no invalid neighbour to leave out
             lo = cv2.erode(depth_m, kernel)
             edge = hi - lo > np.float32(p.edge_step_m)
         else:
             lo = cv2.erode(np.where(valid, depth_m, np.float32(np.inf)), kernel)
             edge = (hi - lo > np.float32(p.edge_step_m)) & valid & (lo < np.inf)
-        ys, xs = _nonzero(edge)
-        if len(ys) == 0:
+        at = _flat_nonzero(edge)
+        if len(at) == 0:
             return
-        take = self.rng.random(len(ys)) < p.flying_pixel_fraction
-        ys, xs = ys[take], xs[take]
-        mix = self.rng.random(len(ys), dtype=np.float32)
-        depth_m[ys, xs] = lo[ys, xs] + mix * (hi[ys, xs] - lo[ys, xs])
+        take = self.rng.random(len(at)) < p.flying_pixel_fraction
+        at = np.compress(take, at)  # `at[take]`, several times faster on a random mask
+        mix = self.rng.random(len(at), dtype=np.float32)
+        lo_at, hi_at = lo.reshape(-1)[at], hi.reshape(-1)[at]
+        depth_m.reshape(-1)[at] = lo_at + mix * (hi_at - lo_at)
 
-    def _highlight(self, depth_m: np.ndarray, material: SurfaceMaterial) -> tuple[np.ndarray, ...]:
-        """Rows, columns and specular intensity of the pixels that see a specular surface: the
-        material's specular times the strongest Phong lobe over the scene's lights, a light at
-        the imager and the emitter."""
-        ys, xs = _nonzero((material.specular > 0) & (depth_m > 0))
-        if len(ys) == 0:
-            return ys, xs, np.zeros(0, np.float32)
+    def _highlight(
+        self, depth_m: np.ndarray, valid: np.ndarray, material: SurfaceMaterial
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Flat (row-major) indices and specular intensity of the pixels that see a specular
+        surface: the material's specular times the strongest Phong lobe over the scene's lights,
+        a light at the imager and the emitter.
+
+        The vectors are kept as one array per component over those pixels only (the parts, a
+        few per cent of the frame), and the depth's gradient is taken on the rows they span."""
+        at = _flat_nonzero((material.specular > 0) & valid)
+        if len(at) == 0:
+            return at, np.zeros(0, np.float32)
         intr = self.intrinsics
-        dz_du = cv2.Sobel(depth_m, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)[ys, xs]
-        dz_dv = cv2.Sobel(depth_m, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)[ys, xs]
-        z = depth_m[ys, xs]
+        w = depth_m.shape[1]
+        # rows first-1 … last+1: every pixel read has its 3×3 neighbourhood inside the band
+        r0, r1 = max(int(at[0]) // w - 1, 0), min(int(at[-1]) // w + 2, depth_m.shape[0])
+        band = depth_m[r0:r1]
+        in_band = at - r0 * w
+        dz_du = cv2.Sobel(band, cv2.CV_32F, 1, 0, ksize=3, scale=0.125).reshape(-1)[in_band]
+        dz_dv = cv2.Sobel(band, cv2.CV_32F, 0, 1, ksize=3, scale=0.125).reshape(-1)[in_band]
+        z = depth_m.reshape(-1)[at]
         # the surface z(x, y) in metric camera coordinates: dz/dx ≈ dz/du · fx / z; facing the camera
-        normals = _unit(
-            np.stack([dz_du * np.float32(intr.fx) / z, dz_dv * np.float32(intr.fy) / z, -np.ones_like(z)], 1)
-        )
-        points = np.stack([self._ray_x[ys, xs] * z, self._ray_y[ys, xs] * z, z], axis=1)
-        to_imager = _unit(-points)
-        to_emitter = _unit(np.array([self.profile.emitter_offset_m, 0.0, 0.0], np.float32) - points)
-        exponent = np.maximum(material.shininess[ys, xs], np.float32(0.01)) * np.float32(
+        normal = _unit3(dz_du * np.float32(intr.fx) / z, dz_dv * np.float32(intr.fy) / z, -np.ones_like(z))
+        px, py = self._ray_x.reshape(-1)[at] * z, self._ray_y.reshape(-1)[at] * z
+        to_imager = _unit3(-px, -py, -z)
+        zero = np.float32(0.0)
+        to_emitter = _unit3(np.float32(self.profile.emitter_offset_m) - px, zero - py, zero - z)
+        exponent = np.maximum(material.shininess.reshape(-1)[at], np.float32(0.01)) * np.float32(
             _PHONG_EXPONENT_PER_SHININESS
         )
         best = np.zeros(len(z), np.float32)
-        for to_source in (to_imager, to_emitter, *self._to_lights.astype(np.float32)):
-            half = _unit(to_source + to_imager)
-            np.maximum(best, np.einsum("ij,ij->i", normals, half), out=best)
+        lights = [tuple(light) for light in self._to_lights.astype(np.float32)]
+        for to_source in (to_imager, to_emitter, *lights):
+            half = _unit3(*(s + i for s, i in zip(to_source, to_imager, strict=True)))
+            np.maximum(best, _dot3(normal, half), out=best)
         lobe = np.zeros_like(best)
         near = best > np.float32(0.9)  # a lobe of exponent ≥ 1 below this adds nothing visible
         lobe[near] = best[near] ** exponent[near]
-        return ys, xs, material.specular[ys, xs] * lobe
+        return at, material.specular.reshape(-1)[at] * lobe
 
     # ------------------------------------------------------------------ colour
 
@@ -243,15 +280,16 @@ class SensorModel:
             out = self._bloom(out, *highlight)
         return out
 
-    def _bloom(self, rgb: np.ndarray, ys: np.ndarray, xs: np.ndarray, intensity: np.ndarray) -> np.ndarray:
+    def _bloom(self, rgb: np.ndarray, at: np.ndarray, intensity: np.ndarray) -> np.ndarray:
         """A glow around the highlights bright enough to saturate, blurred within their box."""
         p = self.profile
         bright = intensity > p.highlight_saturation - p.highlight_softness / 2
         if not bright.any():
             return rgb
-        ys, xs, intensity = ys[bright], xs[bright], intensity[bright]
-        reach = int(np.ceil(3 * p.bloom_radius_px))
         h, w = rgb.shape[:2]
+        ys, xs = np.divmod(at[bright], w)
+        intensity = intensity[bright]
+        reach = int(np.ceil(3 * p.bloom_radius_px))
         y0, y1 = max(0, ys.min() - reach), min(h, ys.max() + reach + 1)
         x0, x1 = max(0, xs.min() - reach), min(w, xs.max() + reach + 1)
         glow = np.zeros((y1 - y0, x1 - x0), np.float32)
@@ -263,18 +301,26 @@ class SensorModel:
         return out
 
 
-def _nonzero(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows and columns where a bool image is set (OpenCV's scan is several times NumPy's)."""
+def _flat_nonzero(mask: np.ndarray) -> np.ndarray:
+    """Row-major flat indices where a bool image is set, ascending (OpenCV's scan is several times
+    NumPy's)."""
     found = cv2.findNonZero(mask.view(np.uint8))
     if found is None:
-        return np.zeros(0, np.intp), np.zeros(0, np.intp)
+        return np.zeros(0, np.intp)
     found = found.reshape(-1, 2)
-    return found[:, 1].astype(np.intp), found[:, 0].astype(np.intp)
+    return (found[:, 1] * np.int32(mask.shape[1]) + found[:, 0]).astype(np.intp)
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    """Rows of `v` scaled to unit length."""
-    return v / np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]
+def _dot3(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> np.ndarray:
+    """Per-pixel dot product of two vectors given one array per component, summed as
+    `np.einsum("ij,ij->i", …)` sums a row of three: (a0·b0 + a1·b1) + a2·b2."""
+    return (a[0] * b[0] + a[1] * b[1]) + a[2] * b[2]
+
+
+def _unit3(x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-pixel vectors (one array per component) scaled to unit length."""
+    norm = np.sqrt(_dot3((x, y, z), (x, y, z)))
+    return x / norm, y / norm, z / norm
 
 
 # ---------------------------------------------------------------------- reading a MuJoCo scene

@@ -145,3 +145,50 @@ def test_occlusion_of_all_instances_at_once_equals_the_per_instance_test(setup) 
             _occluded(lab[boxes[i]] == i, boxes[i], i, tops[i], h, lab) for i in range(len(seg.instances))
         ]
         assert fast == slow
+
+
+def test_flooding_the_blobs_together_equals_flooding_each_alone(setup, monkeypatch) -> None:
+    from cell.app.benchmarks import scatter_parts
+    from perception import depth_instances
+
+    view, library, _, _ = setup
+    rng = np.random.default_rng(3)
+    placements = [
+        (p[0], p[1] + rng.normal(0, 0.004), p[2], p[3]) for p in scatter_parts(view, library, 40, 5)
+    ]
+    frame, _ = synthetic_tray_frame(view, placements)
+    noisy = frame.depth_m + rng.normal(0.0, 0.0002, frame.depth_m.shape).astype(np.float32)
+    frame = RGBDFrame(frame.color, noisy, frame.intrinsics, 0.0)
+    together = segment(frame, view, library)
+    flooded: list[int] = []
+
+    def flood_each(lab, markers, dist, fg, blobs, boxed):
+        for b, sl in boxed:
+            inside = blobs[sl] == b
+            one = depth_instances._flood(np.where(inside, markers[sl], 0), dist[sl], fg[sl] & inside)
+            lab[sl][inside] = one[inside]
+            flooded.append(b)
+
+    monkeypatch.setattr(depth_instances, "_flood_blobs", flood_each)
+    alone = segment(frame, view, library)
+    assert len(flooded) > 3
+    assert np.array_equal(together.labels, alone.labels)
+
+
+@pytest.mark.parametrize("shape", [(120, 160), (400, 400)])  # 16- and 32-bit component labels
+def test_only_small_enclosed_floor_patches_are_filled(shape: tuple[int, int]) -> None:
+    from perception.depth_instances import _fill_small_holes
+
+    fg = np.zeros(shape, bool)
+    fg[20:60, 20:60] = True
+    fg[35:45, 35:45] = False  # a bore: filled
+    fg[20:60, 80:140] = True
+    fg[25:55, 85:135] = False  # a ring around a patch larger than the limit: kept
+    fg[0:10, 0:30] = True
+    fg[0:5, 10:20] = False  # open to the border: kept
+    filled = _fill_small_holes(fg, 200)
+    assert filled[35:45, 35:45].all()
+    assert not filled[25:55, 85:135].any() and not filled[0:5, 10:20].any()
+    bore = np.zeros(shape, bool)
+    bore[35:45, 35:45] = True
+    assert np.array_equal(filled & ~fg, bore)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -14,7 +15,7 @@ from cell.base.errors import ConfigError
 from cell.base.hal import Intrinsics
 from cell.runtime.config_loading import load_config, with_sim_overrides
 from cell.runtime.factory import build_cell
-from perception.container_registration import fit_floor
+from perception.container_registration import fit_floor, registered
 from perception.depth_instances import clean_depth_m
 from perception.views import view_of
 from sim_backend.sensor_model import SensorModel, SurfaceMaterial
@@ -186,3 +187,181 @@ def test_registration_against_the_walls_takes_out_the_sideways_calibration_error
         assert worst_error_mm(registered(view, depth).t_base_cam) < 0.5
     finally:
         cell.close()
+
+
+# ---------------------------------------------------------------------- the fast paths, pinned
+
+
+def _shiny_scene(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, SurfaceMaterial]:
+    """A floor with boxes and domes of random heights (curved tops: normals of every direction),
+    some of them shiny, and a few invalid pixels."""
+    depth = np.full((480, 640), 0.34, np.float32)
+    specular = np.zeros_like(depth)
+    shininess = np.zeros_like(depth)
+    v, u = np.mgrid[0:480, 0:640].astype(np.float32)
+    for _ in range(12):
+        cu, cv_, r = rng.uniform(40, 600), rng.uniform(40, 440), rng.uniform(6, 30)
+        top = rng.uniform(0.002, 0.012)
+        inside = (u - cu) ** 2 + (v - cv_) ** 2 < r * r
+        dome = top * np.sqrt(np.clip(1 - ((u - cu) ** 2 + (v - cv_) ** 2) / (r * r), 0, 1))
+        depth = np.where(inside, np.minimum(depth, 0.34 - dome - 0.001), depth).astype(np.float32)
+        if rng.random() < 0.7:
+            specular[inside] = rng.uniform(0.5, 1.0)
+            shininess[inside] = rng.uniform(0.3, 1.0)
+    depth[rng.random(depth.shape) < 0.002] = 0.0
+    return depth, np.full((480, 640, 3), 90, np.uint8), SurfaceMaterial(specular, shininess)
+
+
+def test_a_seed_repeats_the_sensor_model_exactly_and_another_seed_does_not(loaded) -> None:
+    depth, rgb, material = _shiny_scene(np.random.default_rng(4))
+    frames = []
+    for seed in (11, 11, 12):
+        model = _model(_d415(loaded), seed)
+        frames.append([model.apply(rgb, depth, material) for _ in range(2)])
+    for (c0, d0), (c1, d1) in zip(frames[0], frames[1], strict=True):
+        assert np.array_equal(c0, c1) and np.array_equal(d0, d1)
+    assert not np.array_equal(frames[0][0][1], frames[0][1][1])  # a second capture differs
+    assert not np.array_equal(frames[0][0][1], frames[2][0][1])  # so does another seed
+
+
+def _occluded_by_row_scan(model: SensorModel, depth_m: np.ndarray, offset_m: float) -> np.ndarray:
+    """The occlusion test by its definition: the minimum over all pixels to the right, per row."""
+    with np.errstate(divide="ignore"):
+        shifted = model._cols - np.float32(model.intrinsics.fx * offset_m) / depth_m
+    shifted[depth_m <= 0] = np.inf
+    right_min = np.minimum.accumulate(shifted[:, ::-1], axis=1)[:, ::-1]
+    right_min = np.concatenate([right_min[:, 1:], np.full((shifted.shape[0], 1), np.inf)], axis=1)
+    return right_min <= shifted - np.float32(0.5)
+
+
+@pytest.mark.parametrize("near_m", [0.25, 0.05])  # the second spreads disparities past the window
+def test_the_occlusion_window_finds_what_a_scan_of_the_whole_row_finds(near_m: float) -> None:
+    rng = np.random.default_rng(2)
+    model = _model(CameraProfile(baseline_m=0.055))
+    for _ in range(3):
+        depth, _, _ = _shiny_scene(rng)
+        depth[100:140, 200:260] = near_m
+        valid = depth > 0
+        for offset_m in (0.055, 0.03):
+            fast = model._occluded(depth, offset_m, valid, bool(valid.all()))
+            assert np.array_equal(fast, _occluded_by_row_scan(model, depth, offset_m))
+        filled = np.where(valid, depth, np.float32(0.34))
+        assert np.array_equal(
+            model._occluded(filled, 0.055, filled > 0, True), _occluded_by_row_scan(model, filled, 0.055)
+        )
+
+
+def _highlight_as_vectors(model: SensorModel, depth_m: np.ndarray, material: SurfaceMaterial) -> np.ndarray:
+    """The specular intensity with the vectors as N×3 rows and `np.einsum` dot products."""
+
+    def unit(v: np.ndarray) -> np.ndarray:
+        return v / np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]
+
+    ys, xs = np.nonzero((material.specular > 0) & (depth_m > 0))
+    intr = model.intrinsics
+    dz_du = cv2.Sobel(depth_m, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)[ys, xs]
+    dz_dv = cv2.Sobel(depth_m, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)[ys, xs]
+    z = depth_m[ys, xs]
+    normals = unit(
+        np.stack([dz_du * np.float32(intr.fx) / z, dz_dv * np.float32(intr.fy) / z, -np.ones_like(z)], 1)
+    )
+    points = np.stack([model._ray_x[ys, xs] * z, model._ray_y[ys, xs] * z, z], axis=1)
+    to_imager = unit(-points)
+    to_emitter = unit(np.array([model.profile.emitter_offset_m, 0.0, 0.0], np.float32) - points)
+    exponent = np.maximum(material.shininess[ys, xs], np.float32(0.01)) * np.float32(128.0)
+    best = np.zeros(len(z), np.float32)
+    for to_source in (to_imager, to_emitter, *model._to_lights.astype(np.float32)):
+        np.maximum(best, np.einsum("ij,ij->i", normals, unit(to_source + to_imager)), out=best)
+    lobe = np.zeros_like(best)
+    near = best > np.float32(0.9)
+    lobe[near] = best[near] ** exponent[near]
+    return material.specular[ys, xs] * lobe
+
+
+def test_the_highlight_per_component_equals_the_vector_formulation_bit_for_bit(loaded) -> None:
+    rng = np.random.default_rng(3)
+    model = SensorModel(
+        _d415(loaded), INTR, np.array([[0.2, 0.3, -1.0], [-0.5, 0.1, -0.8]]), np.random.default_rng(0)
+    )
+    for _ in range(3):
+        depth, _, material = _shiny_scene(rng)
+        at, intensity = model._highlight(depth, depth > 0, material)
+        ys, xs = np.nonzero((material.specular > 0) & (depth > 0))
+        assert np.array_equal(at, ys * depth.shape[1] + xs)
+        assert np.array_equal(intensity, _highlight_as_vectors(model, depth, material))
+        assert (intensity > 0.5).any()  # the scene has saturating highlights
+
+
+def test_hole_filling_reads_the_nearest_valid_pixels_of_each_row() -> None:
+    from perception.depth_instances import _fill_from_sides, set_pixels
+
+    rng = np.random.default_rng(5)
+    depth = rng.uniform(0.3, 0.35, (40, 50)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.3] = 0.0
+    depth[7] = 0.0  # a row without a valid pixel
+    depth[9, :20] = 0.0  # a run from the left edge
+    depth[11, 35:] = 0.0  # and one to the right edge
+    holes = set_pixels(depth <= 0)
+    assert all(np.array_equal(a, b) for a, b in zip(holes, np.nonzero(depth <= 0), strict=True))
+    from_left, from_right = _fill_from_sides(depth, holes)
+    for k, (r, c) in enumerate(zip(*holes, strict=True)):
+        left = [d for d in depth[r, :c] if d > 0]
+        right = [d for d in depth[r, c + 1 :] if d > 0]
+        assert from_left[k] == (left[-1] if left else 0.0)
+        assert from_right[k] == (right[0] if right else 0.0)
+
+
+def test_the_fast_segmentation_paths_give_the_plain_paths_labels_on_a_d415_frame(loaded, monkeypatch) -> None:
+    """On a realistic frame (the sensor model's holes and grain cut parts into many pieces): the
+    blobs flooded together give each blob's own flood, and fitting pieces on demand gives the
+    pieces and types that fitting every piece first gives."""
+    from cell.app.experiments.grasp_eval import TRAY_CAMERA, SceneMaker
+    from perception import depth_instances, segmentation
+
+    cell = build_cell(loaded, bin_count=0)
+    assert cell.sim is not None
+    cell.connect()
+    try:
+        cfg = cell.config
+        maker = SceneMaker(cell.library, cfg.geometry.manipulation_tray, cell.sim.world.pool)
+        cell.sim.world.place_on_tray(maker.make(np.random.default_rng(0), "mixed", 20))
+        frame = cell.cameras[TRAY_CAMERA].capture()
+    finally:
+        cell.close()
+    cam = cfg.cameras[TRAY_CAMERA]
+    view = view_of(cam.intrinsics.to_intrinsics(), cam.t_base_cam, cfg.geometry.manipulation_tray)
+    view = registered(view, frame.depth_m)
+    fast = segmentation.segment(frame, view, cell.library)
+
+    def flood_each(lab, markers, dist, fg, blobs, boxed):
+        assert len(boxed) > 1  # the frame has several blobs to flood
+        for b, sl in boxed:
+            inside = blobs[sl] == b
+            flooded = depth_instances._flood(np.where(inside, markers[sl], 0), dist[sl], fg[sl] & inside)
+            lab[sl][inside] = flooded[inside]
+
+    class EagerFits(segmentation._PieceFits):
+        def __init__(self, masks, sl, fit) -> None:
+            super().__init__(masks, sl, fit)
+            for seed in masks:
+                self.d2(seed)
+
+    merged_whole = []
+    merge_whole = segmentation._merge_whole
+
+    def counting_merge_whole(*args):
+        merged_whole.append(merge_whole(*args))
+        return merged_whole[-1]
+
+    monkeypatch.setattr(depth_instances, "_flood_blobs", flood_each)
+    monkeypatch.setattr(segmentation, "_PieceFits", EagerFits)
+    monkeypatch.setattr(segmentation, "_merge_whole", counting_merge_whole)
+    plain = segmentation.segment(frame, view, cell.library)
+    assert any(merged_whole) and not all(merged_whole)  # both ways out of the merge are taken
+    assert np.array_equal(fast.labels, plain.labels) and np.array_equal(fast.height_m, plain.height_m)
+    assert len(fast.instances) == len(plain.instances) > 10
+
+    def summary(inst):
+        return inst.part_type, inst.bbox_px, inst.descriptor, inst.occluded, inst.match_distance2
+
+    assert [summary(i) for i in fast.instances] == [summary(i) for i in plain.instances]

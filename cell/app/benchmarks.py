@@ -206,11 +206,12 @@ def scatter_parts(
 
 
 def bench_sensor_model_ms(camera: Any, repeats: int = 30) -> dict[str, float | str]:
-    """Median wall time of a sim camera's sensor model on its current exact render (after one
-    warm-up): the cost the realistic profile adds to every capture, the renders excluded."""
+    """Wall time of a sim camera's sensor model on its current exact render (median and 90th
+    percentile over `repeats`, after one warm-up): the cost the realistic profile adds to every
+    capture, the renders excluded."""
     model = camera.sensor_model
     if model is None:
-        return {f"sensor_model_{camera.name}_ms": 0.0}
+        return {f"sensor_model_{camera.name}_ms": 0.0, f"sensor_model_{camera.name}_p90_ms": 0.0}
     rgb, depth, material = camera.render_exact()
     times = []
     for k in range(repeats + 1):
@@ -218,4 +219,8 @@ def bench_sensor_model_ms(camera: Any, repeats: int = 30) -> dict[str, float | s
         model.apply(rgb, depth, material)
         if k:
             times.append((time.perf_counter() - t0) * 1e3)
-    return {f"sensor_model_{camera.name}_ms": statistics.median(times)}
+    ordered = sorted(times)
+    return {
+        f"sensor_model_{camera.name}_ms": statistics.median(times),
+        f"sensor_model_{camera.name}_p90_ms": ordered[int(0.9 * (len(ordered) - 1))],
+    }
