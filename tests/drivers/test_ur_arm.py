@@ -67,7 +67,9 @@ def test_connect_only_reads_and_motion_needs_activate(fake_ur: FakeUR) -> None:
         assert not arm.is_moving()
         arm.stop()  # nothing of the cell's to stop: sends nothing
         arm.activate()
-        assert arm.is_active and arm.status().active and arm.status().program_running
+        assert arm.is_active and arm.status().active
+        # the runtime state arrives with the next RTDE package (a loaded machine may lag a few)
+        wait_until(lambda: arm.status().program_running, 2.0, "the control script to be reported running")
         assert fake_ur.dashboard("programState") == "PLAYING rtde_control"
         arm.deactivate()
         assert not arm.is_active and arm.is_connected
