@@ -49,6 +49,10 @@ here = url.get("url") == "file://" + sys.argv[1] and url.get("dir_info", {}).get
 sys.exit(0 if here and os.path.getmtime(path) >= os.path.getmtime("pyproject.toml") else 1)
 PY
 }
+# The lock leaves pip, setuptools and wheel to the machine, but torch requires setuptools>=77.0.3
+# at run time (an older base image's setuptools fails the lock's check of the environment).
+python3 -P -c "import importlib.metadata as m, sys; v = [int(x) for x in m.version('setuptools').split('.')[:3] if x.isdigit()]; sys.exit(v < [77, 0, 3])" 2>/dev/null \
+  || pip_install 'setuptools>=77.0.3'
 installed_matches requirements.lock || pip_install --no-deps -r requirements.lock
 editable_here || pip_install --no-deps -e '.[test,cluster]'
 # pyenv (as on this project's machines) only sees a newly installed console script after a rehash
