@@ -210,6 +210,26 @@ def test_a_sparse_bin_is_cleared_with_the_lone_part_grasps() -> None:
     assert len(cycles) == 4  # reported once: the run stops there
 
 
+def test_a_part_against_a_wall_is_dragged_off_it_and_picked() -> None:
+    """One M5 nut 5 mm from the bin's +x wall, where no grasp can be centred (the gripper body):
+    the cell drags it off the wall with the wall-side fingertip, then picks it."""
+    loaded = _with_task(pipelined=True, keep_tray_leftovers=True)
+    cell = build_cell(loaded, seed=0, bin_part="m5_nut", bin_count=1)
+    world = cell.sim.world
+    world.reset_bin("m5_nut", 1, 0)
+    geo = loaded.config.geometry.bin
+    cx, cy, floor_z = geo.floor_center_m
+    (part,) = [s for s in world.part_states() if s.container == "bin"]
+    x_wall = cx + geo.inner_size_m[0] / 2 - 0.005
+    world.put_part(part.index, np.array([x_wall, cy, floor_z + 0.01]), np.array([1.0, 0.0, 0.0, 0.0]))
+    world.step_for(1.0)
+    run = CellRun(loaded, RunOptions(cycles=3, seed=0, part="m5_nut", bin_count=1), cell=cell)
+    cycles = run.run().cycles
+    assert cycles[0].outcome == "success", [(c.outcome, c.fault) for c in cycles]
+    assert cycles[0].stage_s.get("drag from wall", 0.0) > 0.5  # it was dragged, not reached
+    assert world.count_in("bin") == 0 and world.count_in("floor") == 0
+
+
 # --- the clearing experiment ----------------------------------------------------------------------
 
 
