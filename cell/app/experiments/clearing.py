@@ -303,19 +303,23 @@ class ClearingBench:
         tick_ms: list[float] = []
         run.on_tick_duration = lambda duration_s: tick_ms.append(1e3 * duration_s)
         remaining: list[int] = []
-        no_pick = [0]
+
+        def parts_left() -> int:
+            return world.count_in("bin") + world.count_in("tray") + world.count_in("gripper")
 
         def cleared(record: CycleRecord) -> bool:
+            """After each cycle: empty, or no pick in the last `stall_cycles` cycles."""
             observer.cycle_ended()
-            left = world.count_in("bin") + world.count_in("tray") + world.count_in("gripper")
-            remaining.append(left)
-            no_pick[0] = 0 if record.outcome == "success" else no_pick[0] + 1
-            return left == 0 or no_pick[0] >= p.stall_cycles
+            remaining.append(parts_left())
+            recent = [*outcomes, record.outcome][-p.stall_cycles :]
+            outcomes.append(record.outcome)
+            return remaining[-1] == 0 or (len(recent) == p.stall_cycles and "success" not in recent)
 
+        outcomes: list[str] = []
         summary = run.run(on_tick=observer, until=cleared)
         observer.cycle_ended()
         if len(remaining) < len(summary.cycles):  # a safe stop ends the run before `until` sees it
-            remaining.append(world.count_in("bin") + world.count_in("tray") + world.count_in("gripper"))
+            remaining.append(parts_left())
         return summarise_clearing(spec, p, summary.cycles, summary.wall_s, observer, remaining, tick_ms, cell)
 
 
