@@ -8,9 +8,11 @@ initializers.
 
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
 import threading
+from collections.abc import Sequence
 
 
 def exit_with_parent() -> None:
@@ -25,3 +27,12 @@ def exit_with_parent() -> None:
         os._exit(1)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def init_sim_worker(quiet: Sequence[str] = ("sim_backend", "trees")) -> None:
+    """What every sweep's pool initializer does first: end with the parent (`exit_with_parent`)
+    and let the `quiet` loggers report errors only (a warning per trial from the sim or the tree
+    would bury the driver's progress)."""
+    exit_with_parent()
+    for name in quiet:
+        logging.getLogger(name).setLevel(logging.ERROR)

@@ -10,15 +10,20 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, TypeVar
 
 import numpy as np
 import py_trees
 from py_trees.behaviour import Behaviour
 
 from cell.base.errors import CellError
+
+logger = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 def summarise(value: Any) -> Any:
@@ -100,6 +105,21 @@ class JsonlWriter:
 
     def close(self) -> None:
         self._fh.close()
+
+
+def read_jsonl_records(path: Path, parse: Callable[[dict[str, Any]], T]) -> list[T]:
+    """`parse(line's object)` for every line of a results JSONL file ([] when there is none). A
+    line a kill cut short, or one `parse` cannot read (TypeError), is dropped with a warning: it is
+    the record that was in flight, and a resumed run makes it again."""
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            out.append(parse(json.loads(line)))
+        except (json.JSONDecodeError, TypeError):
+            logger.warning("%s: dropping a cut-short line", path)
+    return out
 
 
 class TickLog:

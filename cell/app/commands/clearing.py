@@ -41,21 +41,12 @@ def _parts(text: str, library: set[str]) -> tuple[str, ...]:
     return names
 
 
-def _row_values(k: dict[str, Any]) -> list[str]:
-    return [
-        f"{k['mpph']:.0f}",
-        f"{100 * k['success_per_pick']:.1f} %",
-        f"{k['max_left']}",
-        f"{k['dropped']}",
-        f"{100 * k['empty_rough_grab_rate']:.1f} %",
-        f"{k['max_tick_ms']:.0f}",
-    ]
-
-
 def _table(summary: dict[str, Any]) -> Table:
+    from cell.app.experiments.clearing import table_rows
+
     p = summary["protocol"]
     table = Table(title=f"Bin clearing, {p['count']} parts, {p['speed']:.0%} speed (sim time)")
-    for col in (
+    columns = (
         "cycle",
         "part",
         "MPPH",
@@ -64,24 +55,17 @@ def _table(summary: dict[str, Any]) -> Table:
         "dropped",
         "empty grabs",
         "max tick ms",
-    ):
+    )
+    for col in columns:
         table.add_column(col, justify="left" if col in ("cycle", "part") else "right")
-    for kind in p["cycles"]:
-        k = summary.get(kind)
-        if k is None:
+    for kind, part, mpph, success, left, dropped in table_rows(summary):
+        cells = [f"{mpph:.0f}", f"{100 * success:.1f} %", str(left), str(dropped)]
+        if part != "all":
+            table.add_row(kind, part, *cells, "", "")
             continue
-        for part, e in k["per_part"].items():
-            table.add_row(
-                kind,
-                part,
-                f"{e['mpph']:.0f}",
-                f"{100 * e['success_per_pick']:.1f} %",
-                f"{max(e['left'])}",
-                f"{sum(e['dropped'])}",
-                "",
-                "",
-            )
-        table.add_row(f"[bold]{kind}", "[bold]all", *_row_values(k), end_section=True)
+        k = summary[kind]
+        extra = [f"{100 * k['empty_rough_grab_rate']:.1f} %", f"{k['max_tick_ms']:.0f}"]
+        table.add_row(f"[bold]{kind}", "[bold]all", *cells, *extra, end_section=True)
     return table
 
 

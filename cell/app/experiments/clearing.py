@@ -32,11 +32,12 @@ from cell.app.engines import Engine, LocalEngine, Task
 from cell.app.environment import environment_record
 from cell.app.experiments.compare.bench import GrabObserver
 from cell.app.runner import CellRun, CycleRecord, RunOptions
-from cell.app.workers import exit_with_parent
+from cell.app.workers import init_sim_worker
 from cell.base.config import LoadedConfig
 from cell.base.errors import CellError, ConfigError
 from cell.runtime.config_loading import load_config, with_sim_overrides
 from cell.runtime.factory import Cell, build_cell
+from cell.runtime.ticklog import read_jsonl_records
 
 if TYPE_CHECKING:
     from sim_backend.world import SimState
@@ -394,9 +395,7 @@ _BENCH: ClearingBench | None = None
 def init_worker(protocol_json: dict[str, Any]) -> None:
     """Pool initializer (also called in-process with `--jobs 1`): this process's bench."""
     global _BENCH
-    exit_with_parent()
-    logging.getLogger("sim_backend").setLevel(logging.ERROR)
-    logging.getLogger("trees").setLevel(logging.ERROR)
+    init_sim_worker()
     _BENCH = ClearingBench(ClearProtocol.from_json(protocol_json))
 
 
@@ -406,15 +405,8 @@ def run_one(spec: ClearSpec) -> ClearingRecord:
 
 
 def read_clearings(path: Path) -> list[ClearingRecord]:
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            out.append(ClearingRecord.from_json(json.loads(line)))
-        except (json.JSONDecodeError, TypeError):
-            log.warning("%s: dropping a cut-short line (the clearing in flight when the run died)", path)
-    return out
+    """The clearings in a clearings.jsonl (a line cut short by a kill is dropped)."""
+    return read_jsonl_records(path, ClearingRecord.from_json)
 
 
 def prepare_out(out_dir: Path, protocol: ClearProtocol) -> list[ClearingRecord]:
@@ -514,6 +506,20 @@ def summarise(
     if "pipelined" in out and "sequential" in out and out["sequential"]["mpph"] > 0:
         out["pipelined_over_sequential"] = out["pipelined"]["mpph"] / out["sequential"]["mpph"]
     return out
+
+
+def table_rows(summary: dict[str, Any]) -> list[tuple[str, str, float, float, int, int]]:
+    """`summarise`'s figures as table rows: (cycle kind, part or 'all', MPPH, success per pick,
+    most parts left in one clearing, parts dropped), each kind's parts then its total."""
+    rows = []
+    for kind in summary["protocol"]["cycles"]:
+        k = summary.get(kind)
+        if k is None:
+            continue
+        for part, e in k["per_part"].items():
+            rows.append((kind, part, e["mpph"], e["success_per_pick"], max(e["left"]), sum(e["dropped"])))
+        rows.append((kind, "all", k["mpph"], k["success_per_pick"], k["max_left"], k["dropped"]))
+    return rows
 
 
 def picks_per_hour_curve(record: ClearingRecord, window: int = 10) -> tuple[np.ndarray, np.ndarray]:

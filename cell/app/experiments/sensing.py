@@ -48,7 +48,7 @@ from cell.app.experiments.compare import (
 )
 from cell.app.experiments.compare.experiment import error_records
 from cell.app.experiments.grasp_eval import run_grasp_eval
-from cell.app.workers import exit_with_parent
+from cell.app.workers import init_sim_worker
 from cell.base.config import CalibrationError, LoadedConfig, SimConfig
 from cell.base.errors import ConfigError
 from cell.base.parts import load_library
@@ -348,9 +348,7 @@ _WORKER: _Worker | None = None
 def init_worker(protocol_json: dict[str, Any]) -> None:
     """Pool initializer (also called in-process with `--jobs 1`): this process's worker."""
     global _WORKER
-    exit_with_parent()
-    logging.getLogger("sim_backend").setLevel(logging.ERROR)
-    logging.getLogger("trees").setLevel(logging.ERROR)
+    init_sim_worker()
     _WORKER = _Worker(SensingProtocol.from_json(protocol_json))
 
 

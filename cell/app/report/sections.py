@@ -107,6 +107,7 @@ def _clearing_blocks(path: Path) -> list[Block]:
         ClearProtocol,
         read_clearings,
         summarise,
+        table_rows,
     )
     from cell.app.report.figures import clearing_figure
 
@@ -115,32 +116,17 @@ def _clearing_blocks(path: Path) -> list[Block]:
     records = read_clearings(path / RESULTS_FILE)
     saved = read_json(path / "summary.json") or {}
     summary = summarise(records, protocol, float(saved.get("wall_s", 0.0)), str(saved.get("command", "")))
-    rows = []
-    for kind in protocol.cycles:
-        k = summary.get(kind)
-        if k is None:
-            continue
-        for part, e in k["per_part"].items():
-            rows.append(
-                [
-                    kind,
-                    part,
-                    num(e["mpph"], ".0f"),
-                    pct(e["success_per_pick"]),
-                    str(max(e["left"])),
-                    str(sum(e["dropped"])),
-                ]
-            )
-        rows.append(
-            [
-                f"**{kind}**",
-                "**all**",
-                num(k["mpph"], ".0f"),
-                pct(k["success_per_pick"]),
-                str(k["max_left"]),
-                str(k["dropped"]),
-            ]
-        )
+    rows = [
+        [
+            f"**{kind}**" if part == "all" else kind,
+            "**all**" if part == "all" else part,
+            num(mpph, ".0f"),
+            pct(success),
+            str(left),
+            str(dropped),
+        ]
+        for kind, part, mpph, success, left, dropped in table_rows(summary)
+    ]
     blocks: list[Block] = [
         Heading("Bin clearing"),
         Para(

@@ -10,7 +10,6 @@ ground truth at every stage change, which the cycle record alone does not hold.
 from __future__ import annotations
 
 import dataclasses
-import logging
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -24,7 +23,7 @@ from cell.app.experiments.compare.protocol import (
     failure_category,
 )
 from cell.app.runner import CellRun, RunOptions
-from cell.app.workers import exit_with_parent
+from cell.app.workers import init_sim_worker
 from cell.base.config import LoadedConfig
 from cell.base.errors import CellError, ConfigError
 from cell.runtime.config_loading import load_config, with_sim_overrides
@@ -177,9 +176,7 @@ _BENCH: CompareBench | None = None
 def init_worker(protocol_json: dict[str, Any]) -> None:
     """Pool initializer (also called in-process with `--jobs 1`): this process's bench."""
     global _BENCH
-    exit_with_parent()
-    logging.getLogger("sim_backend").setLevel(logging.ERROR)
-    logging.getLogger("trees").setLevel(logging.ERROR)
+    init_sim_worker()
     _BENCH = CompareBench(Protocol.from_json(protocol_json))
 
 

@@ -12,7 +12,6 @@ differ between environments).
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import re
 import zlib
@@ -25,6 +24,7 @@ import numpy as np
 from cell.app.environment import environment_differences, environment_record
 from cell.base.config import LoadedConfig
 from cell.base.errors import CheckpointError, ConfigError
+from cell.runtime.ticklog import read_jsonl_records
 from trees.builders import STRATEGIES
 
 log = logging.getLogger(__name__)
@@ -246,15 +246,7 @@ def reason_pattern(reason: str) -> str:
 
 def read_records(path: Path) -> list[TrialRecord]:
     """The records in a trials.jsonl (a line cut short by a kill is dropped)."""
-    if not path.exists():
-        return []
-    records = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            records.append(TrialRecord.from_json(json.loads(line)))
-        except (json.JSONDecodeError, TypeError):
-            log.warning("%s: dropping a cut-short line", path)
-    return records
+    return read_jsonl_records(path, TrialRecord.from_json)
 
 
 def density_model_identity(loaded: LoadedConfig, rough: str) -> str:

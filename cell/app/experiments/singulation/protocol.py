@@ -15,7 +15,7 @@ import numpy as np
 
 from cell.app.engines import Engine, LocalEngine, Task
 from cell.app.experiments.singulation.bench import SingulationBench, TrialResult, TrialSpec
-from cell.app.workers import exit_with_parent
+from cell.app.workers import init_sim_worker
 from cell.base.errors import CellError
 from perception.singulation import METHODS
 
@@ -27,8 +27,7 @@ _BENCH: SingulationBench | None = None
 def _init_worker(config_path: str) -> None:
     """Pool initializer (also called in-process with `--jobs 1`): this process's bench."""
     global _BENCH
-    exit_with_parent()
-    logging.getLogger("sim_backend").setLevel(logging.ERROR)
+    init_sim_worker(quiet=("sim_backend",))
     _BENCH = SingulationBench(Path(config_path))
 
 
