@@ -112,10 +112,9 @@ class MotionRunner:
         return out
 
     def _start_path(self, indices: list[int]) -> None:
-        moves = [self.steps[k] for k in indices]
-        assert all(isinstance(m, MoveL) for m in moves)
+        moves = [m for k in indices if isinstance(m := self.steps[k], MoveL)]
         here = self.cell.arm.tcp_pose()
-        points = [here, *(m.pose for m in moves)]  # type: ignore[union-attr]
+        points = [here, *(m.pose for m in moves)]
         lengths = [
             math.dist((a.x, a.y, a.z), (b.x, b.y, b.z)) for a, b in zip(points[:-1], points[1:], strict=True)
         ]
@@ -123,7 +122,7 @@ class MotionRunner:
         for j, m in enumerate(moves):
             last = j == len(moves) - 1
             blend = 0.0 if last else min(self.blend_m, lengths[j] / 2, lengths[j + 1] / 2)
-            path.append(PathPoint(m.pose, m.speed_mps, m.accel_mps2, blend))  # type: ignore[union-attr]
+            path.append(PathPoint(m.pose, m.speed_mps, m.accel_mps2, blend))
         for k in range(indices[0], indices[-1] + 1):
             step = self.steps[k]
             if isinstance(step, SetPressure):
