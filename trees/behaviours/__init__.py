@@ -1,6 +1,7 @@
 """The leaves of the trees, one verb each, never blocking a tick, grouped by stage.
 
-    base         CellBehaviour (context, declared blackboard keys) and MotionBehaviour
+    base         CellBehaviour (context, declared blackboard keys), MotionBehaviour and
+                 PerceptionBehaviour (work on the perception thread, polled)
     sensing      Sense, SenseBin, SenseTray, LookAtTrayOnTheWay, LookAtPlacingOnTheWay
     rough        EstimateRoughGrasp, RoughGrab, PlaceOnTray, GrabbedSomething, DragFromWall
     fine         DetectGrasps, HasGrasp, TrayHasParts, TrayLookCurrent, TargetPlaced, FinePick, PlaceInOutput,

@@ -12,13 +12,14 @@ to `/cycle/fault` and turns the leaf FAILURE, so the tree's SafeState branch run
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, ClassVar
 
 import py_trees
 from py_trees.common import Access, Status
 
 from cell.base.errors import CellError
+from cell.runtime.background import BackgroundCall
 from cell.runtime.motions import MotionRunner, RunState, Step
 from trees import keys, recovery
 from trees.context import CycleContext
@@ -85,6 +86,48 @@ class CellBehaviour(py_trees.behaviour.Behaviour):
         if recovery.safe_stops(exc) and not self.get(keys.SAFE_STOP):
             self.set(keys.SAFE_STOP, recovery.explain(exc))
         return self.fail(str(exc))
+
+
+class PerceptionBehaviour(CellBehaviour):
+    """A leaf whose work is one computation on the perception thread (`cell.runtime.background`):
+    `initialise()` starts what `start()` returns, `update()` polls it and hands its value to
+    `done()`; a `CellError` it raised fails the leaf, and an interrupted leaf drops its call."""
+
+    waiting = "computing"  # the feedback while the call runs
+
+    def __init__(self, name: str, *, reads: Iterable[str] = (), writes: Iterable[str] = ()) -> None:
+        super().__init__(name, reads=reads, writes=writes)
+        self._call: BackgroundCall[Any] | None = None
+
+    def start(self) -> BackgroundCall[Any]:
+        raise NotImplementedError
+
+    def done(self, value: Any) -> Status:
+        raise NotImplementedError
+
+    def background(self, fn: Callable[..., Any], *args: Any, modelled_s: float) -> BackgroundCall[Any]:
+        """`fn(*args)` on the perception thread, costing `modelled_s` on a simulated clock."""
+        return BackgroundCall(self.ctx.cell.clock, fn, *args, modelled_s=modelled_s)
+
+    def initialise(self) -> None:
+        self._call = self.start()
+
+    def update(self) -> Status:
+        if self._call is None or not self._call.ready():
+            self.feedback_message = self.waiting
+            return Status.RUNNING
+        try:
+            value = self._call.result()
+        except CellError as exc:
+            return self.fail(str(exc))
+        finally:
+            self._call = None
+        return self.done(value)
+
+    def terminate(self, new_status: Status) -> None:
+        if new_status == Status.INVALID and self._call is not None:
+            self._call.cancel()
+            self._call = None
 
 
 class MotionBehaviour(CellBehaviour):

@@ -13,14 +13,19 @@ from typing import Any
 
 from py_trees.common import Status
 
-from cell.base.errors import CellError
 from cell.runtime.background import BackgroundCall
 from cell.runtime.motions import Step, grasp_steps, release_steps
 from trees import keys
-from trees.behaviours.base import FAIL_WRITES, STAGE_WRITES, CellBehaviour, MotionBehaviour
+from trees.behaviours.base import (
+    FAIL_WRITES,
+    STAGE_WRITES,
+    CellBehaviour,
+    MotionBehaviour,
+    PerceptionBehaviour,
+)
 
 
-class DetectGrasps(CellBehaviour):
+class DetectGrasps(PerceptionBehaviour):
     """Segment a container and find collision-free two-finger grasps (paper §III-C).
 
     With `best_guess` (the one-stage baseline, which has no way to singulate) the best-scored
@@ -35,6 +40,7 @@ class DetectGrasps(CellBehaviour):
         keys.GRASPS,
         keys.SELECTED_GRASP,
     )
+    waiting = "segmenting, detecting grasps"
 
     def __init__(
         self,
@@ -47,13 +53,11 @@ class DetectGrasps(CellBehaviour):
         self.view_name = view_name
         self.frame_key = frame_key
         self.best_guess = best_guess
-        self._call: BackgroundCall[tuple[Any, list[Any]]] | None = None
 
-    def initialise(self) -> None:
+    def start(self) -> BackgroundCall[Any]:
         self.stage(f"detect grasps ({self.view_name})")
         ctx = self.ctx
-        self._call = BackgroundCall(
-            ctx.cell.clock,
+        return self.background(
             _segment_and_detect,
             self.get(self.frame_key),
             ctx.views[self.view_name],
@@ -63,18 +67,10 @@ class DetectGrasps(CellBehaviour):
             modelled_s=ctx.cell.config.sim.compute_latency_s.fine_detection_s,
         )
 
-    def update(self) -> Status:
+    def done(self, value: tuple[Any, list[Any]]) -> Status:
         from perception.grasps import best_feasible
 
-        if self._call is None or not self._call.ready():
-            self.feedback_message = "segmenting, detecting grasps"
-            return Status.RUNNING
-        try:
-            seg, grasps = self._call.result()
-        except CellError as exc:
-            return self.fail(str(exc))
-        finally:
-            self._call = None
+        seg, grasps = value
         view = self.ctx.views[self.view_name]
         best = best_feasible(grasps)
         if best is None and self.best_guess:
@@ -86,11 +82,6 @@ class DetectGrasps(CellBehaviour):
         n_ok = sum(1 for g in grasps if g.feasible)
         self.feedback_message = f"{len(seg.instances)} parts, {n_ok} feasible grasps"
         return Status.SUCCESS
-
-    def terminate(self, new_status: Status) -> None:
-        if new_status == Status.INVALID and self._call is not None:
-            self._call.cancel()
-            self._call = None
 
     def _best_guess(self, grasps: list[Any], view: Any) -> Any:
         """The best-scored grasp whose open fingers stay clear of the walls (clutter allowed)."""
@@ -225,22 +216,21 @@ class PlaceInOutput(MotionBehaviour):
         return release_steps(self.ctx.cell, tray, speeds=self.ctx.speeds, drop_height_m=0.015, label="output")
 
 
-class VerifyPlaced(CellBehaviour):
+class VerifyPlaced(PerceptionBehaviour):
     """Count the parts in the placing tray on a tray-camera frame (by default the latest one of
     the tray camera, which sees both trays; the pipelined cycle takes a frame of its own)."""
 
     WRITES = (*STAGE_WRITES, *FAIL_WRITES, keys.PLACED_COUNT)
+    waiting = "counting the placing tray"
 
     def __init__(self, name: str = "VerifyPlaced", frame_key: str = keys.TRAY_FRAME) -> None:
         super().__init__(name, reads=(frame_key,))
         self.frame_key = frame_key
-        self._call: BackgroundCall[int] | None = None
 
-    def initialise(self) -> None:
+    def start(self) -> BackgroundCall[Any]:
         self.stage("verify placed")
         ctx = self.ctx
-        self._call = BackgroundCall(
-            ctx.cell.clock,
+        return self.background(
             _count_in,
             self.get(self.frame_key),
             ctx.views["placing"],
@@ -248,21 +238,7 @@ class VerifyPlaced(CellBehaviour):
             modelled_s=ctx.cell.config.sim.compute_latency_s.fine_detection_s / 2,
         )
 
-    def update(self) -> Status:
-        if self._call is None or not self._call.ready():
-            self.feedback_message = "counting the placing tray"
-            return Status.RUNNING
-        try:
-            n = self._call.result()
-        except CellError as exc:
-            return self.fail(str(exc))
-        finally:
-            self._call = None
-        self.set(keys.PLACED_COUNT, n)
-        self.feedback_message = f"{n} part(s) in the placing tray (target {self.ctx.target_count})"
+    def done(self, value: int) -> Status:
+        self.set(keys.PLACED_COUNT, value)
+        self.feedback_message = f"{value} part(s) in the placing tray (target {self.ctx.target_count})"
         return Status.SUCCESS
-
-    def terminate(self, new_status: Status) -> None:
-        if new_status == Status.INVALID and self._call is not None:
-            self._call.cancel()
-            self._call = None

@@ -13,47 +13,42 @@ from typing import Any
 
 from py_trees.common import Status
 
-from cell.base.errors import CellError
 from cell.runtime.background import BackgroundCall
 from cell.runtime.motions import Step, release_steps, rough_grab_steps, wall_drag_steps
 from perception.rough import RoughGrasp
 from perception.rough_lone import LonePartSearch, lone_part_grasps
 from trees import keys
-from trees.behaviours.base import FAIL_WRITES, STAGE_WRITES, CellBehaviour, MotionBehaviour
+from trees.behaviours.base import (
+    FAIL_WRITES,
+    STAGE_WRITES,
+    CellBehaviour,
+    MotionBehaviour,
+    PerceptionBehaviour,
+)
 from trees.context import CycleContext
 
 
-class EstimateRoughGrasp(CellBehaviour):
+class EstimateRoughGrasp(PerceptionBehaviour):
     """Rough grasp candidates in the bin (density model or depth heuristic), best first."""
 
     READS = (keys.BIN_FRAME,)
     WRITES = (*STAGE_WRITES, *FAIL_WRITES, keys.GAVE_UP, keys.ROUGH_CANDIDATES, keys.WALL_PARTS)
+    waiting = "estimating"
 
     def __init__(self, name: str = "EstimateRoughGrasp") -> None:
         super().__init__(name)
-        self._call: BackgroundCall[list[RoughGrasp]] | None = None
 
-    def initialise(self) -> None:
+    def start(self) -> BackgroundCall[Any]:
         self.stage("estimate rough grasp")
-        ctx = self.ctx
-        self._call = BackgroundCall(
-            ctx.cell.clock,
+        return self.background(
             _estimate,
-            ctx,
+            self.ctx,
             self.get(keys.BIN_FRAME),
-            modelled_s=ctx.cell.config.sim.compute_latency_s.rough_estimate_s,
+            modelled_s=self.ctx.cell.config.sim.compute_latency_s.rough_estimate_s,
         )
 
-    def update(self) -> Status:
-        if self._call is None or not self._call.ready():
-            self.feedback_message = "estimating"
-            return Status.RUNNING
-        try:
-            cands, lone = self._call.result()
-        except CellError as exc:
-            return self.fail(str(exc))
-        finally:
-            self._call = None
+    def done(self, value: tuple[list[RoughGrasp], LonePartSearch | None]) -> Status:
+        cands, lone = value
         self.set(keys.WALL_PARTS, lone.wall_parts if lone is not None else [])
         if not cands:
             self.set(keys.GAVE_UP, EMPTY_BIN)
@@ -71,11 +66,6 @@ class EstimateRoughGrasp(CellBehaviour):
             f"{len(cands)} candidates ({kind}); best expects {best.expected_count:.1f} parts"
         )
         return Status.SUCCESS
-
-    def terminate(self, new_status: Status) -> None:
-        if new_status == Status.INVALID and self._call is not None:
-            self._call.cancel()
-            self._call = None
 
 
 EMPTY_BIN = "bin looks empty"
