@@ -10,8 +10,34 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+import yaml
 
 REPO = Path(__file__).resolve().parents[2]
+
+
+def emulated_device_file(path: Path, regulator_port: int, cameras: dict[str, dict], **extra: object) -> Path:
+    """A device file for the real backends against the emulators on loopback: `ur_rtde` on the
+    fake controller, `modbus_tcp` on the regulator emulator at `regulator_port`, and the given
+    camera entries; `extra` top-level sections (e.g. `calibration`)."""
+    data = {
+        "include": str(REPO / "config" / "cell.yaml"),
+        "parts_dir": str(REPO / "config" / "parts"),
+        "devices": {
+            "arm": {"backend": "ur_rtde", "host": "127.0.0.1", "connect_timeout_s": 2.0},
+            "regulator": {
+                "backend": "modbus_tcp",
+                "host": "127.0.0.1",
+                "port": regulator_port,
+                "timeout_s": 0.3,
+            },
+            **cameras,
+        },
+        **extra,
+    }
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))  # so `tests.drivers.*` (the emulators) import as a package
 

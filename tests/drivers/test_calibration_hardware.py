@@ -29,7 +29,7 @@ from cell.base.hal import Pose
 from cell.runtime.calibration_file import read_calibration, utc_now
 from cell.runtime.config_loading import load_config
 from tests.drivers.calibration_recording import CalibrationRecording, record_calibration
-from tests.drivers.conftest import REPO, FakeUR
+from tests.drivers.conftest import REPO, FakeUR, emulated_device_file
 from tests.drivers.regulator_emulator import EmulatorServer, RegulatorModel
 from tests.drivers.synthetic_realsense import record, step_scene
 
@@ -102,35 +102,23 @@ def regulator() -> Iterator[EmulatorServer]:
 
 
 def _hardware_device_file(tmp_path: Path, regulator_port: int, bin_db3: Path, tray_db3: Path) -> Path:
-    data = {
-        "include": str(REPO / "config" / "cell.yaml"),
-        "parts_dir": str(REPO / "config" / "parts"),
-        "devices": {
-            "arm": {"backend": "ur_rtde", "host": "127.0.0.1", "connect_timeout_s": 2.0},
-            "regulator": {
-                "backend": "modbus_tcp",
-                "host": "127.0.0.1",
-                "port": regulator_port,
-                "timeout_s": 0.3,
-            },
-            "bin_camera": {
-                "backend": "realsense",
-                "playback_file": str(bin_db3),
-                "serial": BIN_SERIAL,
-                "warmup_frames": WARMUP_FRAMES,
-            },
-            "tray_camera": {
-                "backend": "realsense",
-                "playback_file": str(tray_db3),
-                "serial": "TRAY01",
-                "warmup_frames": 1,
-            },
+    cameras = {
+        "bin_camera": {
+            "backend": "realsense",
+            "playback_file": str(bin_db3),
+            "serial": BIN_SERIAL,
+            "warmup_frames": WARMUP_FRAMES,
         },
-        "calibration": {"file": "cal.yaml"},
+        "tray_camera": {
+            "backend": "realsense",
+            "playback_file": str(tray_db3),
+            "serial": "TRAY01",
+            "warmup_frames": 1,
+        },
     }
-    path = tmp_path / "hardware.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
+    return emulated_device_file(
+        tmp_path / "hardware.yaml", regulator_port, cameras, calibration={"file": "cal.yaml"}
+    )
 
 
 def _calibrate(config: Path) -> Result:

@@ -17,7 +17,7 @@ from cell.base.errors import ConfigError
 from cell.runtime.config_loading import load_config
 from cell.runtime.device_check import check_devices
 from cell.runtime.factory import build_cell
-from tests.drivers.conftest import REPO, UR_PORTS, FakeUR, port_listening, wait_until
+from tests.drivers.conftest import UR_PORTS, FakeUR, emulated_device_file, port_listening, wait_until
 from tests.drivers.regulator_emulator import EmulatorServer, RegulatorModel, free_tcp_port
 from tests.drivers.synthetic_realsense import record, step_scene
 
@@ -50,23 +50,7 @@ def write_config(tmp_path: Path, regulator_port: int, recordings: dict[str, Path
         name: {"backend": "realsense", "playback_file": str(path), "serial": serial, "warmup_frames": 1}
         for (name, path), serial in zip(recordings.items(), ("BIN01", "TRAY01"), strict=True)
     }
-    data = {
-        "include": str(REPO / "config" / "cell.yaml"),
-        "parts_dir": str(REPO / "config" / "parts"),
-        "devices": {
-            "arm": {"backend": "ur_rtde", "host": "127.0.0.1", "connect_timeout_s": 2.0},
-            "regulator": {
-                "backend": "modbus_tcp",
-                "host": "127.0.0.1",
-                "port": regulator_port,
-                "timeout_s": 0.3,
-            },
-            **cams,
-        },
-    }
-    path = tmp_path / "emulated.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
+    return emulated_device_file(tmp_path / "emulated.yaml", regulator_port, cams)
 
 
 def run_cli(*args: str) -> tuple[int, str]:
