@@ -4,6 +4,7 @@ synthetic result folder, the CLI registration, and (slow) a `--quick` run end to
 from __future__ import annotations
 
 import base64
+import dataclasses
 import hashlib
 import json
 import re
@@ -219,6 +220,28 @@ def test_aggregate_on_hand_made_records():
         ]
         == 2
     )
+
+
+def test_a_drop_beside_a_success_fails_and_the_trees_belief_is_counted():
+    """A trial that placed its part and dropped another is a failure of its own category, and the
+    tree that believed it a success disagrees with the truth; records without a belief (older
+    results) are left out of the rate."""
+    recs = [
+        dataclasses.replace(_rec("two-stage", "m5_nut", 0, "success", 10.0), believed="success"),
+        dataclasses.replace(
+            _rec("two-stage", "m5_nut", 1, "success with a drop", 10.0, last_stage="place in output"),
+            believed="success",
+            placed_truth=1,
+            dropped_at={"transfer": 1},
+        ),
+        _rec("two-stage", "m5_nut", 2, "success", 10.0),
+    ]
+    agg = aggregate(recs)
+    assert agg["successes"] == 2
+    assert agg["failures"] == {"success with a drop": 1}
+    assert agg["failure_reasons"] == {"success with a drop, fell: 1 in transfer": 1}
+    assert agg["belief_disagreements"] == 1
+    assert agg["belief_disagreement_rate"] == pytest.approx(0.5)
 
 
 def test_summarise_shape_per_part_and_targets():

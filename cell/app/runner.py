@@ -3,8 +3,8 @@
 It sits in the application layer, not the runtime, because it builds the tree (`trees/` stands
 above the runtime). Each cycle: reset the `/cycle` keys of `trees.keys.INITIAL`, tick the tree
 and advance the clock by one tick period until the root finishes (or the cycle's sim-time
-limit), classify the outcome (from ground truth in simulation, from the tree's camera count on
-hardware), write the cycle log.
+limit), classify the outcome (`classify_outcome`: from ground truth in simulation, from the tree's
+camera count on hardware) beside what the tree believed from its cameras, write the cycle log.
 Ctrl-C stops the tree, runs SafeState to completion, keeps the logs, and raises RunInterrupted;
 `CellRun.request_stop()` does the same from another thread (the operator station's "stop now").
 """
@@ -39,7 +39,42 @@ from trees.context import CycleContext, container_views
 
 logger = logging.getLogger(__name__)
 
-OUTCOMES = ("success", "multi-pick", "nothing", "dropped", "gave up", "fault", "safe-stopped")
+OUTCOMES = (
+    "success",
+    "success with a drop",
+    "multi-pick",
+    "nothing",
+    "dropped",
+    "gave up",
+    "fault",
+    "safe-stopped",
+)
+"""What a cycle can end as. Only "success" is a success: exactly the target count placed and no
+part lost outside every container during the cycle. "success with a drop" placed the target but
+lost a part on the way (a failure in every table); "dropped" lost a part and placed too few."""
+
+
+def classify_outcome(
+    *, target: int, placed: int, dropped: int, saw_parts: bool, safe_stopped: bool
+) -> str:
+    """The outcome of a cycle from what it placed and lost (see `OUTCOMES`).
+
+    `placed`: parts that reached the placing tray; `dropped`: parts that reached the floor (outside
+    every container) during the cycle; `saw_parts`: the tray camera counted a part at some tick.
+    The truth's counts give the cycle's outcome; the tree's own counts (the placing tray's camera,
+    which cannot see the floor, so `dropped` = 0) give what the tree believed.
+    """
+    if safe_stopped:
+        return "safe-stopped"
+    if placed > target:
+        return "multi-pick"
+    if placed == target:
+        return "success" if dropped == 0 else "success with a drop"
+    if dropped > 0:
+        return "dropped"
+    if not saw_parts:
+        return "nothing"
+    return "gave up"
 
 
 @dataclass
@@ -61,6 +96,14 @@ class CycleRecord:
     stage_s: dict[str, float] = field(default_factory=dict)
     message: str = ""  # a safe stop's reason: the fault and what to check
     dropped_truth: int | None = None  # parts that reached the floor this cycle (ground truth)
+    # What the tree believed from its own cameras (the same classes as `outcome`); equal to
+    # `outcome` on hardware, where there is no truth to score with.
+    believed: str = ""
+
+    @property
+    def belief_disagrees(self) -> bool:
+        """The tree believed another outcome than the truth's (e.g. a success that dropped a part)."""
+        return bool(self.believed) and self.believed != self.outcome
 
 
 @dataclass
@@ -95,6 +138,7 @@ class RunSummary:
             "success_rate": self.success_rate,
             "mean_cycle_s": self.mean_cycle_s,
             "picks_per_hour": self.picks_per_hour,
+            "belief_disagreements": sum(c.belief_disagrees for c in self.cycles),
             "wall_s": self.wall_s,
             "interrupted": self.interrupted,
             "stopped": self.stopped,
@@ -289,24 +333,6 @@ class CellRun:
             self.tick_log.tick_done(cycle=cycle, time_s=self.cell.clock.now_s(), duration_s=duration_s)
         self.cell.clock.advance(self.cell.config.sim.tick_s)
 
-    def _outcome(
-        self, placed_camera: int, placed_truth: int | None, floor_before: int, saw_parts: bool
-    ) -> str:
-        if self.blackboard.get(keys.SAFE_STOP):
-            return "safe-stopped"
-        target = self.ctx.target_count
-        placed = placed_truth if placed_truth is not None else placed_camera
-        if placed == target:
-            return "success"
-        if placed > target:
-            return "multi-pick"
-        world = self.cell.sim.world if self.cell.sim is not None else None
-        if world is not None and world.count_in("floor") > floor_before:
-            return "dropped"
-        if not saw_parts:
-            return "nothing"
-        return "gave up"
-
     def run_cycle(self, cycle: int, on_tick: Callable[[str, int], None] | None = None) -> CycleRecord:
         world = self.cell.sim.world if self.cell.sim is not None else None
         if world is not None:
@@ -334,7 +360,18 @@ class CellRun:
         placed_camera = int(self.blackboard.get(keys.PLACED_COUNT))
         placed_truth = world.count_in("placing_tray") if world is not None else None
         fault = str(self.blackboard.get(keys.FAULT))
-        outcome = self._outcome(placed_camera, placed_truth, floor_before, saw_parts)
+        dropped_truth = world.count_in("floor") - floor_before if world is not None else None
+        scored = {
+            "target": self.ctx.target_count,
+            "saw_parts": saw_parts,
+            "safe_stopped": bool(self.blackboard.get(keys.SAFE_STOP)),
+        }
+        believed = classify_outcome(placed=placed_camera, dropped=0, **scored)
+        outcome = (
+            believed
+            if placed_truth is None
+            else classify_outcome(placed=placed_truth, dropped=dropped_truth or 0, **scored)
+        )
         record = CycleRecord(
             cycle=cycle,
             outcome=outcome,
@@ -352,7 +389,8 @@ class CellRun:
             seed=self.options.seed,
             stage_s={k: round(v, 3) for k, v in stage_s.items()},
             message=str(self.blackboard.get(keys.SAFE_STOP)),
-            dropped_truth=world.count_in("floor") - floor_before if world is not None else None,
+            dropped_truth=dropped_truth,
+            believed=believed,
         )
         if self.cycle_log is not None:
             self.cycle_log.write({"type": "cycle", **asdict(record)})

@@ -52,16 +52,21 @@ def _cycle_line(r: CycleRecord) -> str:
     colour = "green" if r.outcome == "success" else "red"
     why = r.message or r.gave_up or r.fault
     extra = f" ({why})" if r.outcome != "success" and why else ""
+    if r.belief_disagrees:
+        extra += f" [yellow](the tree believed: {r.believed})[/]"
+    dropped = f"  dropped {r.dropped_truth}" if r.dropped_truth else ""
     return (
         f"cycle {r.cycle + 1:3d}: [{colour}]{r.outcome:<10}[/]{extra}  sim {r.sim_s:6.1f} s  "
         f"wall {r.wall_s:6.1f} s  singulations {r.singulations}  rough grabs {r.rough_grabs}  "
-        f"placed {r.placed_truth if r.placed_truth is not None else r.placed_camera}"
+        f"placed {r.placed_truth if r.placed_truth is not None else r.placed_camera}{dropped}"
     )
 
 
 def _summary_lines(s: RunSummary) -> str:
+    disagreed = sum(c.belief_disagrees for c in s.cycles)
+    belief = f", the tree's belief ≠ truth in {disagreed}" if disagreed else ""
     return (
-        f"{len(s.cycles)} cycles: success {s.success_rate * 100:.1f} %, "
+        f"{len(s.cycles)} cycles: success {s.success_rate * 100:.1f} %{belief}, "
         f"mean cycle {s.mean_cycle_s:.1f} s (sim), {s.picks_per_hour:.0f} picks/h (sim), "
         f"wall {s.wall_s:.1f} s"
     )

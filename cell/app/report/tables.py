@@ -47,6 +47,7 @@ def table_ii(results: Sequence[CompareResult]) -> Table:
             row("success rate", "success_rate", pct),
             row("time cost per cycle (s)", "mean_cycle_s", lambda v: f"{v:.1f}"),
             row("picks per hour", "picks_per_hour", lambda v: f"{v:.0f}"),
+            row("the tree's belief ≠ truth", "belief_disagreement_rate", pct),
             row("trials", "trials", str),
         ],
     )

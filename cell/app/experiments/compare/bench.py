@@ -149,6 +149,7 @@ class CompareBench:
                     spec,
                     strategy,
                     outcome=cycle.outcome,
+                    believed=cycle.believed,
                     failure=failure_category(cycle.outcome, cycle.fault, cycle.gave_up),
                     reason=cycle.fault or cycle.gave_up,
                     last_stage=observer.last_stage,

@@ -60,6 +60,10 @@ SUMMARY_FILE = "summary.json"
 KIND = "compare"
 
 
+DROPS_AND_MULTI_PICKS = ("multi-pick", "dropped", "success with a drop")
+"""The failures the truth finds (parts counted where they landed), whatever the tree said."""
+
+
 @dataclass(frozen=True)
 class Protocol:
     """Everything that decides the trials; stored with the results (and checked on resume)."""
@@ -166,6 +170,7 @@ class TrialRecord:
     rough_estimator: str = ""
     placed_at: dict[str, int] = field(default_factory=dict)  # stage -> parts into the placing tray
     dropped_at: dict[str, int] = field(default_factory=dict)  # stage -> parts onto the floor
+    believed: str = ""  # the outcome the tree believed from its cameras ("" in older results)
 
     @classmethod
     def of_trial(cls, spec: TrialSpec, strategy: str, **measured: Any) -> TrialRecord:
@@ -186,15 +191,20 @@ class TrialRecord:
         or fell (dropped), else the last stage before SafeState."""
         if self.outcome == "multi-pick" and self.placed_at:
             return "placed: " + " + ".join(f"{n} in {s}" for s, n in self.placed_at.items())
-        if self.outcome == "dropped" and self.dropped_at:
+        if self.outcome in ("dropped", "success with a drop") and self.dropped_at:
             return "fell: " + " + ".join(f"{n} in {s}" for s, n in self.dropped_at.items())
-        if self.outcome in ("multi-pick", "dropped"):
+        if self.outcome in DROPS_AND_MULTI_PICKS:
             return f"cycle ended in {self.last_stage or '?'}"
         return f"at {self.last_stage or '?'}"
 
     @property
     def success(self) -> bool:
         return self.outcome == "success"
+
+    @property
+    def belief_disagrees(self) -> bool:
+        """The tree believed another outcome than the truth scored (unknown in older results)."""
+        return bool(self.believed) and self.believed != self.outcome
 
     def to_json(self) -> dict[str, Any]:
         return {**asdict(self), "success": self.success}
@@ -224,11 +234,12 @@ _NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?")
 
 
 def failure_category(outcome: str, fault: str, gave_up: str) -> str:
-    """'' on success; else multi-pick / dropped (from truth), protective stop, fault (another
-    device or planning fault), gave up (the tree stopped trying), nothing (never saw a part)."""
+    """'' on success; else multi-pick / dropped / success with a drop (from truth), protective
+    stop, fault (another device or planning fault), gave up (the tree stopped trying), nothing
+    (never saw a part)."""
     if outcome == "success":
         return ""
-    if outcome in ("multi-pick", "dropped"):
+    if outcome in DROPS_AND_MULTI_PICKS:
         return outcome
     if "protective stop" in fault:
         return "protective stop"

@@ -45,6 +45,7 @@ def aggregate(records: Sequence[TrialRecord]) -> dict[str, Any]:
             text = f"{r.failure}, {r.failed_at}" + (f": {reason_pattern(r.reason)}" if r.reason else "")
             reasons[text] = reasons.get(text, 0) + 1
     stages = sorted({s for r in records for s in r.stage_s})
+    judged = [r for r in records if r.believed]  # older results did not record the belief
     return {
         "trials": n,
         "successes": len(good),
@@ -59,6 +60,11 @@ def aggregate(records: Sequence[TrialRecord]) -> dict[str, Any]:
         "empty_rough_grabs": sum(k == 0 for k in landed),
         "mean_stage_s": {s: float(np.mean([r.stage_s.get(s, 0.0) for r in records])) for s in stages},
         "failures": dict(sorted(failures.items(), key=lambda kv: -kv[1])),
+        # the tree's own verdict (its cameras only) against the truth's, over the trials that have it
+        "belief_disagreements": sum(r.belief_disagrees for r in judged),
+        "belief_disagreement_rate": (
+            sum(r.belief_disagrees for r in judged) / len(judged) if judged else None
+        ),
         "failure_reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
         "mean_wall_s": _mean(r.wall_s for r in records) or 0.0,
         "mean_cpu_s": _mean(r.cpu_s for r in records) or 0.0,
