@@ -17,8 +17,10 @@ For one part type the network's relative error is nearly linear in them, so the 
 by the factor `1 + b · (1, cover, fill, thickness)`, four numbers fit by least squares on the
 relative error over rendered scenes of that part alone, half of them settled piles and half frozen
 ones (`cell synth density --parts P --random-shapes 0 --frozen-fraction 0.5`, then
-`cell calibrate density`): no image is labelled, and the network is not retrained. The factor
-scales the whole density map, so the grasp point does not move.
+`cell calibrate density`), against the renderer's true count of each scene. It is a teach-in on
+rendered, labelled scenes (the labels come from the renderer; no camera image is labelled), and
+the network is not retrained. The factor scales the whole density map, so the grasp point does
+not move.
 """
 
 from __future__ import annotations
