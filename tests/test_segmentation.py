@@ -73,9 +73,8 @@ def test_every_library_part_is_typed_and_located(setup) -> None:
         assert inst.part_type == spec.name
         assert inst.type_confidence > 0.5
         assert math.hypot(inst.centre_base_m[0] - x, inst.centre_base_m[1] - y) < 0.001
-        assert inst.height_m == pytest.approx(spec.rest_height_m, abs=0.0006) or spec.name.endswith(
-            ("bolt", "screw")
-        )
+        # the synthetic frame draws each part in one of its resting poses (a spacer on its end)
+        assert min(abs(inst.height_m - p.height_m) for p in spec.resting_poses) < 0.0006
 
 
 def test_bores_are_filled_and_noise_is_ignored(setup) -> None:

@@ -3,8 +3,9 @@
 Each shape family turns its dimensions (mm) into collision primitives in the part frame
 (origin at the body's centre, z along the part's axis), a mass, and the sizes perception needs.
 Parts with a hole (nuts, washers, spacers) also give a visual mesh with the hole: MuJoCo collides
-convex hulls, so the collision shape stays solid while the cameras see the hole. A user adds a
-part by writing one YAML file; nothing else changes.
+convex hulls, so the collision shape stays solid while the cameras see the hole. How a part lies
+on a floor is computed from those primitives (`PartSpec.resting_poses`), never assumed from its
+family. A user adds a part by writing one YAML file; nothing else changes.
 """
 
 from __future__ import annotations
@@ -13,13 +14,16 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, model_validator
 
 from cell.base.errors import ConfigError
 from cell.base.yaml_files import format_validation_error, read_yaml
+
+if TYPE_CHECKING:
+    from cell.base.resting_poses import RestingPose
 
 MM = 1e-3
 
@@ -307,15 +311,22 @@ class PartSpec(BaseModel):
         return float(self.extents_m[0])
 
     @property
+    def resting_poses(self) -> tuple[RestingPose, ...]:
+        """The stable poses of the part on a flat floor, most probable first, computed from its
+        collision primitives (`cell.base.resting_poses`; cached per shape)."""
+        from cell.base.resting_poses import poses_of  # imports trimesh: only where poses are asked for
+
+        return poses_of(tuple(self.primitives()))
+
+    @property
     def flat_footprint_m(self) -> tuple[float, float]:
-        """(length, width) seen from above when the part lies in its most stable pose."""
-        e = self.extents_m
-        return float(e[0]), float(e[1])
+        """(length, width) seen from above when the part lies in its most probable resting pose."""
+        return self.resting_poses[0].footprint_m
 
     @property
     def rest_height_m(self) -> float:
-        """Height of the part when lying in its most stable pose."""
-        return float(self.extents_m[2])
+        """Height of the part when lying in its most probable resting pose."""
+        return self.resting_poses[0].height_m
 
 
 _spec_adapter = TypeAdapter(PartSpec)

@@ -18,12 +18,14 @@ from cell.base.config import CellConfig, LoadedConfig
 from cell.base.errors import ConfigError
 from cell.base.yaml_files import deep_merge, format_validation_error, read_yaml
 from cell.runtime.calibration_file import apply_calibration
+from cell.runtime.part_limits import check_library_fits
 from cell.runtime.registry import validate_devices
 
 
 def load_config(path: str | Path, *, calibration_missing_ok: bool = False) -> LoadedConfig:
     """Load, merge (`include:`) and validate a cell config, with its calibration file's camera
-    poses in force. Raises ConfigError.
+    poses in force, and check that the cell can pick every part of its library
+    (`cell.runtime.part_limits`). Raises ConfigError.
 
     `calibration_missing_ok`: a calibration file the config names but that does not exist yet
     leaves the configured camera poses (for `cell calibrate cameras`, which makes it)."""
@@ -54,7 +56,10 @@ def load_config(path: str | Path, *, calibration_missing_ok: bool = False) -> Lo
     loaded = LoadedConfig(config, path.resolve(), sources)
     # Backend names and options are checked at load time too, not when the device opens.
     validate_devices(loaded)
-    return apply_calibration(loaded, missing_ok=calibration_missing_ok)
+    loaded = apply_calibration(loaded, missing_ok=calibration_missing_ok)
+    # A part the cell cannot pick is refused here, by every command, not at the first pick.
+    check_library_fits(loaded)
+    return loaded
 
 
 def with_sim_overrides(loaded: LoadedConfig, **fields: object) -> LoadedConfig:
