@@ -407,3 +407,106 @@ def test_sensing_counts_a_rolled_pin_as_lying_flat() -> None:
     assert part.lying_flat
     assert feasible_grasp([part], 0, bench.tray, bench.gripper) is not None
     assert abs(math.remainder(part.yaw_rad - 0.3, math.pi)) < 0.05
+
+
+def test_perception_trial_plans_its_pushes_from_the_segmentation() -> None:
+    """A `--perception` trial on the sim: every look goes through the tray camera and the cell's
+    perception, and each push is planned on the segmented centres of the look before it (which
+    are not the true centres)."""
+    pytest.importorskip("sim_backend.world", reason="the sim world is not importable")
+    from cell.app.experiments.singulation import PERCEPTION, SingulationBench, budget_for, trial_specs
+
+    bench = SingulationBench(ROOT / "config" / "sim.yaml")
+    looks: list = []
+    pushed_on: list[tuple[np.ndarray, list]] = []
+    look, push_once = bench.look, bench._push_once
+
+    def spy_look():  # type: ignore[no-untyped-def]
+        seen = look()
+        looks.append(seen)
+        return seen
+
+    def spy_push(spec, centres, radii, *rest):  # type: ignore[no-untyped-def]
+        pushed_on.append((centres, [p.xy_m for p in bench.sense()]))
+        return push_once(spec, centres, radii, *rest)
+
+    bench.look, bench._push_once = spy_look, spy_push  # type: ignore[method-assign]
+    (spec,) = trial_specs([2], 1, ["algorithm1"], 0, mode=PERCEPTION)
+    result = bench.run_trial(spec, budget=budget_for(2))
+    assert result.mode == PERCEPTION and result.looks == len(looks) >= 2
+    assert result.actions >= 1 and pushed_on
+    centres, truth = pushed_on[0]
+    assert centres is looks[0].centres_xy_m  # the first look saw the cluster unsingulated
+    # Close to the truth (the camera works), but not the truth: the planner got perception's view.
+    gaps_m = [min(float(np.linalg.norm(c - t)) for t in truth) for c in centres]
+    assert max(gaps_m) < 0.002 and min(gaps_m) > 1e-6
+    assert result.picks + result.remaining + result.lost == 2
+
+
+def test_perception_trial_repeats_on_one_bench() -> None:
+    """The camera's noise restarts from the trial seed: a trial's record does not depend on the
+    trials its worker ran before."""
+    pytest.importorskip("sim_backend.world", reason="the sim world is not importable")
+    from dataclasses import asdict
+
+    from cell.app.experiments.singulation import PERCEPTION, SingulationBench, budget_for, trial_specs
+
+    bench = SingulationBench(ROOT / "config" / "sim.yaml")
+    specs = trial_specs([3], 1, ["baseline", "algorithm1"], 1, mode=PERCEPTION)
+    first = [asdict(bench.run_trial(s, budget=budget_for(3))) for s in specs]
+    again = asdict(bench.run_trial(specs[-1], budget=budget_for(3)))
+    drop = {"wall_s"}
+    assert {k: v for k, v in again.items() if k not in drop} == {
+        k: v for k, v in first[-1].items() if k not in drop
+    }
+
+
+def _result(mode: str, method: str, size: int, trial: int, actions: int) -> object:
+    from cell.app.experiments.singulation import TrialResult
+
+    return TrialResult(method, size, trial, 100 + trial, mode, actions=actions, picks=size, looks=3)
+
+
+def test_results_keep_each_modes_trials_and_the_report_shows_both(tmp_path: Path) -> None:
+    """A ground-truth run and a perception run into one folder: trials.csv holds both, the summary
+    has a block per mode with its targets, and the report's Fig. 7 section has both rows."""
+    from cell.app.experiments.singulation import GROUND_TRUTH, PERCEPTION, read_csv, save_outputs
+    from cell.app.report.document import render_markdown
+    from cell.app.report.sections import _singulation_blocks
+
+    def run(mode: str, actions: dict[str, int]) -> list:
+        return [_result(mode, m, s, t, a * s) for s in (2, 10) for t in range(2) for m, a in actions.items()]
+
+    truth = run(GROUND_TRUTH, {"baseline": 2, "outsweep": 1, "breakoff": 1, "algorithm1": 1})
+    save_outputs(truth, tmp_path, 10.0, {"trials": 2})  # type: ignore[arg-type]
+    seen = run(PERCEPTION, {"baseline": 3, "outsweep": 2, "breakoff": 2, "algorithm1": 1})
+    summary = save_outputs(seen, tmp_path, 20.0, {"trials": 2})  # type: ignore[arg-type]
+    rows = read_csv(tmp_path / "trials.csv")
+    assert [r.mode for r in rows] == [GROUND_TRUTH] * len(truth) + [PERCEPTION] * len(seen)
+    modes = summary["modes"]
+    assert modes[GROUND_TRUTH]["wall_s"] == 10.0 and modes[PERCEPTION]["wall_s"] == 20.0
+    assert modes[GROUND_TRUTH]["targets"]["a1_over_baseline_mean_ratio"] == 0.5
+    assert modes[PERCEPTION]["targets"]["a1_over_baseline_mean_ratio"] == pytest.approx(0.333, abs=1e-3)
+    assert modes[PERCEPTION]["perception_scoring"]["algorithm1"]["looks"] == 12
+    md = render_markdown(_singulation_blocks(tmp_path))
+    assert "| ground truth | algorithm1 | 2.0 | 10.0 |" in md
+    assert "| perception (tray camera) | baseline | 6.0 | 30.0 |" in md
+    assert "ground truth 0.50×" in md and "perception (tray camera) 0.33×" in md
+    # Rerunning one mode replaces its trials and keeps the other's.
+    save_outputs(truth[:4], tmp_path, 5.0)  # type: ignore[arg-type]
+    again = read_csv(tmp_path / "trials.csv")
+    assert sum(r.mode == GROUND_TRUTH for r in again) == 4 and sum(r.mode == PERCEPTION for r in again) == 16
+
+
+def test_trials_written_before_the_modes_read_as_ground_truth(tmp_path: Path) -> None:
+    from cell.app.experiments.singulation import GROUND_TRUTH, mode_summaries, read_csv
+
+    path = tmp_path / "trials.csv"
+    path.write_text(
+        "method,size,trial,seed,actions,picks,pick_failures,lost,remaining,exhausted,stuck,policies,"
+        "rejected_plans,useless_pushes,sim_s,wall_s\nbaseline,2,0,7,1,2,0,0,0,False,,baseline:1,0,0,9.5,0.8\n"
+    )
+    (row,) = read_csv(path)
+    assert row.mode == GROUND_TRUTH and row.actions == 1 and row.looks == 0
+    old = {"mean_actions": {"baseline": {"2": 1.0}}, "trials": 1}
+    assert mode_summaries(old) == {GROUND_TRUTH: old}

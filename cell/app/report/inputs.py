@@ -142,7 +142,7 @@ def is_clearing(folder: Path) -> bool:
 
 def _is_singulation(folder: Path) -> bool:
     s = read_json(folder / "summary.json")
-    return s is not None and "mean_actions" in s
+    return s is not None and ("mean_actions" in s or "modes" in s)
 
 
 def density_json(folder: Path) -> Path | None:

@@ -71,26 +71,56 @@ def _density_blocks(path: Path) -> list[Block]:
 
 
 def _singulation_blocks(path: Path) -> list[Block]:
-    s = read_json(path / "summary.json") or {}
-    mean = s["mean_actions"]
-    methods = list(mean)
-    sizes = sorted({k for m in methods for k in mean[m]}, key=int)
-    rows = [[m, *(num(mean[m].get(k), ".1f") for k in sizes)] for m in methods]
+    """Fig. 7: mean actions per sensing mode, method and size, Algorithm 1 against the baseline
+    per mode, how perception's looks compared with the truth, and the plot (a panel per mode)."""
+    from cell.app.experiments.singulation import MODE_TITLES, PERCEPTION, PERCEPTION_COUNTS, mode_summaries
+
+    modes = mode_summaries(read_json(path / "summary.json") or {})
+    sizes = sorted({k for ms in modes.values() for m in ms["mean_actions"].values() for k in m}, key=int)
+    rows = [
+        [MODE_TITLES[mode], m, *(num(mean.get(k), ".1f") for k in sizes)]
+        for mode, ms in modes.items()
+        for m, mean in ms["mean_actions"].items()
+    ]
+    runs = "; ".join(
+        f"{MODE_TITLES[mode]}: {ms.get('trials', '?')} trials, wall {ms.get('wall_s', '?')} s"
+        for mode, ms in modes.items()
+    )
     blocks: list[Block] = [
         Heading("Singulation (Fig. 7 in simulation)"),
         Para(
-            f"From `{path}` (`cell experiment singulation`, {s.get('trials', '?')} trials, "
-            f"wall {s.get('wall_s', '?')} s)."
+            f"From `{path}` (`cell experiment singulation`; {runs}). *Ground truth* plans from the"
+            " true footprints; *perception* (`--perception`) from the tray camera's frames through the"
+            " cell's registration, segmentation and grasp check, with the ground truth only scoring:"
+            " *miscounted* looks saw another number of parts than lay on the tray, *unsingulated picks*"
+            " were of a part the ground truth found no grasp for, *missed grasps* are looks that found"
+            " none although the ground truth had one."
         ),
-        Table(["method", *(f"{k} items" for k in sizes)], rows),
+        Table(["sensing", "method", *(f"{k} items" for k in sizes)], rows),
     ]
+    ratios = []
+    for mode, ms in modes.items():
+        t = ms.get("targets") or {}
+        if t:
+            below = [k for k, ok in t["a1_below_baseline"].items() if not ok]
+            where = "below it at every size" if not below else f"not below it at {', '.join(below)} items"
+            ratios.append(f"{MODE_TITLES[mode]} {t['a1_over_baseline_mean_ratio']:.2f}× ({where})")
+    if ratios:
+        ratio_text = "; ".join(ratios)
+        blocks.append(Para(f"Algorithm 1's actions over the baseline's (target ≤ 0.7×): {ratio_text}."))
+    scoring = (modes.get(PERCEPTION) or {}).get("perception_scoring")
+    if scoring:
+        header = ["method (perception)", "looks", "miscounted", "unsingulated picks", "missed grasps"]
+        counts = [[m, *(str(c[k]) for k in PERCEPTION_COUNTS)] for m, c in scoring.items()]
+        blocks.append(Table(header, counts))
     png = path / "singulation_fig7.png"
     if png.exists():
         blocks.append(
             Figure(
                 "singulation_fig7.png",
                 shrink_png(png.read_bytes()),
-                f"Singulation actions per cluster size, from `{png}` (`cell experiment singulation`).",
+                f"Singulation actions per cluster size, one panel per sensing mode, from `{png}`"
+                " (`cell experiment singulation`).",
             )
         )
     return blocks

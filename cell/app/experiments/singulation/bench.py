@@ -1,9 +1,20 @@
-"""One sim cell that runs singulation trials: senses the tray from ground truth, picks with the real
-grasp motion and pushes with the method under test.
+"""One sim cell that runs singulation trials: senses the tray (from ground truth, or through the tray
+camera and the cell's perception), picks with the real grasp motion and pushes with the method
+under test.
 
 This module is a composition root: it builds the sim cell through `cell.runtime.factory` and drives it
 with `cell.runtime.motions`, planning with `perception.singulation`. A trial's steps are its own
 methods (lay the cluster, pick one, push once, tally the result), in the order the loop runs them.
+
+The two sensing modes (`MODES`) share the loop and differ in what the planner is given:
+`ground_truth` plans from the true footprints and picks at a random part the footprint check
+finds graspable; `perception` plans from a tray-camera frame (`perceived.TrayEyes`: the sensor
+model, registration, segmentation and grasp detection the fine stage runs) and picks with the
+detector's best feasible grasp, as the cell does. In both, the ground truth decides when the
+tray is empty and scores each pick and loss; in `perception` it also scores each look
+(`looks`, `miscounted_looks`, `false_singulations`, `missed_singulations`). Both use the
+experiment's progress check (`PushHistory()`: a lone ungraspable part is left for reflow, where
+the cell's tree gives it one push), so the modes differ in what is sensed only.
 """
 
 from __future__ import annotations
@@ -24,6 +35,7 @@ from cell.app.experiments.singulation.layout import (
     footprint_m,
     make_cluster,
 )
+from cell.app.experiments.singulation.perceived import PerceivedTray, TrayEyes, true_target
 from cell.base.errors import CellError, DeviceError, SafetyLimitError
 from cell.runtime.config_loading import load_config
 from cell.runtime.factory import Cell, build_cell
@@ -36,6 +48,7 @@ from cell.runtime.motions import (
     release_steps,
     singulation_steps,
 )
+from perception.grasps import Grasp as PerceivedGrasp
 from perception.push_geometry import GripperGeom, check_push
 from perception.singulation import MIN_WALL_MARGIN_M, PushHistory, plan
 
@@ -44,6 +57,10 @@ log = logging.getLogger(__name__)
 TICK_S = 0.02
 SETTLE_AFTER_PUSH_S = 0.3
 MAX_RUN_SIM_S = 20.0
+GROUND_TRUTH = "ground_truth"
+PERCEPTION = "perception"
+MODES = (GROUND_TRUTH, PERCEPTION)
+"""How a trial senses the tray: true footprints, or the tray camera through the cell's perception."""
 
 
 @dataclass(frozen=True)
@@ -52,16 +69,25 @@ class TrialSpec:
     size: int
     trial: int
     seed: int
+    mode: str = GROUND_TRUTH
 
 
 @dataclass
 class TrialResult:
-    """One trial's record (one CSV row)."""
+    """One trial's record (one CSV row).
+
+    `looks` … `missed_singulations` are counted in `perception` mode only (0 in `ground_truth`):
+    looks at the tray, looks whose instance count was not the true part count (parts merged or
+    split, or missed), picks of a part the ground truth did not find graspable (perception called
+    it singulated when it was not, or the grasp was on no part), and looks that found no feasible
+    grasp although the ground truth had one (a push where a pick would have done).
+    """
 
     method: str
     size: int
     trial: int
     seed: int
+    mode: str = GROUND_TRUTH
     actions: int = 0
     picks: int = 0
     pick_failures: int = 0
@@ -72,9 +98,17 @@ class TrialResult:
     policies: str = ""
     rejected_plans: int = 0
     useless_pushes: int = 0
+    looks: int = 0
+    miscounted_looks: int = 0
+    false_singulations: int = 0
+    missed_singulations: int = 0
     sim_s: float = 0.0
     wall_s: float = 0.0
     used: dict[str, int] = field(default_factory=dict, repr=False)
+
+    @property
+    def spec(self) -> TrialSpec:
+        return TrialSpec(self.method, self.size, self.trial, self.seed, self.mode)
 
 
 class SingulationBench:
@@ -92,6 +126,7 @@ class SingulationBench:
         self.gripper = GripperGeom.from_config(self.cell.config.gripper)
         self.speeds = Speeds.from_cell(self.cell, 1.0)
         self.footprints = {name: footprint_m(spec) for name, spec in self.cell.library.items()}
+        self.eyes = TrayEyes(self.cell)
         self._clean = world.save_state()
 
     # -- sensing (ground truth) --------------------------------------------------------------
@@ -166,47 +201,127 @@ class SingulationBench:
             close_pressure_kpa=gr.pressure_for_aperture(close_ap),
             speeds=self.speeds,
         )
+        return self._pick_and_place(steps, grasp.index)
+
+    def pick_perceived(self, grasp: PerceivedGrasp, target: int | None) -> bool:
+        """Pick with a detected grasp as the fine stage's FinePick does (its pose, yaw and the
+        detector's pressures) and place it; True when the lift carried the true part `target`
+        (the part index the scoring matched the grasp to; None: on no part) off the tray."""
+        steps = grasp_steps(
+            self.cell,
+            grasp.pose.x,
+            grasp.pose.y,
+            grasp.yaw_rad,
+            grasp_z_m=grasp.pose.z,
+            open_pressure_kpa=grasp.open_pressure_kpa,
+            close_pressure_kpa=grasp.close_pressure_kpa,
+            speeds=self.speeds,
+        )
+        return self._pick_and_place(steps, target)
+
+    def _pick_and_place(self, steps: list[Step], index: int | None) -> bool:
+        floor_z = self.tray.floor_center_m[2]
         err = self._run(steps, "pick")
-        body = {s.index: s for s in self.world.part_states()}.get(grasp.index)
+        body = {s.index: s for s in self.world.part_states()}.get(index) if index is not None else None
         lifted = body is not None and float(body.position_m[2]) > floor_z + 0.03
         err = err or self._run(
             release_steps(self.cell, self.cell.config.geometry.placing_tray, speeds=self.speeds), "place"
         )
         if err:
-            log.info("pick of part %d: %s", grasp.index, err)
+            log.info("pick of part %s: %s", index, err)
         self.cell.clock.advance(SETTLE_AFTER_PUSH_S)
         return lifted
+
+    def look(self) -> PerceivedTray:
+        """The tray through the cell's perception: the arm out of the camera's view, the sensing
+        latency waited (sim time), then capture, registration, segmentation, grasps."""
+        err = self._run(self.eyes.clear_view_steps(self.speeds), "clear view")
+        if err:
+            log.info("clearing the camera's view: %s", err)
+        self.cell.clock.advance(self.cell.config.sim.sensing_latency_s)
+        return self.eyes.look()
 
     # -- one trial --------------------------------------------------------------------------
 
     def run_trial(self, spec: TrialSpec, *, budget: int) -> TrialResult:
         """Lay the cluster, then pick a part when one has a feasible grasp and push otherwise,
         until the tray is empty, the budget is spent or no step can be taken (`stuck`)."""
+        if spec.mode not in MODES:
+            raise CellError(f"unknown sensing mode '{spec.mode}'; known: {', '.join(MODES)}")
         t_wall = time.perf_counter()
         self._lay_out(spec)
         t_sim0 = self.world.time_s
         planner_rng = np.random.default_rng([spec.seed, 1])
-        result = TrialResult(spec.method, spec.size, spec.trial, spec.seed)
+        result = TrialResult(spec.method, spec.size, spec.trial, spec.seed, spec.mode)
         # Algorithm 1's progress check. The other methods do not steer by it; it only counts
         # their pushes that left the layout no less clustered (`useless_pushes`).
         history = PushHistory()
+        if spec.mode == PERCEPTION:
+            self.eyes.reseed(spec.seed)
         while True:
             parts = self.sense()
             if not parts:
                 break
-            found = (feasible_grasp(parts, k, self.tray, self.gripper) for k in range(len(parts)))
-            grasps = [gr for gr in found if gr is not None]
-            if grasps:
-                if not self._pick_one(spec, grasps, result, planner_rng):
-                    break
-                continue
-            if result.actions >= budget:
-                result.exhausted = True
-                break
-            if not self._push_once(spec, parts, result, history, planner_rng):
+            if spec.mode == PERCEPTION:
+                step = self._perceived_step(spec, parts, result, history, budget, planner_rng)
+            else:
+                step = self._true_step(spec, parts, result, history, budget, planner_rng)
+            if not step:
                 break
         self._tally(result, history, t_sim0, t_wall)
         return result
+
+    def _true_step(
+        self,
+        spec: TrialSpec,
+        parts: list[TrayPart],
+        result: TrialResult,
+        history: PushHistory,
+        budget: int,
+        rng: np.random.Generator,
+    ) -> bool:
+        """One step on ground truth: pick a random graspable part, else push; False ends the trial."""
+        found = (feasible_grasp(parts, k, self.tray, self.gripper) for k in range(len(parts)))
+        grasps = [gr for gr in found if gr is not None]
+        if grasps:
+            return self._pick_one(spec, grasps, result, rng)
+        if result.actions >= budget:
+            result.exhausted = True
+            return False
+        centres = np.array([p.xy_m for p in parts])
+        radii = np.array([p.radius_m for p in parts])
+        return self._push_once(spec, centres, radii, result, history, rng)
+
+    def _perceived_step(
+        self,
+        spec: TrialSpec,
+        parts: list[TrayPart],
+        result: TrialResult,
+        history: PushHistory,
+        budget: int,
+        rng: np.random.Generator,
+    ) -> bool:
+        """One step through the cell's perception: look; pick with the best feasible grasp, else
+        push from the segmented centres. `parts` (the truth) only scores the look and the pick."""
+        seen = self.look()
+        result.looks += 1
+        result.miscounted_looks += int(seen.count != len(parts))
+        if seen.count == 0:
+            result.stuck = "perception sees an empty tray"
+            return False
+        grasp = seen.pick
+        if grasp is not None:
+            target = true_target(grasp, parts)
+            if target is None or feasible_grasp(parts, target, self.tray, self.gripper) is None:
+                result.false_singulations += 1
+            index = parts[target].index if target is not None else None
+            return self._count_pick(spec, self.pick_perceived(grasp, index), index, result)
+        truly = (feasible_grasp(parts, k, self.tray, self.gripper) for k in range(len(parts)))
+        result.missed_singulations += int(any(g is not None for g in truly))
+        if result.actions >= budget:
+            result.exhausted = True
+            return False
+        return self._push_once(spec, seen.centres_xy_m, seen.radii_m, result, history, rng)
 
     def _lay_out(self, spec: TrialSpec) -> None:
         """The clean world with the trial's cluster (from its seed) on the tray."""
@@ -221,9 +336,13 @@ class SingulationBench:
         """Pick at one of the feasible grasps, chosen at random; False (stuck) once the failed
         picks pass twice the cluster size."""
         grasp = grasps[int(rng.integers(len(grasps)))]
-        if self.pick(grasp):
+        return self._count_pick(spec, self.pick(grasp), grasp.index, result)
+
+    def _count_pick(self, spec: TrialSpec, lifted: bool, index: int | None, result: TrialResult) -> bool:
+        """Count a pick; False (stuck) once the failed picks pass twice the cluster size."""
+        if lifted:
             result.picks += 1
-            log.debug("trial %s %d/%d: picked part %d", spec.method, spec.size, spec.trial, grasp.index)
+            log.debug("trial %s %d/%d: picked part %s", spec.method, spec.size, spec.trial, index)
         else:
             result.pick_failures += 1
             if result.pick_failures > 2 * spec.size:
@@ -234,15 +353,14 @@ class SingulationBench:
     def _push_once(
         self,
         spec: TrialSpec,
-        parts: list[TrayPart],
+        centres: np.ndarray,
+        radii: np.ndarray,
         result: TrialResult,
         history: PushHistory,
         rng: np.random.Generator,
     ) -> bool:
-        """Plan a push with the method under test, check it and execute it (one action); False
-        (stuck) when no push is planned or the check rejects it."""
-        centres = np.array([p.xy_m for p in parts])
-        radii = np.array([p.radius_m for p in parts])
+        """Plan a push with the method under test on the sensed centres and radii, check it and
+        execute it (one action); False (stuck) when no push is planned or the check rejects it."""
         if spec.method != "algorithm1":
             history.observe(centres, radii, self.gripper)
         push = plan(spec.method, centres, radii, self.tray, self.gripper, rng, history=history)
@@ -267,17 +385,18 @@ class SingulationBench:
             return False
         result.actions += 1
         result.used[push.method] = result.used.get(push.method, 0) + 1
+        before = self.sense() if log.isEnabledFor(logging.DEBUG) else []
         err = self._run(singulation_steps(self.cell, push, speeds=self.speeds), push.method)
         if err:
             log.info("trial %s: push failed: %s", spec, err)
         self.cell.clock.advance(SETTLE_AFTER_PUSH_S)
         if log.isEnabledFor(logging.DEBUG):
-            self._log_moved(spec, parts, result, push.reason)
+            self._log_moved(spec, before, result, push.reason)
         return True
 
-    def _log_moved(self, spec: TrialSpec, parts: list[TrayPart], result: TrialResult, reason: str) -> None:
+    def _log_moved(self, spec: TrialSpec, before: list[TrayPart], result: TrialResult, reason: str) -> None:
         after = {p.index: p.xy_m for p in self.sense()}
-        moved_m = [float(np.linalg.norm(after[p.index] - p.xy_m)) for p in parts if p.index in after]
+        moved_m = [float(np.linalg.norm(after[p.index] - p.xy_m)) for p in before if p.index in after]
         log.debug(
             "trial %s %d/%d action %d: %s; %d part(s) moved > 2 mm, max %.1f mm",
             spec.method,

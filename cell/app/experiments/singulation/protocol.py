@@ -1,8 +1,12 @@
 """The singulation trials and how they are run: specs and seeds, the action budget, the engine.
 
-A trial's seed depends on (seed, size, trial) only, so every method sees the same layouts and a
-run's trials do not change with `--jobs`, the engine or the methods chosen. A trial that fails
+A trial's seed depends on (seed, size, trial) only, so every method and both sensing modes see
+the same layouts and a run's trials do not change with `--jobs`, the engine or the methods chosen
+(in `perception` mode the camera's noise restarts from the trial seed too). A trial that fails
 twice on its worker (`cell.app.engines`) is kept as a result whose `stuck` names the error.
+
+A run's trials are of one sensing mode; `interrupted_mode` and `check_resume` keep an interrupted
+run of one mode from being continued as the other.
 """
 
 from __future__ import annotations
@@ -14,9 +18,16 @@ from pathlib import Path
 import numpy as np
 
 from cell.app.engines import Engine, LocalEngine, Task
-from cell.app.experiments.singulation.bench import SingulationBench, TrialResult, TrialSpec
+from cell.app.experiments.singulation.bench import (
+    GROUND_TRUTH,
+    MODES,
+    PERCEPTION,
+    SingulationBench,
+    TrialResult,
+    TrialSpec,
+)
 from cell.app.workers import init_sim_worker
-from cell.base.errors import CellError
+from cell.base.errors import CellError, ConfigError
 from perception.singulation import METHODS
 
 log = logging.getLogger(__name__)
@@ -37,17 +48,55 @@ def _run_one(args: tuple[TrialSpec, int]) -> TrialResult:
     return _BENCH.run_trial(spec, budget=budget)
 
 
-def trial_specs(sizes: Sequence[int], trials: int, methods: Sequence[str], seed: int) -> list[TrialSpec]:
-    """Every (method, size, trial); the trial seed depends on (seed, size, trial) only."""
+def trial_specs(
+    sizes: Sequence[int], trials: int, methods: Sequence[str], seed: int, *, mode: str = GROUND_TRUTH
+) -> list[TrialSpec]:
+    """Every (method, size, trial) in one sensing mode; the trial seed depends on (seed, size,
+    trial) only."""
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise CellError(f"unknown method(s) {unknown}; known: {', '.join(METHODS)}")
+    if mode not in MODES:
+        raise CellError(f"unknown sensing mode '{mode}'; known: {', '.join(MODES)}")
     specs = []
     for size in sizes:
         for t in range(trials):
             trial_seed = int(np.random.SeedSequence([seed, size, t]).generate_state(1)[0])
-            specs.extend(TrialSpec(m, size, t, trial_seed) for m in methods)
+            specs.extend(TrialSpec(m, size, t, trial_seed, mode) for m in methods)
     return specs
+
+
+def mode_flag(mode: str) -> str:
+    """How the command line asks for a mode."""
+    return "with --perception" if mode == PERCEPTION else "without --perception"
+
+
+def interrupted_mode(partial: Path, recorded: Sequence[TrialResult]) -> str | None:
+    """The sensing mode of an interrupted run's recorded trials (None when none was recorded)."""
+    modes = sorted({r.mode for r in recorded})
+    if len(modes) > 1:
+        raise ConfigError(
+            f"{partial}: holds trials of several sensing modes ({', '.join(modes)}); choose another --out"
+        )
+    return modes[0] if modes else None
+
+
+def check_resume(
+    partial: Path, recorded: Sequence[TrialResult], specs: Sequence[TrialSpec], mode: str
+) -> None:
+    """Refuse to continue an interrupted run in another sensing mode or with other options."""
+    was = interrupted_mode(partial, recorded)
+    if was is not None and was != mode:
+        raise ConfigError(
+            f"{partial}: an interrupted {was} run; this is a {mode} run. Resume it {mode_flag(was)}, "
+            "as it was started, or choose another --out"
+        )
+    unknown = {r.spec for r in recorded} - set(specs)
+    if unknown:
+        raise ConfigError(
+            f"{partial}: {len(unknown)} recorded trial(s) are not trials of these options "
+            "(--sizes, --trials, --methods, --seed): resume with the options it was started with"
+        )
 
 
 def budget_for(size: int) -> int:
