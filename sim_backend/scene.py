@@ -2,8 +2,9 @@
 a fixed pool of part bodies.
 
 The gripper: two finger boxes (config.gripper thickness × width × length), each one continuous
-contact box whose bottom edge is the nail, with stiff contact parameters and priority 1 so they
-win their pairs while part–part and part–container contacts keep MuJoCo's defaults. Each finger
+contact box whose bottom edge is the nail, with stiff contact parameters and priority 2 so they
+win their pairs. Floors and walls (priority 1) give a part's contacts with them a stiff
+`sim.physics.static_contact_time_constant_s`; part–part contacts keep MuJoCo's defaults. Each finger
 has a slide along the closing axis (the carriage's local x) driven by a position actuator, and a
 passive vertical slide (0–4 mm, 400 N/m, 0.8 N preload) so the tips can ride on a tray floor.
 The TCP (carriage body origin) is the bottom centre of the fingertips at rest.
@@ -36,9 +37,10 @@ from sim_backend.mjcf_parts import _fmt, part_assets, part_body
 PARK_Z_M = -2.0
 PARK_SPACING_M = 0.06
 GROUND_Z_M = -0.005
-# Thick floors: a part pressed by the gripper sinks into a soft (default solref) contact and
-# tunnelled through a 5 mm slab in a rough grab; under a 300-part pour thin washers were pushed
-# through a 20 mm one (a box pushes a part out through its nearer face).
+# Thick floors: a part pressed by the gripper into a soft (default solref) floor tunnelled through
+# a 5 mm slab in a rough grab; under a 300-part pour thin washers were pushed through a 20 mm one
+# (a box pushes a part out through its nearer face). Floors are stiff now
+# (`static_contact_time_constant_s`); the bin's stays thick under the weight of a whole pile.
 BIN_FLOOR_M = 0.1
 TRAY_FLOOR_M = 0.01
 CARRIAGE_MASS_KG = 0.5
@@ -271,7 +273,7 @@ def build_mjcf(
 
     xml = (
         _mjcf_header(config, memory_mb=32 + n_total // 4)
-        + _mjcf_defaults()
+        + _mjcf_defaults(config.sim.physics.static_contact_time_constant_s)
         + _mjcf_assets(assets)
         + _mjcf_worldbody(config, shelf, home, home_yaw, layout.neutral_aperture_m, bodies, board_geom)
         + _mjcf_constraints_and_actuators(config.sim.gripper.finger_kp_npm)
@@ -356,15 +358,19 @@ def _mjcf_header(config: CellConfig, memory_mb: int) -> str:
 """
 
 
-def _mjcf_defaults() -> str:
-    """Default classes: static geometry and parts on MuJoCo's contact defaults, stiff
-    high-friction fingers that win their pairs, massless housing and visual-only geoms."""
-    return """  <default>
+def _mjcf_defaults(static_contact_time_constant_s: float) -> str:
+    """Default classes: parts on MuJoCo's contact defaults; static geometry (floors, walls)
+    whose contacts with a part take `static_contact_time_constant_s`
+    (`SimPhysics.static_contact_time_constant_s`: it outranks the part, so the pair takes its
+    parameters); stiff high-friction fingers that outrank both; massless housing and
+    visual-only geoms."""
+    solref = f'solref="{static_contact_time_constant_s:.6g} 1" priority="1"'
+    return f"""  <default>
     <geom condim="3" friction="0.4 0.005 0.0001"/>
-    <default class="static"><geom condim="3" friction="0.4 0.005 0.0001"/></default>
+    <default class="static"><geom condim="3" friction="0.4 0.005 0.0001" {solref}/></default>
     <default class="part"><geom condim="3" friction="0.4 0.005 0.0001"/></default>
     <default class="finger">
-      <geom condim="4" friction="1.0 0.02 0.0002" priority="1" solref="0.004 1"
+      <geom condim="4" friction="1.0 0.02 0.0002" priority="2" solref="0.004 1"
             solimp="0.99 0.999 0.0005" margin="0" material="finger_mat"/>
     </default>
     <default class="housing"><geom material="housing_mat" mass="0"/></default>

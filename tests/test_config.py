@@ -71,6 +71,15 @@ def test_out_of_range_names_limit(cfg_dir: Path) -> None:
         load_config(cfg_dir / "sim.yaml")
 
 
+def test_unstable_contact_stiffness_names_the_limit(cfg_dir: Path) -> None:
+    def stiffer(d: dict) -> None:
+        d.setdefault("sim", {}).setdefault("physics", {})["static_contact_time_constant_s"] = 0.001
+
+    _edit(cfg_dir / "sim.yaml", stiffer)
+    with pytest.raises(ConfigError, match=r"sim.physics: .*below 2 × timestep_s"):
+        load_config(cfg_dir / "sim.yaml")
+
+
 def test_unknown_backend_lists_known(cfg_dir: Path) -> None:
     _edit(cfg_dir / "sim.yaml", lambda d: d["devices"]["arm"].update(backend="kuka"))
     with pytest.raises(

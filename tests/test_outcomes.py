@@ -135,6 +135,7 @@ def test_held_parts_needs_the_fingers_and_no_support(fresh: Cell) -> None:
     gripper.open_to(spec.flat_footprint_m[1] + 0.012)
     fresh.clock.advance(1.0)
     assert held_parts(world) == set(), "released, it is no longer held"
+    assert world.count_in("tray") == 1, "released over the tray, the nut falls back onto it"
 
 
 @pytest.fixture()

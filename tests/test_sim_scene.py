@@ -193,3 +193,26 @@ def test_a_part_put_in_the_air_falls_even_if_it_was_about_to_sleep(setup) -> Non
     world.put_part(k, start, np.array([1.0, 0.0, 0.0, 0.0]))
     world.step(25)
     assert world.data.xpos[world._ids.part_bodies[k]][2] < start[2] - 0.002
+
+
+def test_parts_dropped_on_the_tray_stay_on_it(setup) -> None:
+    """The trays' floors are solid: every part type dropped flat from 3–10 cm onto the tray
+    (the heights parts slip from a rough grab or a fine pick) comes to rest on it. In MuJoCo's
+    default soft contact a third of these drops sank ~6 mm and went on through the 10 mm floor
+    (`SimPhysics.static_contact_time_constant_s`)."""
+    config, library = setup
+    world = SimWorld.build(
+        config, library, seed=0, bin_part="m5_nut", bin_count=0, tray_pool=dict.fromkeys(library, 1)
+    )
+    floor_z = config.geometry.manipulation_tray.floor_center_m[2]
+    lost = []
+    for name in sorted(library):
+        for drop_m in (0.03, 0.06, 0.1):
+            world.place_on_tray([(name, 0.45, -0.03, 0.7)])
+            (rest,) = [s for s in world.part_states() if s.container == "tray"]
+            world.put_part(rest.index, rest.position_m + [0.0, 0.0, drop_m], rest.quat_wxyz)
+            world.step_for(0.8)
+            (after,) = [s for s in world.part_states() if s.index == rest.index]
+            if after.container != "tray" or after.position_m[2] < floor_z:
+                lost.append(f"{name} from {drop_m * 100:.0f} cm: {after.container}")
+    assert not lost, lost

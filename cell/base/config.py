@@ -183,6 +183,26 @@ class SimPhysics(_Model):
         le=10.0,
         description="time constant of a part's spin damping on the trays (SimWorld._update_part_damping)",
     )
+    static_contact_time_constant_s: float = Field(
+        default=0.004,
+        gt=0.0,
+        le=0.1,
+        description="stiffness of a part's contacts with the cell's static geometry (floors, walls;"
+        " MuJoCo solref time constant, critically damped): 2 × timestep_s is the stiffest stable"
+        " value. MuJoCo's default, 0.02 s, is a soft floor into which a nut dropped 3–10 cm sinks"
+        " ~6 mm, and a third of such drops went through the 10 mm tray floor. Contacts between"
+        " parts keep MuJoCo's default",
+    )
+
+    @model_validator(mode="after")
+    def _contact_stable(self) -> SimPhysics:
+        if self.static_contact_time_constant_s < 2 * self.timestep_s:
+            raise ValueError(
+                f"static_contact_time_constant_s {self.static_contact_time_constant_s} s is below"
+                f" 2 × timestep_s ({2 * self.timestep_s} s): the contacts would be unstable; raise it"
+                " or lower timestep_s"
+            )
+        return self
 
 
 class SimGripperTruth(_Model):
