@@ -25,12 +25,20 @@ def eval_grasps(
     json_out: bool = typer.Option(False, "--json", help="print the summary as JSON on stdout"),
     config: Annotated[Path, typer.Option(help="a cell config with every device on sim")] = _SIM_CONFIG,
     camera_profile: CameraProfileOpt = None,
+    random_parts: bool = typer.Option(
+        False,
+        "--random-parts",
+        help="lay the scenes out from random catalogue parts (one of each family, a new set every"
+        " 25 scenes, added to the library) instead of the library's parts",
+    ),
 ) -> None:
     """Render tray scenes, segment, detect grasps, execute the best one in sim, score against truth."""
     from cell.app.experiments.grasp_eval import run_grasp_eval
 
     if json_out:
-        summary = run_grasp_eval(config, scenes=scenes, seed=seed, camera_profile=camera_profile)
+        summary = run_grasp_eval(
+            config, scenes=scenes, seed=seed, camera_profile=camera_profile, random_parts=random_parts
+        )
         typer.echo(json.dumps(summary, indent=2))
         return
     progress = Progress(
@@ -49,7 +57,18 @@ def eval_grasps(
             )
 
         summary = run_grasp_eval(
-            config, scenes=scenes, seed=seed, on_scene=on_scene, camera_profile=camera_profile
+            config,
+            scenes=scenes,
+            seed=seed,
+            on_scene=on_scene,
+            camera_profile=camera_profile,
+            random_parts=random_parts,
+        )
+    if (drawn := summary["random_parts"]) is not None:
+        parts = [p["part"] for s in drawn["sets"] for p in s["parts"]]
+        console.print(
+            f"{'random parts':>26}: {len(parts)} in {len(drawn['sets'])} sets ({parts[0]} … {parts[-1]}),"
+            f" {sum(drawn['refused_draws'].values())} draws refused"
         )
     for key in (
         "instance_count_accuracy",

@@ -7,7 +7,8 @@ interface, looks at them through the HAL camera, runs `perception.segmentation.s
 in the gripper.
 
 Scenes cycle through four kinds (scene i has kind i mod 4), each with 1–20 parts of random
-library types:
+library types (with `random_parts`, of random catalogue parts added to the library:
+`cell.app.synth.catalogue_parts`, a new set every `RANDOM_SCENES_PER_SET` scenes):
 
 - `isolated`: parts scattered with at least `ISOLATION_M` between footprints;
 - `touching`: clusters of 2–4 parts laid flank to flank (gap 0–1 mm);
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import logging
 import math
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,8 +43,9 @@ from typing import Any
 import cv2
 import numpy as np
 
+from cell.base.config import LoadedConfig
 from cell.base.errors import CellError
-from cell.base.parts import PartSpec
+from cell.base.parts import PartSpec, load_library
 from cell.runtime.config_loading import load_config, with_sim_overrides
 from cell.runtime.factory import Cell, build_cell
 from cell.runtime.motions import MotionRunner, RunState, Speeds, grasp_steps
@@ -334,6 +337,19 @@ def _execute(cell: Cell, grasp: Grasp, speeds: Speeds, tick_s: float) -> None:
     cell.clock.advance(_AFTER_LIFT_S)
 
 
+RANDOM_SCENES_PER_SET = 25
+"""With random parts: a new set of catalogue parts, one of each family, every 25 scenes."""
+
+
+@dataclass
+class _SceneSet:
+    """Scenes `indices`, laid out from `names` (None: every library part) on the cell of `loaded`."""
+
+    loaded: LoadedConfig
+    indices: range
+    names: tuple[str, ...] | None = None
+
+
 def run_grasp_eval(
     config_path: Path,
     *,
@@ -342,20 +358,86 @@ def run_grasp_eval(
     on_scene: Callable[[int, dict[str, Any]], None] | None = None,
     camera_profile: str | None = None,
     sim_overrides: dict[str, Any] | None = None,
+    random_parts: bool = False,
 ) -> dict[str, Any]:
     """Render, detect, execute and score `scenes` tray scenes; returns the summary (JSON-able).
 
     `sim_overrides` replaces fields of the config's `sim:` section (`with_sim_overrides`, e.g.
     `calibration_error` or `camera_noise_scale` for a sensing sweep); `camera_profile` replaces
     `sim.camera_profile` (and wins over one in `sim_overrides`). The summary records both, and how
-    far each simulated camera's true pose is from its configured extrinsics (`camera_pose_error`)."""
+    far each simulated camera's true pose is from its configured extrinsics (`camera_pose_error`).
+
+    `random_parts`: the scenes are laid out from random catalogue parts instead of the library's
+    (`cell.app.synth.catalogue_parts`, drawn from `seed`): every `RANDOM_SCENES_PER_SET` scenes
+    a new set of one part per family, added to the library as a user adds a part, so the cell
+    knows the library's parts too; the summary lists the parts (`random_parts`)."""
     wall0 = time.perf_counter()
     overrides = dict(sim_overrides or {})
     if camera_profile is not None:
         overrides["camera_profile"] = camera_profile
     loaded = with_sim_overrides(load_config(config_path), **overrides)
-    cfg = loaded.config
-    cell = build_cell(loaded, seed=seed, bin_count=0)
+    rng = np.random.default_rng(seed)
+    tally = _Tally()
+    drawn: dict[str, Any] | None = None
+    with tempfile.TemporaryDirectory(prefix="cell-random-parts-") as tmp:
+        if random_parts:
+            sets, drawn = _random_part_sets(config_path, loaded, scenes, seed, Path(tmp), overrides)
+        else:
+            sets = [_SceneSet(loaded, range(scenes))]
+        for scene_set in sets:
+            pose_error = _run_scene_set(scene_set, config_path, seed, rng, tally, on_scene)
+    summary = _summary(tally, scenes, seed, config_path, time.perf_counter() - wall0)
+    summary["sim_overrides"] = overrides
+    summary["camera_pose_error"] = pose_error
+    summary["random_parts"] = drawn
+    return summary
+
+
+def _random_part_sets(
+    config_path: Path, loaded: LoadedConfig, scenes: int, seed: int, tmp: Path, overrides: dict[str, Any]
+) -> tuple[list[_SceneSet], dict[str, Any]]:
+    """The scene sets of a random-parts evaluation, each with its catalogue parts written into a
+    library of its own under `tmp` (the config's parts and the drawn ones), and what was drawn."""
+    from cell.app.synth.catalogue_parts import (
+        FAMILIES,
+        config_with_library,
+        draw_catalogue_parts,
+        part_limits_check,
+        write_library,
+    )
+
+    base = loaded.resolve(loaded.config.parts_dir)
+    library = load_library(base)
+    check = part_limits_check(loaded.config)
+    sets, records, refusals = [], [], {}
+    for k, first in enumerate(range(0, scenes, RANDOM_SCENES_PER_SET)):
+        draw = draw_catalogue_parts(
+            len(FAMILIES), seed, library=library, check=check, start=k * len(FAMILIES)
+        )
+        folder = write_library(tmp / f"set_{k}", [p.spec for p in draw.parts], base=base)
+        config = config_with_library(config_path, tmp / f"set_{k}.yaml", folder)
+        indices = range(first, min(first + RANDOM_SCENES_PER_SET, scenes))
+        names = tuple(p.spec.name for p in draw.parts)
+        sets.append(_SceneSet(with_sim_overrides(load_config(config), **overrides), indices, names))
+        records.append(
+            {"scenes": [indices.start, indices.stop - 1], "parts": [p.to_json() for p in draw.parts]}
+        )
+        for reason, n in draw.refusal_counts().items():
+            refusals[reason] = refusals.get(reason, 0) + n
+    return sets, {"sets": records, "refused_draws": refusals}
+
+
+def _run_scene_set(
+    scene_set: _SceneSet,
+    config_path: Path,
+    seed: int,
+    rng: np.random.Generator,
+    tally: _Tally,
+    on_scene: Callable[[int, dict[str, Any]], None] | None,
+) -> dict[str, dict[str, float]]:
+    """Lay out, score and tally the set's scenes on a cell of its own; the cameras' pose errors."""
+    cfg = scene_set.loaded.config
+    cell = build_cell(scene_set.loaded, seed=seed, bin_count=0)
     if cell.sim is None:
         raise CellError(f"{config_path}: `cell eval grasps` needs the sim backend for every device")
     world = cell.sim.world
@@ -370,12 +452,12 @@ def run_grasp_eval(
         m_per_px = view.metres_per_pixel()
         library = cell.library
         classifier = PartClassifier(library)
-        maker = SceneMaker(library, cfg.geometry.manipulation_tray, world.pool)
+        names = scene_set.names
+        pool = world.pool if names is None else {k: v for k, v in world.pool.items() if k in names}
+        maker = SceneMaker(library, cfg.geometry.manipulation_tray, pool)
         speeds = Speeds.from_cell(cell, 1.0)
         base = world.save_state()
-        rng = np.random.default_rng(seed)
-        tally = _Tally()
-        for i in range(scenes):
+        for i in scene_set.indices:
             kind = KINDS[i % len(KINDS)]
             n_parts = int(rng.integers(1, 21))
             layout = maker.make(rng, kind, n_parts)
@@ -400,10 +482,7 @@ def run_grasp_eval(
         world.restore_state(base)
     finally:
         cell.close()
-    summary = _summary(tally, scenes, seed, config_path, time.perf_counter() - wall0)
-    summary["sim_overrides"] = overrides
-    summary["camera_pose_error"] = pose_error
-    return summary
+    return pose_error
 
 
 def camera_pose_error(cell: Cell) -> dict[str, dict[str, float]]:
