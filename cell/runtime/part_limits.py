@@ -47,6 +47,9 @@ MIN_SEED_WIDTH_PX = 3.0
 a footprint narrower than twice that never becomes an instance."""
 MIN_INSTANCE_AREA_PX = 8
 """`perception.segmentation.segment` drops pieces smaller than this (its floor on `min_area_px`)."""
+ROUNDING_M = 1e-6
+"""A size this close to a limit meets it: a part drawn exactly at a limit is not refused for
+floating-point rounding ("0.00 mm short")."""
 
 
 @dataclass(frozen=True)
@@ -161,14 +164,14 @@ def _mass_problem(spec: PartSpec, lim: PartLimits, config: CellConfig, config_fi
 def _sight_problems(pose: RestingPose, lim: PartLimits, config_file: str) -> list[str]:
     camera = f"the tray camera's {lim.tray_m_per_px * 1e3:.2f} mm per pixel at the tray floor ({config_file})"
     problems = []
-    if pose.height_m < lim.min_height_m:
+    if pose.height_m < lim.min_height_m - ROUNDING_M:
         problems.append(
             f"lying {pose.height_m * 1e3:.2f} mm high (its most probable pose) it is"
             f" {(lim.min_height_m - pose.height_m) * 1e3:.2f} mm short of the {lim.min_height_m * 1e3:.2f} mm"
             " the tray camera's depth needs to tell it from the floor"
             f" ({VISIBLE_HEIGHT_FACTOR:g} × segmentation's foreground height)"
         )
-    if pose.grasp_width_m < lim.min_width_m:
+    if pose.grasp_width_m < lim.min_width_m - ROUNDING_M:
         problems.append(
             f"its footprint's narrow side {_mm(pose.grasp_width_m)} is"
             f" {_mm(lim.min_width_m - pose.grasp_width_m)} under {_mm(lim.min_width_m)}"
