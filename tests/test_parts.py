@@ -134,7 +134,7 @@ def test_library_parts_fit_the_cell(library: dict[str, PartSpec], config) -> Non
 def test_the_friction_is_the_sims_finger_friction() -> None:
     from sim_backend.scene import _mjcf_defaults
 
-    finger = re.search(r'<default class="finger">\s*<geom [^>]*friction="([\d.]+)', _mjcf_defaults())
+    finger = re.search(r'<default class="finger">\s*<geom [^>]*friction="([\d.]+)', _mjcf_defaults(0.004))
     assert finger is not None and float(finger.group(1)) == FINGER_FRICTION
 
 
