@@ -19,6 +19,7 @@ from cell.base.errors import CellError, DeviceTimeoutError
 from cell.base.geometry import pose_from_xyz_yaw
 from cell.base.hal import PathPoint, Pose
 from cell.runtime.factory import Cell
+from perception.grasps import Grasp
 from perception.push_geometry import PushPlan
 from perception.rough import RoughGrasp
 from perception.rough_lone import WallDrag
@@ -268,6 +269,31 @@ def grasp_steps(
             ]
         ),
     ]
+
+
+def detected_grasp_steps(
+    cell: Cell,
+    grasp: Grasp,
+    *,
+    speeds: Speeds,
+    grasp_z_m: float | None = None,
+    label: str = "grasp",
+    approach_height_m: float | None = None,
+) -> list[Step]:
+    """`grasp_steps` for a grasp of the fine stage's detector: its pose, yaw and pressures
+    (`grasp_z_m`: another fingertip height than the detector's)."""
+    return grasp_steps(
+        cell,
+        grasp.pose.x,
+        grasp.pose.y,
+        grasp.yaw_rad,
+        grasp_z_m=grasp.pose.z if grasp_z_m is None else grasp_z_m,
+        open_pressure_kpa=grasp.open_pressure_kpa,
+        close_pressure_kpa=grasp.close_pressure_kpa,
+        speeds=speeds,
+        label=label,
+        approach_height_m=approach_height_m,
+    )
 
 
 def rough_grab_steps(

@@ -14,7 +14,7 @@ from typing import Any
 from py_trees.common import Status
 
 from cell.runtime.background import BackgroundCall
-from cell.runtime.motions import Step, grasp_steps, release_steps
+from cell.runtime.motions import Step, detected_grasp_steps, release_steps
 from trees import keys
 from trees.behaviours.base import (
     FAIL_WRITES,
@@ -189,15 +189,11 @@ class FinePick(MotionBehaviour):
             floor_z = self.ctx.views["bin"].floor_z_m
             grasp_z = max(grasp_z, floor_z + inst.height_m - 0.75 * self.ctx.part.rest_height_m)
             approach = self.ctx.cell.config.motion.approach_height_m + self.ctx.part.size_m * 3
-        return grasp_steps(
+        return detected_grasp_steps(
             self.ctx.cell,
-            grasp.pose.x,
-            grasp.pose.y,
-            grasp.yaw_rad,
-            grasp_z_m=grasp_z,
-            open_pressure_kpa=grasp.open_pressure_kpa,
-            close_pressure_kpa=grasp.close_pressure_kpa,
+            grasp,
             speeds=self.ctx.speeds,
+            grasp_z_m=grasp_z,
             label="fine",
             approach_height_m=approach,
         )

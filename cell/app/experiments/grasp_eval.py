@@ -48,7 +48,7 @@ from cell.base.errors import CellError
 from cell.base.parts import PartSpec, load_library
 from cell.runtime.config_loading import load_config, with_sim_overrides
 from cell.runtime.factory import Cell, build_cell
-from cell.runtime.motions import MotionRunner, RunState, Speeds, grasp_steps
+from cell.runtime.motions import MotionRunner, RunState, Speeds, detected_grasp_steps
 from perception.container_registration import registered
 from perception.grasps import Grasp, best_feasible, detect_grasps
 from perception.part_types import PartClassifier
@@ -315,17 +315,7 @@ def _match(seg: Segmentation, gt: np.ndarray, tray_ids: list[int]) -> dict[int, 
 
 
 def _execute(cell: Cell, grasp: Grasp, speeds: Speeds, tick_s: float) -> None:
-    steps = grasp_steps(
-        cell,
-        grasp.pose.x,
-        grasp.pose.y,
-        grasp.yaw_rad,
-        grasp_z_m=grasp.pose.z,
-        open_pressure_kpa=grasp.open_pressure_kpa,
-        close_pressure_kpa=grasp.close_pressure_kpa,
-        speeds=speeds,
-        label="eval",
-    )
+    steps = detected_grasp_steps(cell, grasp, speeds=speeds, label="eval")
     runner = MotionRunner(cell, steps, name="eval grasp")
     runner.start()
     t0 = cell.clock.now_s()

@@ -44,6 +44,7 @@ from cell.runtime.motions import (
     RunState,
     Speeds,
     Step,
+    detected_grasp_steps,
     grasp_steps,
     release_steps,
     singulation_steps,
@@ -207,16 +208,7 @@ class SingulationBench:
         """Pick with a detected grasp as the fine stage's FinePick does (its pose, yaw and the
         detector's pressures) and place it; True when the lift carried the true part `target`
         (the part index the scoring matched the grasp to; None: on no part) off the tray."""
-        steps = grasp_steps(
-            self.cell,
-            grasp.pose.x,
-            grasp.pose.y,
-            grasp.yaw_rad,
-            grasp_z_m=grasp.pose.z,
-            open_pressure_kpa=grasp.open_pressure_kpa,
-            close_pressure_kpa=grasp.close_pressure_kpa,
-            speeds=self.speeds,
-        )
+        steps = detected_grasp_steps(self.cell, grasp, speeds=self.speeds)
         return self._pick_and_place(steps, target)
 
     def _pick_and_place(self, steps: list[Step], index: int | None) -> bool:
