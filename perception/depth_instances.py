@@ -70,8 +70,10 @@ def height_map_m(depth_m: np.ndarray, view: ContainerView, color: np.ndarray | N
     out = np.zeros(depth_m.shape, np.float32)
     crop_color = None if color is None else color[y0:y1, x0:x1]
     d = clean_depth_m(depth_m[y0:y1, x0:x1], crop_color)
-    z = d * cache.slope[y0:y1, x0:x1] + np.float32(view.t_base_cam[2, 3] - view.floor_z_m)
-    out[y0:y1, x0:x1] = np.where(d > 0, z, 0.0)
+    # `d · slope + origin` (float32) written straight into the box, 0 where the depth is invalid.
+    z = np.multiply(d, cache.slope[y0:y1, x0:x1], out=out[y0:y1, x0:x1])
+    np.add(z, np.float32(view.t_base_cam[2, 3] - view.floor_z_m), out=z)
+    z[~(d > 0)] = 0.0
     return out
 
 
@@ -102,7 +104,8 @@ def clean_depth_m(depth_m: np.ndarray, color: np.ndarray | None = None) -> np.nd
             fill = np.where(from_left > 0, from_left, from_right)
         else:
             fill = np.where(_floor_coloured(color, d, valid, holes), far, near)
-        d = d.copy()
+        if np.may_share_memory(d, depth_m):  # the caller's frame: fill a copy
+            d = d.copy()
         d[holes] = fill
     return cv2.medianBlur(d, 3)
 
@@ -178,12 +181,12 @@ def _fill_small_holes(fg: np.ndarray, max_hole_px: int) -> np.ndarray:
     border = np.zeros(n, bool)
     border[lab[0]] = border[lab[-1]] = border[lab[:, 0]] = border[lab[:, -1]] = True
     if n > 1 and border[1]:
-        rest = lab[lab > 1]
-        area = np.bincount(rest, minlength=n)
+        beyond_1 = lab > 1
+        area = np.bincount(lab[beyond_1], minlength=n)
         inner = (area <= max_hole_px) & ~border
         inner[:2] = False
         if inner[2:].all():
-            return fg | (lab > 1)
+            return fg | beyond_1
     else:
         area = np.bincount(lab.ravel(), minlength=n)
         inner = (area <= max_hole_px) & ~border
@@ -206,10 +209,14 @@ def _steps_and_valleys(h: np.ndarray, fg: np.ndarray, step_m: float, valley_m: f
     """Foreground pixels next to a foreground pixel more than `step_m` higher or lower (a height
     step), or more than `valley_m` below the 5×5 closing of the heights (the bottom of a groove
     narrower than ~2 mm)."""
-    masked = np.where(fg, h, np.float32(0.0)).astype(np.float32, copy=False)
+    h = np.ascontiguousarray(h, dtype=np.float32)
+    fg_u8 = fg.view(np.uint8)
+    # `np.where(fg, h, 0)` and `np.where(fg, h, 1)`, bit for bit: OpenCV's masked copy zeroes the
+    # pixels off the mask of the array it allocates, and keeps those of a given one.
+    masked = cv2.copyTo(h, fg_u8)
     kernel = np.ones((3, 3), np.uint8)
     hi = cv2.dilate(masked, kernel)
-    lo = cv2.erode(np.where(fg, h, np.float32(1.0)).astype(np.float32, copy=False), kernel)
+    lo = cv2.erode(cv2.copyTo(h, fg_u8, np.ones(h.shape, np.float32)), kernel)
     ellipse = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
     closed = cv2.morphologyEx(masked, cv2.MORPH_CLOSE, ellipse)
     # In place (float32 throughout, as the expressions `hi - h > step_m` etc. compute).
@@ -234,6 +241,48 @@ class _UnionFind:
         self.parent[self.find(a)] = self.find(b)
 
 
+def _same_blob_pairs(blob_of: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair (a, b), a < b, of indices with the same `blob_of`: blob by blob in the order
+    their first index comes, each blob's pairs in lexicographic order."""
+    _, first_at, blob_rank = np.unique(blob_of, return_index=True, return_inverse=True)
+    appearance = np.empty(first_at.size, np.intp)
+    appearance[np.argsort(first_at)] = np.arange(first_at.size)
+    key = appearance[blob_rank]
+    # Indices grouped by blob, blobs in order of their first index, indices ascending within.
+    order = np.argsort(key, kind="stable")
+    grouped = key[order]
+    # Each grouped position pairs with the later positions of its group.
+    partners = np.searchsorted(grouped, grouped, side="right") - np.arange(order.size) - 1
+    total = int(partners.sum())
+    if total == 0:
+        empty = np.zeros(0, np.intp)
+        return empty, empty
+    a_pos = np.repeat(np.arange(order.size), partners)
+    b_pos = np.arange(total) - np.repeat(np.cumsum(partners) - partners, partners) + a_pos + 1
+    return order[a_pos], order[b_pos]
+
+
+def _part_numbers(n: int, rep_id: np.ndarray, merged: list[tuple[int, int]]) -> np.ndarray:
+    """int32 map from peak label (0…n−1) to part number: the `merged` pairs of labels joined,
+    the parts numbered 1, 2, … in the order of their first label in `rep_id`."""
+    remap = np.zeros(n, np.int32)
+    if not merged:
+        remap[rep_id] = np.arange(1, rep_id.size + 1)
+        return remap
+    uf = _UnionFind(n)
+    for a, b in merged:
+        uf.union(a, b)
+    root = np.array(uf.parent)
+    while not np.array_equal(up := root[root], root):  # every label's root, all at once
+        root = up
+    roots = root[rep_id]
+    _, first_at, part_rank = np.unique(roots, return_index=True, return_inverse=True)
+    number = np.empty(first_at.size, np.int32)
+    number[np.argsort(first_at)] = np.arange(1, first_at.size + 1)
+    remap[rep_id] = number[part_rank]
+    return remap
+
+
 def _seed_markers(
     dist: np.ndarray,
     blobs: np.ndarray,
@@ -246,7 +295,8 @@ def _seed_markers(
     of its nonzero pixels (in `np.nonzero` order)."""
     k = max(3, 2 * int(round(min_peak_px)) + 1)
     local_max = cv2.dilate(dist, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-    peaks = (dist >= local_max - 0.5) & (dist >= min_peak_px)
+    peaks = dist >= np.subtract(local_max, np.float32(0.5), out=local_max)
+    peaks &= dist >= min_peak_px
     n, peak_lab = cv2.connectedComponents(
         cv2.dilate(peaks.view(np.uint8), np.ones((3, 3), np.uint8)), connectivity=8
     )
@@ -260,74 +310,88 @@ def _seed_markers(
     ids = peak_lab[ys, xs]
     vals = dist[ys, xs]
     order = np.lexsort((-vals, ids))
-    first = np.r_[True, ids[order][1:] != ids[order][:-1]]
+    ordered_ids = ids[order]
+    first = np.empty(order.size, bool)
+    first[0] = True
+    np.not_equal(ordered_ids[1:], ordered_ids[:-1], out=first[1:])
     sel = order[first]
     rep_id, rep_v = ids[sel], vals[sel]
     rep_xy = np.stack([xs[sel], ys[sel]], axis=1).astype(float)
-    rep_blob = blobs[ys[sel], xs[sel]]
-    uf = _UnionFind(n)
-    by_blob: dict[int, list[int]] = {}
-    for r, blob in enumerate(rep_blob.tolist()):
-        by_blob.setdefault(blob, []).append(r)
-    pairs = [(a, b) for reps in by_blob.values() for i, a in enumerate(reps) for b in reps[i + 1 :]]
-    if pairs:
+    pa, pb = _same_blob_pairs(blobs[ys[sel], xs[sel]])
+    merged: list[tuple[int, int]] = []
+    if pa.size:
         # All pairs at once: the distance sampled at ceil(gap) + 1 points along each joining
         # line (`np.linspace(0, 1, steps)`'s values: i · 1/(steps − 1), the last exactly 1).
-        pa, pb = np.array(pairs).T
         a_xy, b_xy = rep_xy[pa], rep_xy[pb]
         gap = np.hypot(a_xy[:, 0] - b_xy[:, 0], a_xy[:, 1] - b_xy[:, 1])
         near = np.nonzero(gap <= max_pair_px)[0]
         if near.size:
             steps = np.maximum(2, np.ceil(gap[near]).astype(int) + 1)
-            starts = np.r_[0, np.cumsum(steps)[:-1]]
+            ends = np.cumsum(steps)
+            starts = ends - steps
             group = np.repeat(np.arange(near.size), steps)
             i = np.arange(group.size) - starts[group]
             t = i * (1.0 / (steps - 1))[group]
-            t[starts + steps - 1] = 1.0
+            t[ends - 1] = 1.0
             pts = a_xy[near][group] * (1 - t[:, None]) + b_xy[near][group] * t[:, None]
             along = dist[np.round(pts[:, 1]).astype(int), np.round(pts[:, 0]).astype(int)]
             lowest = np.minimum.reduceat(along, starts)
             lower = np.minimum(rep_v[pa[near]], rep_v[pb[near]])
-            for q in np.nonzero(lowest >= saddle_fraction * lower)[0].tolist():
-                uf.union(int(rep_id[pa[near[q]]]), int(rep_id[pb[near[q]]]))
-    remap = np.zeros(n, np.int32)
-    roots: dict[int, int] = {}
-    for i in rep_id:
-        r = uf.find(int(i))
-        remap[i] = roots.setdefault(r, len(roots) + 1)
+            one = near[lowest >= saddle_fraction * lower]
+            merged = list(zip(rep_id[pa[one]].tolist(), rep_id[pb[one]].tolist(), strict=True))
+    remap = _part_numbers(n, rep_id, merged)
     out[ys, xs] = remap[ids]  # every id has a root: nonzero exactly at the peaks
     return out, ys, xs
 
 
-def _flood(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray) -> np.ndarray:
+def _flood(markers: np.ndarray, dist: np.ndarray, fg: np.ndarray, sparse_below_px: int = 250) -> np.ndarray:
     """Marker-controlled watershed on the inverted distance, by flooding levels of 1 px.
 
     Seeds grow into the foreground from the highest distance level down; where two seeds meet
     at a neck the boundary follows the neck. (OpenCV's `watershed` ranks pixels by colour
     difference, not by the relief, so it does not cut at the saddle of a distance map.)
+
+    Once at most `sparse_below_px` pixels of a level are left to reach, its passes visit those
+    pixels only (reading their four neighbours in the flat label image) instead of dilating
+    the whole image: the same labels, for a fraction of the work of the long last passes.
     """
+    hgt, wid = markers.shape
+    row = wid + 2  # one background pixel all round: every pixel has its four neighbours
     # labels as OpenCV dilates them exactly: uint16 where they fit (the faster), else float32
-    lab = markers.astype(np.uint16 if int(markers.max(initial=0)) < 2**16 else np.float32)
+    lab = np.zeros((hgt + 2, row), np.uint16 if int(markers.max(initial=0)) < 2**16 else np.float32)
+    lab[1:-1, 1:-1] = markers
+    flat = lab.ravel()
     grown = np.empty_like(lab)
     cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    neighbours = np.array([-1, 1, -row, row])
     top = int(math.ceil(float(dist.max())))
-    dist_fg = np.where(fg, dist, np.float32(-1.0))
+    dist_fg = np.full(lab.shape, -1.0, np.float32)
+    np.copyto(dist_fg[1:-1, 1:-1], dist, where=fg)
     for level in range(top, -1, -1):
         allowed = (dist_fg >= level) & (lab == 0)
         left = np.count_nonzero(allowed)
+        at = None  # flat indices of the pixels left to reach, once few
         for _ in range(256):
             if not left:
                 break
             # Allowed pixels take their largest 4-neighbour label; those with none stay 0, so
             # copying over all allowed pixels is the same as over the newly reached ones.
-            cv2.dilate(lab, cross, dst=grown)
-            np.copyto(lab, grown, where=allowed)
-            allowed &= lab == 0
-            now = np.count_nonzero(allowed)
+            if at is None and left > sparse_below_px:
+                cv2.dilate(lab, cross, dst=grown)
+                np.copyto(lab, grown, where=allowed)
+                allowed &= lab == 0
+                now = np.count_nonzero(allowed)
+            else:
+                if at is None:
+                    at = np.flatnonzero(allowed)
+                reached = flat[at[:, None] + neighbours].max(axis=1)
+                flat[at] = reached
+                at = at[reached == 0]
+                now = at.size
             if now == left:
                 break
             left = now
-    return lab.astype(np.int32)
+    return lab[1:-1, 1:-1].astype(np.int32)
 
 
 def _assign(
@@ -337,12 +401,13 @@ def _assign(
     blobs: np.ndarray,
     boxes: list[tuple[slice, slice] | None] | None = None,
     seeded_at: tuple[np.ndarray, np.ndarray] | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, dict[int, list[int]]]:
     """Label every foreground pixel with a seed: a blob with one seed is that part, a blob with
     several is flooded (in its own bounding box). `blobs` are the 8-connected components of
     `fg` (0 exactly off the foreground); `seeded_at`, when known, `np.nonzero(markers)`.
-    Returns the labels and the blobs holding several seeds (ascending): the flood keeps every
-    seed, so exactly the blobs of several labels."""
+    Returns the labels, the blobs holding several seeds (ascending) and the seeds of each of
+    those (ascending): the flood keeps every seed, so exactly the blobs of several labels and
+    their labels."""
     n_blobs = int(blobs.max()) + 1
     sy, sx = set_pixels(markers > 0) if seeded_at is None else seeded_at  # seeds are sparse
     seed_ids = markers[sy, sx]
@@ -353,13 +418,16 @@ def _assign(
     blob_to_seed = np.zeros(n_blobs, np.int32)
     single = seeds_per_blob[pairs[:, 0]] == 1
     blob_to_seed[pairs[single, 0]] = pairs[single, 1]
-    lab = blob_to_seed[blobs]  # blob 0 (off the foreground) maps to 0
+    lab = np.take(blob_to_seed, blobs)  # blob 0 (off the foreground) maps to 0
     multi = np.nonzero(seeds_per_blob > 1)[0]
+    seeds_of: dict[int, list[int]] = {}
+    for blob, seed in pairs[~single].tolist():
+        seeds_of.setdefault(blob, []).append(seed)
     if multi.size:
         if boxes is None:
             boxes = ndimage.find_objects(blobs)
         _flood_blobs(lab, markers, dist, fg, blobs, [(int(b), boxes[b - 1]) for b in multi])
-    return lab, multi
+    return lab, multi, seeds_of
 
 
 def _flood_blobs(
@@ -424,6 +492,7 @@ class DepthInstances:
         blob_boxes: `ndimage.find_objects(blobs)`.
         lab: the watershed labels, one per seed (0 = background).
         multi_seed_blobs: the blobs that hold more than one seed.
+        multi_blob_seeds: by blob of `multi_seed_blobs`, its seeds' labels (ascending).
     """
 
     h: np.ndarray
@@ -431,6 +500,7 @@ class DepthInstances:
     blob_boxes: list[tuple[slice, slice] | None]
     lab: np.ndarray
     multi_seed_blobs: np.ndarray
+    multi_blob_seeds: dict[int, list[int]]
 
 
 def depth_instances(
@@ -452,18 +522,16 @@ def depth_instances(
     x0, y0, x1, y1 = bbox
     # Largest bore to fill: 9 mm across (an M8 nut's is 8 mm; gaps between parts are rarely enclosed).
     max_hole_px = int(math.pi / 4 * (0.009 / mpp) ** 2)
-    h = full_h[y0:y1, x0:x1]
     region = inner[y0:y1, x0:x1]
-    # The median suppresses speckle for the foreground test; a groove between two rolled pins
-    # can be one pixel wide, which the median would erase, so cuts read the raw heights.
-    h_raw = h
-    h = cv2.medianBlur(h, 3)
+    # The median suppresses speckle. The box of `full_h` holds it from here on, and the steps and
+    # grooves below are cut on it as well.
+    h = cv2.medianBlur(full_h[y0:y1, x0:x1], 3)
     full_h[y0:y1, x0:x1] = h
     fg_raw = (h > min_height_m) & region
     fg = _fill_small_holes(fg_raw, max_hole_px) & region
     # Steps and grooves only cut inside a blob: at its rim they would just notch the core.
     interior = cv2.erode(fg.view(np.uint8), np.ones((5, 5), np.uint8)).view(bool)
-    cuts = _steps_and_valleys(h_raw, fg_raw, step_m, valley_m) & interior
+    cuts = _steps_and_valleys(h, fg_raw, step_m, valley_m) & interior
     # A diagonal cut is only 8-connected: thicken it so a 4-connected flood cannot cross it.
     cuts = cv2.dilate(cuts.view(np.uint8), cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))).view(bool)
     core = fg & ~cuts
@@ -484,9 +552,31 @@ def depth_instances(
         _, markers = np.unique(markers, return_inverse=True)
         markers = markers.reshape(fg.shape).astype(np.int32)
 
-    blob_boxes = ndimage.find_objects(blobs)
-    lab, multi_seed_blobs = _assign(markers, dist, fg, blobs, blob_boxes, seeded_at)
-    return DepthInstances(h, blobs, blob_boxes, lab, multi_seed_blobs)
+    blob_boxes = _blob_boxes(fg, blobs, n_blobs - 1)
+    lab, multi_seed_blobs, multi_blob_seeds = _assign(markers, dist, fg, blobs, blob_boxes, seeded_at)
+    return DepthInstances(h, blobs, blob_boxes, lab, multi_seed_blobs, multi_blob_seeds)
+
+
+def _blob_boxes(fg: np.ndarray, blobs: np.ndarray, n: int) -> list[tuple[slice, slice] | None]:
+    """`ndimage.find_objects(blobs)` for the `n` 8-connected components `blobs` of `fg`, from the
+    components' outer borders (OpenCV's two-level contours: outer borders on top, holes below):
+    an outer border holds a component's extreme pixels, and it is traced in a fraction of the
+    full scan's time. Falls back to the scan if the borders do not name every component once."""
+    contours, hierarchy = cv2.findContours(fg.view(np.uint8), cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    boxes: list[tuple[slice, slice] | None] = [None] * n
+    if hierarchy is not None:
+        for contour, parent in zip(contours, hierarchy[0, :, 3].tolist(), strict=True):
+            if parent != -1:
+                continue  # a hole's border
+            x, y, w, h = cv2.boundingRect(contour)
+            u, v = contour[0, 0]
+            label = int(blobs[v, u])
+            if label < 1 or boxes[label - 1] is not None:
+                return ndimage.find_objects(blobs)
+            boxes[label - 1] = (slice(y, y + h), slice(x, x + w))
+    if any(box is None for box in boxes):
+        return ndimage.find_objects(blobs)
+    return boxes
 
 
 def label_boxes(

@@ -77,9 +77,7 @@ class Fingers:
         self.normals = dirs[:, ::-1] * _TO_NORMAL  # (−v, u)
         self.origins = centroid[None, :] + offsets[:, None] * p[None, :]
         n_cand = len(offsets)
-        self.t1, self.t2 = np.zeros(n_cand), np.zeros(n_cand)
-        self.band_lo, self.band_hi = np.zeros(n_cand), np.zeros(n_cand)
-        self.clearance_m = np.zeros(n_cand)
+        self.t1, self.t2, self.band_lo, self.band_hi, self.clearance_m = np.zeros((5, n_cand))
         self.bits = np.full(n_cand, 3)
         """Per candidate: the obstacle map's bits under its footprints (3 where not tested)."""
         self.tried: tuple[int, list[list[tuple[float, float]]]] | None = None
@@ -146,15 +144,15 @@ class Fingers:
     def under(self, fingers: list[list[tuple[float, float]]], whole: bool = False) -> int:
         """The map's bits (1 blocked, 2 off the floor) under the footprints, or-ed together.
         Drawn in the footprints' bounding box only (a shift by whole pixels rasterises the
-        same), unless `whole`: then the canvas holds exactly the footprints afterwards."""
+        same), unless `whole`: then the canvas holds exactly the footprints afterwards (as 3)."""
         codes, canvas, ox, oy = self.codes, self.canvas, self.ox, self.oy
         # round() rounds half to even, as np.rint.
-        us = [round((u - ox) * _SUBPIXEL) for f in fingers for u, _ in f]
-        vs = [round((v - oy) * _SUBPIXEL) for f in fingers for _, v in f]
+        pts = [(round((u - ox) * _SUBPIXEL), round((v - oy) * _SUBPIXEL)) for f in fingers for u, v in f]
         if whole:
             bx0 = by0 = 0
             by1, bx1 = canvas.shape
         else:
+            us, vs = zip(*pts, strict=True)
             bx0, by0 = max((min(us) >> _SUBPIXEL_BITS) - 1, 0), max((min(vs) >> _SUBPIXEL_BITS) - 1, 0)
             bx1, by1 = (max(us) >> _SUBPIXEL_BITS) + 2, (max(vs) >> _SUBPIXEL_BITS) + 2
             if not codes[by0:by1, bx0:bx1].any():
@@ -164,11 +162,12 @@ class Fingers:
             return 0
         sub.fill(0)
         # fillPoly adds the offset (in the points' fixed-point units) before rasterising: the
-        # same integers as shifting every vertex by the box's corner.
-        pts = np.array(list(zip(us, vs, strict=True)), np.int32).reshape(len(fingers), -1, 2)
+        # same integers as shifting every vertex by the box's corner. The footprints are drawn
+        # as 3 (both bits), so and-ing them with the map keeps its bits under them only.
         offset = (-(bx0 << _SUBPIXEL_BITS), -(by0 << _SUBPIXEL_BITS))
-        cv2.fillPoly(sub, pts, 1, cv2.LINE_8, _SUBPIXEL_BITS, offset)
-        return int(np.bitwise_or.reduce(codes[by0:by1, bx0:bx1][sub.view(bool)], initial=0))
+        polys = np.array(pts, np.int32).reshape(len(fingers), -1, 2)
+        cv2.fillPoly(sub, polys, 3, cv2.LINE_8, _SUBPIXEL_BITS, offset)
+        return int(np.bitwise_or.reduce(np.bitwise_and(codes[by0:by1, bx0:bx1], sub), axis=None))
 
     def search(
         self, base_reason: str, max_aperture_m: float, params: GraspParams, max_band_px: float = math.inf

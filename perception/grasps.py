@@ -274,7 +274,8 @@ def _grasp_instance(
 ) -> Grasp:
     """The grasp of one instance: the module docstring's steps 1–6 in order."""
     rel, p, aspect, along_p = _orientation(inst)
-    length_px = float(along_p.max() - along_p.min() + 1.0)
+    low_p, high_p = along_p.min(), along_p.max()
+    length_px = float(high_p - low_p + 1.0)
     scale = FingerScale.at(inst, view, cam_above_floor_m, gcfg, params)
     base_reason = _shape_reason(inst, labels, gcfg, library, params, scale.m_per_px)
     dirs, offsets, turns = _candidates(p, aspect, inst, length_px, params)
@@ -303,7 +304,7 @@ def _grasp_instance(
     if limit is not None:
         reason = limit
     yaw, pose = _grasp_pose(zeta, theta, inst, view, gcfg, params)
-    half_len = max(1.0, float(np.abs(along_p).max()))
+    half_len = max(1.0, float(max(-low_p, high_p)))  # the largest |along p|
     score = math.cos(turns[k]) if aspect >= params.round_aspect else 1.0
     score += -0.1 * abs(offsets[k]) / half_len + 0.2 * inst.type_confidence
     # Nothing within the isolation margin of the fingers' footprints (only a feasible grasp's

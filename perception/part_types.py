@@ -184,14 +184,15 @@ class PartClassifier:
         )
         diff = m - self._expected
         sigma = np.where(diff < 0, self._sigma_occluded, self._sigma) if occluded else self._sigma
-        d2 = ((diff / sigma) ** 2).sum(axis=1)
+        # ((diff / sigma) ** 2).sum(axis=1), in place.
+        d2 = np.square(np.divide(diff, sigma, out=diff), out=diff).sum(axis=1)
         if common_only:
-            d2 = np.where(self._rare, np.inf, d2)
-        per_type = np.minimum.reduceat(d2[self._order], self._type_starts)
+            d2[self._rare] = np.inf
         best_entry = int(np.argmin(d2))
         best = float(d2[best_entry])
         if best > UNRECOGNISED_D2:
             return TypeMatch(None, 0.0, best, None)
+        per_type = np.minimum.reduceat(d2[self._order], self._type_starts)
         confidence = float(1.0 / np.exp(-0.5 * (per_type - best)).sum())
         return TypeMatch(
             self._names[self._entry_type[best_entry]], confidence, best, self._entry_desc[best_entry]

@@ -33,7 +33,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -240,7 +240,17 @@ def _pieces(
     # What the merge measured of the final labels of the blobs it looked at (blob-box crops).
     merged: dict[int, tuple[tuple[slice, slice], _Measure]] = {}
     if classifier is not None:
-        _merge_by_library(lab, blobs, h, view, classifier, blob_boxes, multi_seed_blobs.tolist(), merged)
+        _merge_by_library(
+            lab,
+            blobs,
+            h,
+            view,
+            classifier,
+            blob_boxes,
+            multi_seed_blobs.tolist(),
+            merged,
+            found.multi_blob_seeds,
+        )
 
     # Pieces first (an unrecognised blob may split into several), then (in `segment`) the label
     # image, then the instances: whether another part covers a piece's edge needs its neighbours' labels.
@@ -251,7 +261,7 @@ def _pieces(
         if sl is None:
             continue
         sub = lab[sl] == seed
-        area = int(sub.sum())
+        area = np.count_nonzero(sub)
         if area < min_area_px:
             continue
         known = merged.get(seed)
@@ -259,8 +269,9 @@ def _pieces(
             measure = _measure(sub, sl, h, view)
         else:  # the same pixels, measured in the blob's box: only the contour's origin moves
             blob_sl, measure = known
-            shift = (blob_sl[1].start - sl[1].start, blob_sl[0].start - sl[0].start)
-            measure = replace(measure, contour_px=measure.contour_px + np.array(shift, np.int32))
+            shift = np.array((blob_sl[1].start - sl[1].start, blob_sl[0].start - sl[0].start), np.int32)
+            contour = measure.contour_px + shift
+            measure = _Measure(measure.desc, measure.height_m, measure.m_per_px, contour, measure.min_rect_px)
         plain = classifier.classify(measure.desc) if classifier is not None else None
         if plain is not None and plain.part_type is None and area >= 2 * min_area_px:
             split = _split_by_library(sub, sl, h, view, classifier, min_area_px)
@@ -281,6 +292,7 @@ def _merge_by_library(
     boxes: list[tuple[slice, slice] | None] | None = None,
     multi: list[int] | None = None,
     measures: dict[int, tuple[tuple[slice, slice], _Measure]] | None = None,
+    seeds_of: dict[int, list[int]] | None = None,
 ) -> None:
     """Merge (in place) touching seeds of one blob when their union matches a part well and
     better than the two pieces do together: a bolt's head stands higher than its shank, a step
@@ -293,7 +305,8 @@ def _merge_by_library(
     4. otherwise `_merge_pairs`: the best merge of two touching pieces first, until none gains.
 
     `measures`, when given, receives for each label left in those blobs its blob's box and the
-    `_measure` of its final pixels in that box."""
+    `_measure` of its final pixels in that box; `seeds_of`, when given, holds each blob's seeds
+    (ascending; found in the labels otherwise)."""
     if multi is None:
         multi = _multi_seed_blobs(lab, blobs)
     if not multi:
@@ -305,10 +318,16 @@ def _merge_by_library(
         sl = boxes[int(b) - 1]
         sub = lab[sl]
         in_blob = blobs[sl] == b
-        seeds = [int(v) for v in np.unique(sub[in_blob]) if v > 0]
+        if seeds_of is None:
+            seeds = [int(v) for v in np.unique(sub[in_blob]) if v > 0]
+        else:
+            seeds = list(seeds_of[int(b)])
         masks = {v: sub == v for v in seeds}
-        top = {v: _top_m(h_crop[sl][masks[v]]) for v in seeds}
+        h_box = h_crop[sl]
+        heights = {v: h_box[masks[v]] for v in seeds}
+        top = {v: _top_m(heights[v]) for v in seeds}
         fits = _PieceFits(masks, sl, fit)
+        fits.reuse({v: (heights[v], top[v]) for v in seeds})
         if _merge_whole(sub, in_blob, sl, seeds, top, fits.d2, fit, measures):
             continue
         d2 = {v: fits.d2(v) for v in seeds}
@@ -326,15 +345,24 @@ class _PieceFits:
         self,
         masks: dict[int, np.ndarray],
         sl: tuple[slice, slice],
-        fit: Callable[[np.ndarray, tuple[slice, slice]], tuple[float, float, _Measure]],
+        fit: Callable[..., tuple[float, float, _Measure]],
     ) -> None:
         self._masks, self._sl, self._fit = masks, sl, fit
+        self._known: dict[int, tuple[np.ndarray, float]] | None = None
         self._done: dict[int, tuple[float, float, _Measure]] = {}
+
+    def reuse(self, known: dict[int, tuple[np.ndarray, float]]) -> None:
+        """Fit the pieces on their heights and tops already read (`known`, by seed)."""
+        self._known = known
 
     def _of(self, seed: int) -> tuple[float, float, _Measure]:
         done = self._done.get(seed)
         if done is None:
-            done = self._done[seed] = self._fit(self._masks[seed], self._sl)
+            if self._known is None:
+                done = self._fit(self._masks[seed], self._sl)
+            else:
+                done = self._fit(self._masks[seed], self._sl, heights=self._known[seed])
+            self._done[seed] = done
         return done
 
     def d2(self, seed: int) -> float:
@@ -360,10 +388,12 @@ def _library_fit(
     h_crop: np.ndarray,
     view: ContainerView,
     classifier: PartClassifier,
+    heights: tuple[np.ndarray, float] | None = None,
 ) -> tuple[float, float, _Measure]:
     """Step 2: the squared distance to the best common pose (inf when no part matches), the top,
-    and the measure of `mask` (in the box `sl`)."""
-    measure = _measure(mask, sl, h_crop, view)
+    and the measure of `mask` (in the box `sl`; `heights`: its pixels' heights and top, when
+    already read)."""
+    measure = _measure(mask, sl, h_crop, view, heights)
     match = classifier.classify(measure.desc, common_only=True)
     return (match.distance2 if match.part_type is not None else math.inf), measure.height_m, measure
 
@@ -492,7 +522,8 @@ def _tilt_rad(sub: np.ndarray, h_sub: np.ndarray, m_per_px: float) -> float:
     n = shape_m["m00"]
     if n < 6:
         return 0.0
-    height_m = cv2.moments(np.where(inner > 0, h_sub, 0.0).astype(np.float32))
+    # The heights on the interior, 0 elsewhere (`np.where(inner > 0, h_sub, 0)`, bit for bit).
+    height_m = cv2.moments(cv2.copyTo(np.ascontiguousarray(h_sub, dtype=np.float32), inner))
     suu, svv, suv = shape_m["mu20"], shape_m["mu02"], shape_m["mu11"]
     det = suu * svv - suv * suv
     if det <= 1e-9:
@@ -521,9 +552,20 @@ def _top_m(heights: np.ndarray) -> float:
     return float(np.partition(heights, k)[k])
 
 
-def _measure(sub: np.ndarray, sl: tuple[slice, slice], h_crop: np.ndarray, view: ContainerView) -> _Measure:
-    heights = h_crop[sl][sub]
-    height = _top_m(heights)
+def _measure(
+    sub: np.ndarray,
+    sl: tuple[slice, slice],
+    h_crop: np.ndarray,
+    view: ContainerView,
+    heights_top: tuple[np.ndarray, float] | None = None,
+) -> _Measure:
+    """The descriptor of the piece `sub` (a mask in the box `sl` of `h_crop`); `heights_top`: its
+    pixels' heights (`h_crop[sl][sub]`) and their `_top_m`, when already read."""
+    if heights_top is None:
+        heights = h_crop[sl][sub]
+        height = _top_m(heights)
+    else:
+        heights, height = heights_top
     contours, _ = cv2.findContours(sub.view(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     contour = max(contours, key=len).reshape(-1, 2)
     (_, _), (rw, rh), rect_angle_deg = cv2.minAreaRect(contour)
@@ -565,11 +607,15 @@ def _occluded_all(labels: np.ndarray, h_crop: np.ndarray, tops_m: list[float]) -
     if n == 0:
         return []
     hgt, wid = labels.shape
-    lab16 = (labels + 1).astype(np.uint16)
+    lab16 = labels.astype(np.uint16) + np.uint16(1)  # the background (−1) wraps to 0, below every instance
     kernel = np.ones((3, 3), np.uint8)
-    # Pixels whose 3×3 neighbourhood holds another label (a superset of the outlines that
-    # touch another instance).
-    edge = (cv2.dilate(lab16, kernel) != cv2.erode(lab16, kernel)) & (labels >= 0)
+    # Instance pixels whose 3×3 neighbourhood holds another instance: its largest label there
+    # (the background 0 counts for none) or its smallest (the background raised above all)
+    # differs from its own.
+    labelled = labels >= 0
+    above = cv2.dilate(lab16, kernel)
+    below = cv2.erode(np.where(labelled, lab16, np.uint16(2**16 - 1)), kernel)
+    edge = ((above != lab16) | (below != lab16)) & labelled
     ys, xs = set_pixels(edge)
     if ys.size == 0:
         return [False] * n

@@ -296,6 +296,42 @@ def test_frame_obstacle_map_crops_equal_the_per_instance_crops(setup) -> None:
             np.testing.assert_array_equal(fast[0], slow[0])
 
 
+def test_footprint_bits_equal_those_of_footprints_drawn_on_the_whole_map(setup, monkeypatch) -> None:
+    """`Fingers.under` draws the footprints in their bounding box only and reads the map's bits by
+    and-ing: the bits (and, when asked, the canvas) are those of the footprints drawn on the whole
+    crop, on a crowded tray where fingers land on parts and off the floor."""
+    from cell.app.benchmarks import scatter_parts
+    from perception.grasp_fingers import Fingers
+
+    view, library, gripper, gcfg = setup
+    rng = np.random.default_rng(2)
+    placements = [
+        (p[0], p[1] + rng.normal(0, 0.004), p[2], p[3]) for p in scatter_parts(view, library, 40, 4)
+    ]
+    cx, cy, _ = view.floor_center_m
+    wall_x = cx + view.inner_size_m[0] / 2 - 0.0045  # nuts 0.5 mm from the wall
+    placements += [(library["m5_nut"], wall_x, cy + dy, 0.0) for dy in (-0.03, 0.0, 0.03)]
+    frame, _ = synthetic_tray_frame(view, placements)
+    seg = segment(frame, view, library)
+    seen: list[int] = []
+    drawn = Fingers.under
+
+    def checked(self, fingers, whole=False):
+        bits = drawn(self, fingers, whole)
+        canvas = np.zeros(self.codes.shape, np.uint8)
+        corners = [[(round((u - self.ox) * 4), round((v - self.oy) * 4)) for u, v in f] for f in fingers]
+        cv2.fillPoly(canvas, np.array(corners, np.int32), 1, cv2.LINE_8, 2)
+        assert bits == int(np.bitwise_or.reduce(self.codes[canvas > 0], initial=0))
+        if whole:
+            assert np.array_equal(self.canvas > 0, canvas > 0)
+        seen.append(bits)
+        return bits
+
+    monkeypatch.setattr(Fingers, "under", checked)
+    detect_grasps(frame, view, seg, gripper, gcfg, library)
+    assert {0, 1} <= set(seen) and {2, 3} & set(seen)  # clear, on a part, off the floor
+
+
 def test_grasp_eval_scores_masks_against_footprints_with_the_bore_filled() -> None:
     """The sim draws a washer as a ring; its footprint (what the segmentation reports, bores
     filled) is the disc, and a part seen through the bore stays that part's."""

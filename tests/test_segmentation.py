@@ -191,3 +191,98 @@ def test_only_small_enclosed_floor_patches_are_filled(shape: tuple[int, int]) ->
     bore = np.zeros(shape, bool)
     bore[35:45, 35:45] = True
     assert np.array_equal(filled & ~fg, bore)
+
+
+def test_blob_boxes_from_the_outer_borders_equal_the_full_scan(setup) -> None:
+    """Components touching only at a corner, lying in another's hole, on the image border, one
+    pixel wide: the boxes read off the outer borders are `ndimage.find_objects`'s."""
+    from scipy import ndimage
+
+    from perception.depth_instances import _blob_boxes
+
+    rng = np.random.default_rng(4)
+    masks = [
+        rng.random((int(rng.integers(1, 50)), int(rng.integers(1, 50)))) < rng.uniform(0.05, 0.8)
+        for _ in range(300)
+    ]
+    ring = np.zeros((30, 30), bool)
+    ring[2:28, 2:28] = True
+    ring[6:24, 6:24] = False
+    ring[10:20, 10:20] = True  # an island in the ring's hole
+    ring[0, 0] = ring[1, 1] = True  # corner to corner: one 8-connected component
+    masks.append(ring)
+    from cell.app.benchmarks import scatter_parts
+
+    view, library, _, _ = setup
+    frame, _ = synthetic_tray_frame(view, scatter_parts(view, library, 30, 1))
+    masks.append(segment(frame, view, library).labels >= 0)
+    for fg in masks:
+        n, blobs = cv2.connectedComponents(fg.view(np.uint8), connectivity=8)
+        assert _blob_boxes(fg, blobs, n - 1) == ndimage.find_objects(blobs)
+
+
+def test_seed_pairs_and_part_numbers_equal_the_plain_loops() -> None:
+    """The vectorised pairing of peaks within a blob and the numbering of the joined peaks give
+    the pairs (in order) and numbers of the plain loops over the peaks."""
+    from perception.depth_instances import _part_numbers, _same_blob_pairs, _UnionFind
+
+    rng = np.random.default_rng(6)
+    for _ in range(500):
+        blob_of = rng.integers(0, int(rng.integers(1, 8)), int(rng.integers(1, 30)))
+        by_blob: dict[int, list[int]] = {}
+        for r, blob in enumerate(blob_of.tolist()):
+            by_blob.setdefault(blob, []).append(r)
+        pairs = [(a, b) for reps in by_blob.values() for i, a in enumerate(reps) for b in reps[i + 1 :]]
+        pa, pb = _same_blob_pairs(blob_of)
+        assert list(zip(pa.tolist(), pb.tolist(), strict=True)) == pairs
+        n = blob_of.size + 1
+        rep_id = np.arange(1, n)
+        merged = [(int(a), int(b)) for a, b in rng.integers(1, n, (int(rng.integers(0, 6)), 2))]
+        uf = _UnionFind(n)
+        for a, b in merged:
+            uf.union(a, b)
+        expected = np.zeros(n, np.int32)
+        roots: dict[int, int] = {}
+        for i in rep_id.tolist():
+            expected[i] = roots.setdefault(uf.find(i), len(roots) + 1)
+        assert np.array_equal(_part_numbers(n, rep_id, merged), expected)
+
+
+def test_steps_and_valleys_equal_the_masked_maps_made_with_numpy() -> None:
+    """The cut finder masks the heights with OpenCV's masked copies: the same cuts as the heights
+    masked with `np.where` (0 off the foreground for the dilation and closing, 1 for the erosion)."""
+    from perception.depth_instances import _steps_and_valleys
+
+    rng = np.random.default_rng(8)
+    kernel = np.ones((3, 3), np.uint8)
+    ellipse = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    for _ in range(20):
+        shape = (int(rng.integers(5, 80)), int(rng.integers(5, 80)))
+        h = rng.uniform(-0.001, 0.006, shape).astype(np.float32)
+        fg = h > 0.0008
+        masked = np.where(fg, h, np.float32(0.0))
+        cut = cv2.dilate(masked, kernel) - h > 0.0012
+        cut |= h - cv2.erode(np.where(fg, h, np.float32(1.0)), kernel) > 0.0012
+        cut |= cv2.morphologyEx(masked, cv2.MORPH_CLOSE, ellipse) - h > 0.0006
+        assert np.array_equal(_steps_and_valleys(h, fg, 0.0012, 0.0006), cut & fg)
+
+
+def test_the_flood_visiting_the_pixels_left_equals_the_whole_image_dilation() -> None:
+    """`_flood` turns to visiting only the pixels left to reach once they are few: every switch
+    point (never, at once, the default) gives the labels of dilating the whole image each pass,
+    with 16-bit and float labels."""
+    from perception.depth_instances import _flood
+
+    rng = np.random.default_rng(9)
+    for k in range(150):
+        shape = (int(rng.integers(1, 60)), int(rng.integers(1, 60)))
+        fg = rng.random(shape) < rng.uniform(0.4, 0.98)
+        # distances as in the tray: background all round the sheet
+        dist = cv2.distanceTransform(np.pad(fg, 1).view(np.uint8), cv2.DIST_L2, 3)[1:-1, 1:-1]
+        markers = np.zeros(shape, np.int32)
+        ys, xs = np.nonzero(fg)
+        picked = rng.choice(ys.size, min(int(rng.integers(1, 7)), ys.size), replace=False) if ys.size else []
+        markers[ys[picked], xs[picked]] = np.arange(1, len(picked) + 1) * (70_000 if k % 5 == 0 else 1)
+        dense = _flood(markers, dist, fg, sparse_below_px=0)
+        assert np.array_equal(_flood(markers, dist, fg), dense)
+        assert np.array_equal(_flood(markers, dist, fg, sparse_below_px=10**9), dense)
