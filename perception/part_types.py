@@ -1,10 +1,11 @@
 """Part-type classification of one segmented instance from size and shape descriptors.
 
 The tray camera looks straight down, so a part lying on the tray shows a silhouette whose
-minimum-area rectangle (length × width), area and height above the floor follow from its
-dimensions in the part library. Each library part gets one expected descriptor per plausible
-resting pose (a spacer may stand on its end or roll onto its side); an instance is labelled with
-the nearest one in a tolerance-scaled distance. No training data: a user's new part YAML is
+minimum-area rectangle (length × width), area and height above the floor follow from how it
+lies. Each library part gets one expected descriptor per plausible resting pose, computed from its
+geometry (`PartSpec.resting_poses`: a spacer may stand on its end or roll onto its side, a nut
+lie flat or stand on a side flat); an instance is labelled with the nearest one in a
+tolerance-scaled distance. No training data: a user's new part YAML is
 classified as soon as it exists.
 
 Depth (height) carries most of the information and does not depend on colour or shininess.
@@ -14,11 +15,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 from cell.base.hal import RGBDFrame
-from cell.base.parts import Bolt, HexNut, PartSpec, Pin, Screw, Spacer, Washer
+from cell.base.parts import PartSpec
+from cell.base.resting_poses import primitive_mesh
 from perception.views import ContainerView
 
 # One standard deviation of the measurement, in mm: a silhouette edge is good to about ±1 px
@@ -69,53 +72,42 @@ class TypeMatch:
     expected: Descriptor | None
 
 
-def _hex_area_mm2(across_flats_mm: float) -> float:
-    return math.sqrt(3.0) / 2.0 * across_flats_mm**2
+MIN_POSE_PROBABILITY = 0.02
+"""Resting poses less likely than this (a screw balanced on its head) are left out of the
+library's descriptors: the tray shows them too seldom to be worth the confusions they invite."""
+
+FLAT_TOP_SHARE = 0.75
+"""A pose has a flat top when the face looking straight up covers at least this share of its
+silhouette: a nut or washer lying flat, a tube on its end (not a nut on a side flat, whose top
+strip is half its silhouette, nor anything round or sloping)."""
 
 
 def expected_descriptors(spec: PartSpec) -> list[Descriptor]:
-    """The descriptors of `spec` in each resting pose the tray plausibly shows."""
-    d = spec.dimensions_mm
-    if isinstance(d, HexNut):
-        across_corners = d.across_flats * 2.0 / math.sqrt(3.0)
-        flat = Descriptor(across_corners, d.across_flats, d.thickness, _hex_area_mm2(d.across_flats), True)
-        # Standing on one of its six side flats, a stable pose a dropped nut often lands in: seen
-        # from above a thickness-wide strip as long as the corners, as high as the flats.
-        on_side = Descriptor(
-            across_corners, d.thickness, d.across_flats, across_corners * d.thickness, rare=True
-        )
-        return [flat, on_side]
-    if isinstance(d, Washer):
-        return [
+    """The descriptors of `spec` in each resting pose the tray plausibly shows, from its computed
+    resting poses (`PartSpec.resting_poses`), most probable first.
+
+    A pose other than the most probable one that stands taller than its footprint is narrow
+    (a nut on a side flat, a pin on its end, a washer on its rim) is `rare`: it topples at a
+    tilt below 45°, so a drop or a push seldom leaves a part so, and a thin strip of that shape
+    fits fragments of other parts too well to justify splitting or merging blobs.
+    """
+    poses = spec.resting_poses
+    descriptors = []
+    for k, pose in enumerate(poses):
+        if k > 0 and pose.probability < MIN_POSE_PROBABILITY:
+            continue
+        length_m, width_m = pose.footprint_m
+        descriptors.append(
             Descriptor(
-                d.outer_diameter, d.outer_diameter, d.thickness, math.pi / 4 * d.outer_diameter**2, True
+                length_mm=length_m * 1e3,
+                width_mm=width_m * 1e3,
+                height_mm=pose.height_m * 1e3,
+                area_mm2=pose.silhouette_area_m2 * 1e6,
+                flat_top=pose.top_area_m2 >= FLAT_TOP_SHARE * pose.silhouette_area_m2,
+                rare=k > 0 and pose.height_m > width_m,
             )
-        ]
-    if isinstance(d, Pin):
-        return [Descriptor(d.length, d.diameter, d.diameter, d.length * d.diameter)]
-    if isinstance(d, Spacer):
-        on_end = Descriptor(
-            d.outer_diameter, d.outer_diameter, d.length, math.pi / 4 * d.outer_diameter**2, True
         )
-        on_side = Descriptor(
-            max(d.length, d.outer_diameter),
-            min(d.length, d.outer_diameter),
-            d.outer_diameter,
-            d.length * d.outer_diameter,
-        )
-        return [on_end, on_side]
-    if isinstance(d, Bolt):
-        # Lying on its side, on a flat of the hex head, which props up the shank: seen from
-        # above the head is as wide as its corners, and stands as high as its flats.
-        across_corners = d.head_across_flats * 2.0 / math.sqrt(3.0)
-        total = d.head_height + d.length
-        area = d.head_height * across_corners + d.length * d.shank_diameter
-        return [Descriptor(total, across_corners, d.head_across_flats, area)]
-    if isinstance(d, Screw):
-        total = d.head_height + d.length
-        area = d.head_height * d.head_diameter + d.length * d.shank_diameter
-        return [Descriptor(total, d.head_diameter, d.head_diameter, area)]
-    raise TypeError(f"no descriptor for shape {type(d).__name__}")
+    return descriptors
 
 
 def descriptor_distance2(measured: Descriptor, expected: Descriptor) -> float:
@@ -199,50 +191,61 @@ class PartClassifier:
         )
 
 
-def top_view_height_m(spec: PartSpec, a_m: np.ndarray, b_m: np.ndarray) -> np.ndarray:
-    """Height above the floor of `spec` lying in its resting pose, at part-frame points.
+@lru_cache(maxsize=64)
+def _top_view_triangles_m(spec: PartSpec) -> np.ndarray:
+    """The part's drawn surface (its visual meshes, else its collision primitives) as T×3×3
+    triangles laid in its most probable resting pose: x along the footprint's length, y across,
+    both from the footprint's centre, z above the floor. Triangles seen edge-on are left out."""
+    meshes = spec.visual_meshes()
+    if meshes:
+        tris = np.concatenate([np.array(m.vertices_m)[np.array(m.faces)] for m in meshes])
+    else:
+        tris = np.concatenate([primitive_mesh(p, _DRAWN_ROUND_SECTIONS).triangles for p in spec.primitives()])
+    pose = spec.resting_poses[0]
+    tris = tris @ np.array(pose.rotation).T
+    tris[..., 2] += pose.origin_height_m
+    xy = tris[..., :2].reshape(-1, 2)
+    tris[..., :2] -= (xy.min(axis=0) + xy.max(axis=0)) / 2
+    e1, e2 = tris[:, 1, :2] - tris[:, 0, :2], tris[:, 2, :2] - tris[:, 0, :2]
+    seen = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) > 1e-12
+    return tris[seen]
 
-    `a_m` runs along the part's length (its first extent), `b_m` across it, both from the
-    silhouette's centre. The forward model of this classifier: it draws synthetic tray frames
-    for tests and benchmarks (bores included, which the sim's solid hulls do not have).
+
+def top_view_height_m(spec: PartSpec, a_m: np.ndarray, b_m: np.ndarray) -> np.ndarray:
+    """Height above the floor of `spec` lying in its most probable resting pose, at part-frame
+    points: the highest of its drawn triangles over each point (0 off the part).
+
+    `a_m` runs along the pose's footprint length, `b_m` across it, both from the footprint's
+    centre. The forward model of this classifier: it draws synthetic tray frames for tests and
+    benchmarks (bores included, which the sim's solid collision hulls do not have).
     """
-    d = spec.dimensions_mm
-    mm = 1e-3
-    zero = np.zeros(np.broadcast(a_m, b_m).shape, np.float32)
-    r = np.hypot(a_m, b_m)
-    if isinstance(d, HexNut):
-        half = d.across_flats / 2 * mm
-        inside = np.ones_like(zero, bool)
-        for k in range(3):
-            ang = k * math.pi / 3
-            inside &= np.abs(a_m * math.cos(ang) + b_m * math.sin(ang)) <= half
-        return np.where(inside & (r > d.hole_diameter / 2 * mm), d.thickness * mm, zero)
-    if isinstance(d, Washer):
-        ring = (r <= d.outer_diameter / 2 * mm) & (r > d.inner_diameter / 2 * mm)
-        return np.where(ring, d.thickness * mm, zero)
-    if isinstance(d, Spacer):
-        if d.length < d.outer_diameter:
-            ring = (r <= d.outer_diameter / 2 * mm) & (r > d.inner_diameter / 2 * mm)
-            return np.where(ring, d.length * mm, zero)
-        radius = d.outer_diameter / 2 * mm
-        inside = (np.abs(a_m) <= d.length / 2 * mm) & (np.abs(b_m) <= radius)
-        return np.where(inside, radius + np.sqrt(np.clip(radius**2 - b_m**2, 0, None)), zero)
-    if isinstance(d, Pin):
-        radius = d.diameter / 2 * mm
-        inside = (np.abs(a_m) <= d.length / 2 * mm) & (np.abs(b_m) <= radius)
-        return np.where(inside, radius + np.sqrt(np.clip(radius**2 - b_m**2, 0, None)), zero)
-    if isinstance(d, Bolt | Screw):
-        head_w = d.head_across_flats if isinstance(d, Bolt) else d.head_diameter
-        axis_z = head_w / 2 * mm
-        total = (d.head_height + d.length) * mm
-        a0 = a_m + total / 2
-        head = (a0 >= 0) & (a0 <= d.head_height * mm) & (np.abs(b_m) <= head_w / 2 * mm)
-        shank_r = d.shank_diameter / 2 * mm
-        shank = (a0 > d.head_height * mm) & (a0 <= total) & (np.abs(b_m) <= shank_r)
-        head_h = axis_z + np.sqrt(np.clip(axis_z**2 - b_m**2, 0, None))
-        shank_h = axis_z + np.sqrt(np.clip(shank_r**2 - b_m**2, 0, None))
-        return np.where(head, head_h, np.where(shank, shank_h, zero)).astype(np.float32)
-    raise TypeError(f"no top view for shape {type(d).__name__}")
+    a = np.asarray(a_m, np.float64)
+    b = np.asarray(b_m, np.float64)
+    shape = np.broadcast(a, b).shape
+    px, py = np.broadcast_to(a, shape).ravel(), np.broadcast_to(b, shape).ravel()
+    height = np.zeros(px.size)
+    tris = _top_view_triangles_m(spec)
+    for lo in range(0, len(tris), _TRIANGLES_PER_CHUNK):
+        t = tris[lo : lo + _TRIANGLES_PER_CHUNK]
+        x0, y0 = t[:, 0, 0:1], t[:, 0, 1:2]
+        ux, uy = t[:, 1, 0:1] - x0, t[:, 1, 1:2] - y0
+        vx, vy = t[:, 2, 0:1] - x0, t[:, 2, 1:2] - y0
+        den = ux * vy - vx * uy
+        wx, wy = px[None, :] - x0, py[None, :] - y0
+        l1 = (wx * vy - vx * wy) / den
+        l2 = (ux * wy - wx * uy) / den
+        l0 = 1.0 - l1 - l2
+        inside = (l0 >= -_EDGE_TOLERANCE) & (l1 >= -_EDGE_TOLERANCE) & (l2 >= -_EDGE_TOLERANCE)
+        z = l0 * t[:, 0, 2:3] + l1 * t[:, 1, 2:3] + l2 * t[:, 2, 2:3]
+        height = np.maximum(height, np.where(inside, z, 0.0).max(axis=0))
+    return height.reshape(shape).astype(np.float32)
+
+
+_DRAWN_ROUND_SECTIONS = 192
+"""Sides of a drawn round primitive: its facets stay within a micrometre of the true surface (the
+segmentation of two touching rolled pins turns on the groove's shape)."""
+_TRIANGLES_PER_CHUNK = 64
+_EDGE_TOLERANCE = 1e-9  # barycentric slack, so points on an edge two triangles share count in
 
 
 def synthetic_tray_frame(

@@ -514,10 +514,16 @@ def _split_by_library(
     return None
 
 
-def _tilt_rad(sub: np.ndarray, h_sub: np.ndarray, m_per_px: float) -> float:
+def _tilt_rad(sub: np.ndarray, h_sub: np.ndarray, m_per_px: float, top_m: float) -> float:
     """Tilt of the least-squares plane through the heights of the mask's interior (sums from
-    image moments: the plane's slopes solve the 2×2 normal equations of the centred pixels)."""
-    inner = cv2.erode(sub.view(np.uint8), np.ones((5, 5), np.uint8))
+    image moments: the plane's slopes solve the 2×2 normal equations of the centred pixels).
+
+    Only pixels above half the part's top `top_m` count, and only those away from the edge of
+    that region: the floor seen through a nut's or a washer's bore is no part of its top face,
+    and the bore's rim reads between the two. A part leaning on another keeps its whole top face
+    above half its highest point; a fitted bore would tilt a flat nut by several degrees."""
+    solid = sub & (h_sub > 0.5 * top_m)
+    inner = cv2.erode(solid.view(np.uint8), np.ones((5, 5), np.uint8))
     shape_m = cv2.moments(inner, binaryImage=True)
     n = shape_m["m00"]
     if n < 6:
@@ -670,7 +676,7 @@ def _describe(
         part_type, conf, d2 = None, 0.0, math.inf
     centre = pixel_to_plane(cu, cv_, view.floor_z_m + height / 2.0, view.intrinsics, view.t_base_cam)
     return Instance(
-        tilt_rad=_tilt_rad(sub, h_crop[sl], measure.m_per_px) if flat_top else 0.0,
+        tilt_rad=_tilt_rad(sub, h_crop[sl], measure.m_per_px, height) if flat_top else 0.0,
         flat_top=flat_top,
         occluded=occluded,
         index=idx,

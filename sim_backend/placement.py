@@ -4,7 +4,7 @@ A bin pile is poured, not placed: `pile_drop_poses` spreads the parts over a gri
 the bin, each cell wide enough for the part in any orientation, stacked in layers, in a random
 cell order with a random jitter and a random orientation, so nothing overlaps at the start and
 the settled pile is a heap with no trace of the grid. A tray scene is placed: `flat_pose` lays a
-part on its widest face at a given (x, y, yaw). Both are pure geometry from a seeded generator;
+part in its most probable resting pose at a given (x, y, yaw). Both are pure geometry from a seeded generator;
 `SimWorld` sets the poses and settles them.
 """
 
@@ -16,7 +16,7 @@ import numpy as np
 
 from cell.base.config import Container
 from cell.base.parts import PartSpec
-from sim_backend.scene import flat_rotation, part_frame_extents_m, quat_from_matrix
+from sim_backend.scene import flat_rotation, part_frame_extents_m, quat_from_matrix, rest_pose
 
 
 def pile_drop_poses(
@@ -50,9 +50,9 @@ def pile_drop_poses(
 def flat_pose(
     spec: PartSpec, x: float, y: float, yaw: float, floor_z: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(position, quaternion wxyz) of the part lying flat just above `floor_z` at (x, y), its
-    longest footprint axis turned `yaw` from +x."""
+    """(position, quaternion wxyz) of the part in its most probable resting pose just above
+    `floor_z`, its origin at (x, y), its footprint's length turned `yaw` from +x."""
     c, s = math.cos(yaw), math.sin(yaw)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ flat_rotation(spec)
-    half_h = float(np.sort(part_frame_extents_m(spec))[0]) / 2
-    return np.array([x, y, floor_z + half_h + 3e-4]), np.array(quat_from_matrix(rot))
+    origin_height_m = rest_pose(spec).origin_height_m
+    return np.array([x, y, floor_z + origin_height_m + 3e-4]), np.array(quat_from_matrix(rot))

@@ -31,6 +31,7 @@ from cell.base.errors import ConfigError
 from cell.base.geometry import pose_matrix, rot_z, rotvec_to_matrix
 from cell.base.hal import Pose
 from cell.base.parts import PartSpec
+from cell.base.resting_poses import RestingPose, poses_of
 from sim_backend.calibration_board import TEXTURE_FILE, board_assets_xml, board_geom_xml, board_texture_png
 from sim_backend.mjcf_parts import _fmt, part_assets, part_body
 
@@ -76,18 +77,16 @@ class SceneLayout:
     assets: dict[str, bytes] = field(default_factory=dict)
 
 
+def rest_pose(spec: PartSpec) -> RestingPose:
+    """The most probable resting pose of a part (or a random training shape) on a flat floor,
+    computed from its collision primitives (`cell.base.resting_poses`)."""
+    return poses_of(tuple(spec.primitives()))[0]
+
+
 def flat_rotation(spec: PartSpec) -> np.ndarray:
-    """Rotation (part → world) that lays a part in its most stable pose: the part-frame axis of
-    least extent points up and the longest points along world x, so a yaw about z turns the
-    part's long footprint axis."""
-    ext = part_frame_extents_m(spec)
-    order = np.argsort(-ext, kind="stable")  # long, mid, short part axes
-    rot = np.zeros((3, 3))
-    for world_axis, part_axis in enumerate(order):
-        rot[world_axis, part_axis] = 1.0
-    if np.linalg.det(rot) < 0:
-        rot[1] *= -1.0
-    return rot
+    """Rotation (part → world) that lays a part in its most probable resting pose, its
+    footprint's length along world x, so a yaw about z turns the part's long footprint axis."""
+    return np.array(rest_pose(spec).rotation)
 
 
 def part_frame_extents_m(spec: PartSpec) -> np.ndarray:
@@ -313,7 +312,7 @@ def _parked_pool_bodies(
         spec = library[name]
         rot = flat_rotation(spec)
         quat = quat_from_matrix(rot)
-        half_h = float(np.sort(part_frame_extents_m(spec))[0]) / 2
+        half_h = rest_pose(spec).origin_height_m
         for _ in range(pool[name]):
             row, col = divmod(k, per_row)
             pos = (col * PARK_SPACING_M, row * PARK_SPACING_M, PARK_Z_M + half_h + 1e-4)

@@ -185,6 +185,7 @@ def test_the_pipelined_cycle_picks_the_same_and_faster_than_the_sequential_one()
     pipe, ticks = _cycles(True, 3, 60)
     assert [c.outcome for c in seq] == ["success"] * 3
     assert [c.outcome for c in pipe] == ["success"] * 3
+
     # Where parts land differs with the timing, so one cycle may need a push the other did not:
     # compare the time of the work both cycles share.
     def shared_s(cycles) -> float:

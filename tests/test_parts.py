@@ -82,6 +82,64 @@ def test_a_long_hex_prism_lies_on_a_flat_face() -> None:
     assert standing.height_m == pytest.approx(20 * MM)
 
 
+def test_the_classifier_expects_the_computed_poses_not_the_familys_usual_one() -> None:
+    """A hex nut twice as thick as it is wide lies on a side flat, not on its end: the type
+    classifier's first descriptor is that pose (common, no flat top), and standing on its end,
+    taller than wide, is the rare one."""
+    from perception.part_types import expected_descriptors
+
+    tall = _spec({"shape": "hex_nut", "across_flats": 8.0, "thickness": 16.0, "hole_diameter": 4.0})
+    lying, *others = expected_descriptors(tall)
+    pose = tall.resting_poses[0]
+    assert lying.height_mm == pytest.approx(8.0, abs=0.01)
+    assert (lying.length_mm, lying.width_mm) == pytest.approx((16.0, 8 * 2 / math.sqrt(3)), abs=0.01)
+    assert lying.area_mm2 == pytest.approx(pose.silhouette_area_m2 * 1e6)
+    assert not lying.flat_top and not lying.rare
+    on_end = [d for d in others if d.height_mm == pytest.approx(16.0, abs=0.01)]
+    assert on_end and all(d.rare and d.flat_top for d in on_end)
+
+
+def test_a_bolts_silhouette_leaves_out_the_gap_beside_its_shank(library: dict[str, PartSpec]) -> None:
+    pose = library["m4x12_bolt"].resting_poses[0]
+    # head (4 mm × 8.08 mm across corners) + shank (12 mm × 4 mm), seen a few degrees tilted
+    assert 64e-6 < pose.silhouette_area_m2 < 0.8 * pose.outline_area_m2
+
+
+def test_the_drawn_tray_frame_shows_each_part_in_its_computed_pose(library: dict[str, PartSpec]) -> None:
+    """The synthetic frames' forward model draws the computed pose: the spacer (8 mm across,
+    6 mm long) on its side, 8 mm high, not on its end; a nut lying flat with its bore open."""
+    from perception.part_types import top_view_height_m
+
+    grid = np.arange(-12e-3, 12e-3, 0.1e-3)
+    a, b = np.meshgrid(grid, grid, indexing="ij")
+    bore_m2 = {"m6_nut": math.pi / 4 * (library["m6_nut"].dimensions_mm.hole_diameter * MM) ** 2}
+    for name in ("spacer_8x6", "m6_nut", "m4x12_bolt", "pin_4x16"):
+        spec = library[name]
+        heights = top_view_height_m(spec, a, b)
+        pose = spec.resting_poses[0]
+        assert heights.max() == pytest.approx(pose.height_m, abs=2e-5), name
+        covered_m2 = (heights > 0).sum() * 1e-8
+        assert covered_m2 == pytest.approx(pose.silhouette_area_m2 - bore_m2.get(name, 0.0), rel=0.05), name
+    assert top_view_height_m(library["m6_nut"], np.zeros(1), np.zeros(1))[0] == 0.0  # the bore
+
+
+def test_no_module_decides_how_a_part_lies_from_its_family() -> None:
+    """Only the part library itself knows the shape families: everything that needs to know how
+    a part lies reads its computed resting poses."""
+    root = Path(__file__).resolve().parents[1]
+    families = r"\b(HexNut|Washer|Pin|Spacer|Bolt|Screw)\b"
+    offenders = []
+    for path in sorted(root.glob("**/*.py")):
+        rel = path.relative_to(root).as_posix()
+        if rel.startswith(("tests/", ".")) or rel == "cell/base/parts.py":
+            continue
+        text = path.read_text()
+        for line in re.findall(r"^from cell\.base\.parts import .*$|isinstance\(.*\)", text, re.M):
+            if re.search(families, line):
+                offenders.append(f"{rel}: {line.strip()}")
+    assert not offenders, offenders
+
+
 def test_a_pose_rotation_lays_the_hull_with_its_footprint_along_x() -> None:
     spec = _spec(
         {

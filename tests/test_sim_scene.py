@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -216,3 +217,25 @@ def test_parts_dropped_on_the_tray_stay_on_it(setup) -> None:
             if after.container != "tray" or after.position_m[2] < floor_z:
                 lost.append(f"{name} from {drop_m * 100:.0f} cm: {after.container}")
     assert not lost, lost
+
+
+def test_every_part_laid_on_the_tray_rests_in_the_computed_pose(setup) -> None:
+    """`place_on_tray` lays each part in its most probable resting pose (computed from its hull,
+    `PartSpec.resting_poses`): physics then leaves it where it was put, the spacer on its side,
+    the bolt propped on its head. A pose that is not a rest would tip over or roll away."""
+    config, library = setup
+    world = SimWorld.build(
+        config, library, seed=0, bin_part="m5_nut", bin_count=0, tray_pool=dict.fromkeys(library, 1)
+    )
+    moved = {}
+    for name in sorted(library):
+        world.place_on_tray([(name, 0.45, -0.03, 0.7)])
+        (placed,) = [s for s in world.part_states() if s.container == "tray"]
+        world.step_for(0.5)
+        (after,) = [s for s in world.part_states() if s.index == placed.index]
+        cos_half = min(1.0, abs(float(np.dot(placed.quat_wxyz, after.quat_wxyz))))
+        turned_deg = math.degrees(2 * math.acos(cos_half))
+        shift_mm = 1e3 * float(np.linalg.norm(after.position_m - placed.position_m))
+        if turned_deg > 2.0 or shift_mm > 0.5:
+            moved[name] = (round(turned_deg, 1), round(shift_mm, 2))
+    assert not moved, moved

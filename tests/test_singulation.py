@@ -368,8 +368,10 @@ def test_sim_outsweep_separates_a_touching_pair() -> None:
     from cell.runtime.motions import singulation_steps
 
     bench = SingulationBench(ROOT / "config" / "sim.yaml")
-    # Corner to corner along x (yaw 0 puts the across-flats along y): touching, not graspable.
-    bench.world.place_on_tray([("m6_nut", CX - R_NUT, CY, 0.0), ("m6_nut", CX + R_NUT, CY, 0.0)])
+    # Corner to corner along x (yaw 0 puts the across-flats along y), one 1 mm to the side, so
+    # about 0.5 mm apart: each one's fingers would land on the other. (Exactly corner to corner,
+    # a finger's safety margin only touches the other's footprint: graspable or not by rounding.)
+    bench.world.place_on_tray([("m6_nut", CX - R_NUT, CY, 0.0), ("m6_nut", CX + R_NUT, CY + 0.001, 0.0)])
     parts = bench.sense()
     assert len(parts) == 2
     assert all(feasible_grasp(parts, k, bench.tray, bench.gripper) is None for k in range(2))

@@ -54,9 +54,7 @@ part lost outside every container during the cycle. "success with a drop" placed
 lost a part on the way (a failure in every table); "dropped" lost a part and placed too few."""
 
 
-def classify_outcome(
-    *, target: int, placed: int, dropped: int, saw_parts: bool, safe_stopped: bool
-) -> str:
+def classify_outcome(*, target: int, placed: int, dropped: int, saw_parts: bool, safe_stopped: bool) -> str:
     """The outcome of a cycle from what it placed and lost (see `OUTCOMES`).
 
     `placed`: parts that reached the placing tray; `dropped`: parts that reached the floor (outside

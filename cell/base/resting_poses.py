@@ -28,6 +28,7 @@ from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
+import shapely
 import trimesh
 from scipy.spatial import ConvexHull
 
@@ -38,7 +39,6 @@ ROUND_SECTIONS = 48
 """Sides of the polygon that stands in for a round primitive (cylinder, capsule, sphere). Its flats
 lie on the true radius (a multiple of 4 sides: the footprint's sides and the height lying down are
 flat to flat, so exact); its corners stand out by 0.2 % of the radius."""
-_CORNER_PER_FLAT = 1.0 / math.cos(math.pi / ROUND_SECTIONS)
 _UP_COSINE = math.cos(math.radians(1.0))
 SAME_POSE_M = 1e-4
 """Poses whose height, footprint length and width agree within this (and their flat tops' areas
@@ -56,6 +56,9 @@ class RestingPose:
             above, length ≥ width.
         outline_area_m2: the area of the part's outline seen from above (its convex hull's: a
             bore or the gap beside a shank counts in).
+        silhouette_area_m2: the area the part covers seen from above: the union of its collision
+            primitives' outlines (a bore counts in, as the primitives are solid; the gap beside a
+            bolt's shank does not). What a segmented instance's mask measures.
         top_area_m2: the area of the hull's face that looks straight up (0 for a rounded or
             sloping top): large for a nut or washer lying flat and a spacer on its end.
         grasp_width_m: the width two fingers close across: the footprint's narrower side.
@@ -68,6 +71,7 @@ class RestingPose:
     height_m: float
     footprint_m: tuple[float, float]
     outline_area_m2: float
+    silhouette_area_m2: float
     top_area_m2: float
     grasp_width_m: float
     rotation: tuple[tuple[float, float, float], ...]
@@ -75,38 +79,64 @@ class RestingPose:
     faces: int = 1
 
 
-def _primitive_mesh(prim: Primitive) -> trimesh.Trimesh:
-    """One collision primitive as a closed mesh in the part frame (MuJoCo's half-size conventions)."""
+def primitive_mesh(prim: Primitive, round_sections: int = ROUND_SECTIONS) -> trimesh.Trimesh:
+    """One collision primitive as a closed mesh in the part frame (MuJoCo's half-size conventions),
+    a round one as a polygon of `round_sections` sides (a multiple of `ROUND_SECTIONS`) with its
+    flats on the true radius, turned so that `ROUND_SECTIONS`' flats are among its own: a finer
+    polygon lies on a flat wherever the resting poses (computed with `ROUND_SECTIONS`) put one."""
+    if round_sections % ROUND_SECTIONS:
+        raise ValueError(f"round_sections {round_sections}: must be a multiple of {ROUND_SECTIONS}")
+    corner_per_flat = 1.0 / math.cos(math.pi / round_sections)
     if prim.kind == "mesh":
         mesh = trimesh.convex.convex_hull(np.array(prim.vertices_m))
     elif prim.kind == "box":
         mesh = trimesh.creation.box(extents=2 * np.array(prim.size_m[:3]))
     elif prim.kind == "cylinder":
-        radius, half = prim.size_m[0] * _CORNER_PER_FLAT, prim.size_m[1]
-        mesh = trimesh.creation.cylinder(radius=radius, height=2 * half, sections=ROUND_SECTIONS)
+        radius, half = prim.size_m[0] * corner_per_flat, prim.size_m[1]
+        mesh = trimesh.creation.cylinder(radius=radius, height=2 * half, sections=round_sections)
     elif prim.kind == "capsule":
-        radius, half = prim.size_m[0] * _CORNER_PER_FLAT, prim.size_m[1]
-        count = [ROUND_SECTIONS, ROUND_SECTIONS]
+        radius, half = prim.size_m[0] * corner_per_flat, prim.size_m[1]
+        count = [round_sections, round_sections]
         mesh = trimesh.creation.capsule(height=2 * half, radius=radius, count=count)
     elif prim.kind == "sphere":
         mesh = trimesh.creation.icosphere(subdivisions=3, radius=prim.size_m[0])
     else:
         kinds = "box, cylinder, capsule, sphere, mesh"
         raise ValueError(f"primitive kind '{prim.kind}': no mesh for it (allowed: {kinds})")
+    if prim.kind in ("cylinder", "capsule"):
+        # trimesh puts a vertex at angle 0, so the flats are centred at pi/n + k·2pi/n.
+        turn = math.pi / ROUND_SECTIONS - math.pi / round_sections
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(turn, (0.0, 0.0, 1.0)))
     mesh.apply_translation(prim.pos_m)
     return mesh
 
 
 def hull_and_centre_of_mass(primitives: tuple[Primitive, ...]) -> tuple[trimesh.Trimesh, np.ndarray]:
     """The convex hull of the primitives and their volume-weighted centroid (part frame, m)."""
-    if not primitives:
-        raise ValueError("a part needs at least one collision primitive")
-    meshes = [_primitive_mesh(p) for p in primitives]
+    return _hull_and_centre_of_mass(_primitive_meshes(primitives))
+
+
+def _hull_and_centre_of_mass(meshes: list[trimesh.Trimesh]) -> tuple[trimesh.Trimesh, np.ndarray]:
     volumes = np.array([m.volume for m in meshes])
     centres = np.array([m.center_mass for m in meshes])
     com = (volumes[:, None] * centres).sum(axis=0) / volumes.sum()
     hull = trimesh.convex.convex_hull(np.vstack([m.vertices for m in meshes]))
     return hull, com
+
+
+def _primitive_meshes(primitives: tuple[Primitive, ...]) -> list[trimesh.Trimesh]:
+    if not primitives:
+        raise ValueError("a part needs at least one collision primitive")
+    return [primitive_mesh(p) for p in primitives]
+
+
+def _silhouette_area_m2(meshes: list[trimesh.Trimesh], rot: np.ndarray) -> float:
+    """The area of the union of the (convex) primitives' outlines seen from above, turned by `rot`."""
+    outlines = []
+    for mesh in meshes:
+        xy = (mesh.vertices @ rot.T)[:, :2]
+        outlines.append(shapely.Polygon(xy[ConvexHull(xy).vertices]))
+    return float(shapely.union_all(outlines).area)
 
 
 def _seen_from_above(
@@ -136,7 +166,8 @@ def _seen_from_above(
 def poses_of(primitives: tuple[Primitive, ...]) -> tuple[RestingPose, ...]:
     """The distinct resting poses of a rigid body made of `primitives`, most probable first.
     Deterministic: trimesh samples the centre of mass only when given a spread (sigma), and none is."""
-    hull, com = hull_and_centre_of_mass(primitives)
+    meshes = _primitive_meshes(primitives)
+    hull, com = _hull_and_centre_of_mass(meshes)
     transforms, probs = trimesh.poses.compute_stable_poses(hull, center_mass=com)
     raw = []
     for transform, prob in zip(transforms, probs, strict=True):
@@ -166,6 +197,7 @@ def poses_of(primitives: tuple[Primitive, ...]) -> tuple[RestingPose, ...]:
             height_m=p[1],
             footprint_m=p[2],
             outline_area_m2=p[3],
+            silhouette_area_m2=_silhouette_area_m2(meshes, p[5]),
             top_area_m2=p[4],
             grasp_width_m=p[2][1],
             rotation=tuple(tuple(float(v) for v in row) for row in p[5]),

@@ -134,7 +134,7 @@ class SingulationBench:
 
     def sense(self) -> list[TrayPart]:
         floor_z = self.tray.floor_center_m[2]
-        from sim_backend.scene import flat_rotation
+        from sim_backend.scene import flat_rotation, rest_pose
 
         out = []
         for s in self.world.part_states():
@@ -143,8 +143,7 @@ class SingulationBench:
             spec = self.cell.library[s.part]
             rot = self.world.data.xmat[s.body_id].reshape(3, 3) @ flat_rotation(spec).T
             length, width = self.footprints[s.part]
-            thickness = float(spec.rest_height_m)
-            low = s.position_m[2] < floor_z + thickness / 2 + 0.0015
+            low = s.position_m[2] < floor_z + rest_pose(spec).origin_height_m + 0.0015
             if length > 1.3 * width:
                 # Long parts (pins, screws, bolts) roll about their axis and still lie flat: the
                 # axis must be level (within 25°), whatever the roll.

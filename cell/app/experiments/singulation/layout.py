@@ -54,11 +54,9 @@ class TrayPart:
 
 
 def footprint_m(spec: PartSpec) -> tuple[float, float]:
-    """(length, width) of a part lying flat as the sim lays it."""
-    from sim_backend.scene import part_frame_extents_m
-
-    ext = np.sort(part_frame_extents_m(spec))[::-1]
-    return float(ext[0]), float(ext[1])
+    """(length, width) of a part's footprint in its most probable resting pose, as the sim lays it."""
+    length_m, width_m = spec.flat_footprint_m
+    return float(length_m), float(width_m)
 
 
 def _rect_corners(centre: np.ndarray, ax: np.ndarray, ay: np.ndarray, hx: float, hy: float) -> np.ndarray:
