@@ -169,6 +169,12 @@ class Fingers:
         cv2.fillPoly(sub, polys, 3, cv2.LINE_8, _SUBPIXEL_BITS, offset)
         return int(np.bitwise_or.reduce(np.bitwise_and(codes[by0:by1, bx0:bx1], sub), axis=None))
 
+    def meets_part(self, k: int) -> bool:
+        """Whether candidate k's fingers meet the part at all: some of its pixels lie within half
+        a finger's width of the closing line (a line shifted along a thin, bent outline can pass
+        beside it)."""
+        return float(self.band_hi[k]) >= float(self.band_lo[k])
+
     def search(
         self, base_reason: str, max_aperture_m: float, params: GraspParams, max_band_px: float = math.inf
     ) -> int:
@@ -194,7 +200,7 @@ class Fingers:
                 clearance_m[sel] = np.minimum(params.open_clearance_m, (max_aperture_m - band_m) / 2.0)
             for j in range(start, stop):
                 clear_j = float(clearance_m[j])
-                if clear_j < params.min_open_clearance_m:
+                if clear_j < params.min_open_clearance_m or not self.meets_part(j):
                     continue
                 if float(self.band_hi[j]) - float(self.band_lo[j]) > max_band_px:
                     continue

@@ -288,6 +288,10 @@ def _grasp_instance(
     cand = Fingers(rel, p, np.array(inst.centroid_px), dirs, offsets, scale, crop)
     max_band_px = _max_band_px(inst, aspect, params)
     k = cand.search(base_reason, gripper.max_aperture_m, params, max_band_px)
+    if not cand.meets_part(k):
+        # No candidate tested meets the part: draw this one's fingers at its closing line's ends.
+        cand.band_lo[k], cand.band_hi[k] = cand.t1[k], cand.t2[k]
+        base_reason = "no closing axis meets the part between the fingers"
     m_per_px = scale.m_per_px
     band_m_k = (cand.band_hi[k] - cand.band_lo[k]) * m_per_px
     clearance_k = max(float(cand.clearance_m[k]), 0.0)
