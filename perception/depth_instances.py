@@ -31,6 +31,7 @@ _FLOOR_COLOUR_DN = 40.0
 @dataclass(frozen=True)
 class _ViewCache:
     slope: np.ndarray  # z_base = depth * slope + origin_z, per pixel
+    xy_per_z: np.ndarray  # H×W×2: (x, y)_base = origin_xy + (z_base − origin_z) · this, per pixel
     region: np.ndarray
     inner: np.ndarray  # the region less `_RIM_M` along the walls, where parts are looked for
     bbox: tuple[int, int, int, int]  # x0, y0, x1, y1 of the region
@@ -49,6 +50,10 @@ def view_cache(view: ContainerView) -> _ViewCache:
     v = (np.arange(intr.height, dtype=np.float32) - intr.cy) / intr.fy
     rot = view.t_base_cam[:3, :3]
     slope = (rot[2, 0] * u[None, :] + rot[2, 1] * v[:, None] + rot[2, 2]).astype(np.float32)
+    ray_x = rot[0, 0] * u[None, :] + rot[0, 1] * v[:, None] + rot[0, 2]
+    ray_y = rot[1, 0] * u[None, :] + rot[1, 1] * v[:, None] + rot[1, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy_per_z = np.stack([ray_x / slope, ray_y / slope], axis=-1)
     region = view.region_mask()
     ys, xs = np.nonzero(region)
     bbox = (
@@ -56,7 +61,7 @@ def view_cache(view: ContainerView) -> _ViewCache:
     )
     if len(_CACHE) > 16:
         _CACHE.clear()
-    cache = _ViewCache(slope, region, view.region_mask(_RIM_M), bbox)
+    cache = _ViewCache(slope, xy_per_z, region, view.region_mask(_RIM_M), bbox)
     _CACHE[key] = cache
     return cache
 

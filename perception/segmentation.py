@@ -17,8 +17,10 @@ does not. Everything here works on the height above the tray floor:
    but whose union does are merged (a bolt's head stands higher than its shank, a cut the steps
    make), and a blob that matches no part is split by k-means into the fewest pieces that all
    match one (two nuts flat to flat leave no neck);
-5. each instance gets descriptors (silhouette rectangle, area, height, tilt of its top) and a
-   part type from `perception.part_types`.
+5. each instance gets descriptors (silhouette rectangle and area as seen straight from above:
+   each outline pixel is taken back to the height it measured, so a tall part away from the
+   camera's axis does not grow by its side walls; height; tilt of its top) and a part type from
+   `perception.part_types`.
 
 Steps 1–3 use depth alone and live in `perception.depth_instances`; this module adds the
 library's merges and splits (4) and the descriptors and types (5).
@@ -578,15 +580,34 @@ def _measure(
     # Pixel scale at the part's mid-height plane (the silhouette's widest section for most parts).
     cam_above_floor_m = view.t_base_cam[2, 3] - view.floor_z_m
     m_per_px = (cam_above_floor_m - height / 2.0) / view.intrinsics.fx
-    mm_per_px = m_per_px * 1e3
-    # minAreaRect spans pixel centres: a silhouette is one pixel longer and wider.
-    desc = Descriptor(
-        length_mm=(max(rw, rh) + 1.0) * mm_per_px,
-        width_mm=(min(rw, rh) + 1.0) * mm_per_px,
-        height_mm=height * 1e3,
-        area_mm2=heights.size * mm_per_px**2,
-    )
+    length_mm, width_mm, area_mm2 = _footprint_mm(contour, sl, h_crop, view, m_per_px * 1e3)
+    desc = Descriptor(length_mm=length_mm, width_mm=width_mm, height_mm=height * 1e3, area_mm2=area_mm2)
     return _Measure(desc, height, m_per_px, contour, (rw, rh, rect_angle_deg))
+
+
+def _footprint_mm(
+    contour: np.ndarray, sl: tuple[slice, slice], h_crop: np.ndarray, view: ContainerView, mm_per_px: float
+) -> tuple[float, float, float]:
+    """(length, width, area) of a piece's outline seen straight from above, in mm.
+
+    Each outline pixel is taken back along its ray to the height it measured: a part away from
+    the camera's axis shows its side walls in perspective, and in the image its silhouette grows
+    outwards by its height × its distance from the axis / the camera's height (0.5–1.6 mm for a
+    part 6–8 mm high at the tray's edge), while the wall's points lie on the part's true outline.
+    The back-projected outline runs through pixel centres: the minimum-area rectangle gets one
+    pixel more in each direction and the area the half-pixel band around the outline.
+    """
+    cache = view_cache(view)
+    bx0, by0 = cache.bbox[:2]
+    cols, rows = contour[:, 0], contour[:, 1]
+    origin = view.t_base_cam[:3, 3]
+    dz_m = h_crop[sl][rows, cols] + np.float32(view.floor_z_m - origin[2])
+    xy_per_z = cache.xy_per_z[rows + (sl[0].start + by0), cols + (sl[1].start + bx0)]
+    xy_mm = ((origin[:2] + dz_m[:, None] * xy_per_z) * 1e3).astype(np.float32)
+    (_, _), (w_mm, h_mm), _ = cv2.minAreaRect(xy_mm)
+    half_px_mm = mm_per_px / 2.0
+    area_mm2 = cv2.contourArea(xy_mm) + cv2.arcLength(xy_mm, True) * half_px_mm + math.pi * half_px_mm**2
+    return max(w_mm, h_mm) + mm_per_px, min(w_mm, h_mm) + mm_per_px, float(area_mm2)
 
 
 def _occluded(

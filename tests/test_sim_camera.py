@@ -10,6 +10,7 @@ import pytest
 import sim_backend  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 from cell.base.config import CellConfig, IntrinsicsConfig
 from cell.base.geometry import deproject_pixels, project_points
+from cell.base.hal import RGBDFrame
 from cell.base.parts import load_library
 from cell.runtime.config_loading import load_config
 from cell.runtime.factory import device_context, with_scene
@@ -124,3 +125,34 @@ def test_capture_depth_of_the_tray_floor_deprojects_to_its_height(loaded) -> Non
         point = deproject_pixels(np.array([[iu, iv, frame.depth_m[iv, iu]]]), intr, t_base_cam)[0]
         assert point[2] == pytest.approx(tray.floor_center_m[2], abs=1e-3)
     world.close()
+
+
+def test_a_tall_part_off_the_cameras_axis_measures_its_footprint_not_its_walls(loaded) -> None:
+    """An 8 × 6 spacer on its side, 8 mm high, at the tray's centre and corners: away from the
+    axis the camera sees a side wall in perspective and the image silhouette grows by up to
+    1.6 mm; the descriptor, measured on the outline taken back to its measured heights, stays
+    within 0.8 mm of the 8 × 6 footprint wherever the part lies (the pixel grid's staircase at a
+    slant adds a little everywhere, the same everywhere)."""
+    from perception.container_registration import registered
+    from perception.segmentation import segment
+    from perception.views import view_of
+
+    config = loaded.config
+    library = load_library(loaded.resolve(config.parts_dir))
+    world = SimWorld.build(
+        config, library, seed=0, bin_part="m6_washer", bin_count=0, tray_pool={"spacer_8x6": 1}
+    )
+    cam = config.cameras["tray_camera"]
+    view = view_of(cam.intrinsics.to_intrinsics(), cam.t_base_cam, config.geometry.manipulation_tray)
+    cx, cy, _ = config.geometry.manipulation_tray.floor_center_m
+    measured = []
+    for dx, dy in ((0.0, 0.0), (0.03, 0.02), (-0.03, -0.02), (0.03, -0.02), (-0.03, 0.02)):
+        world.place_on_tray([("spacer_8x6", cx + dx, cy + dy, 1.2)])
+        rgb, depth = world.render_rgbd("tray_camera")
+        frame = RGBDFrame(rgb, depth, view.intrinsics, 0.0, "tray_camera")
+        (inst,) = segment(frame, registered(view, depth), library).instances
+        measured.append((inst.descriptor.length_mm, inst.descriptor.width_mm))
+    world.close()
+    lengths, widths = np.array(measured).T
+    assert np.all(np.abs(lengths - 8.0) < 0.8) and np.all(np.abs(widths - 6.0) < 0.8), measured
+    assert np.ptp(lengths) < 0.4 and np.ptp(widths) < 0.4, measured
