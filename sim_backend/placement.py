@@ -4,8 +4,8 @@ A bin pile is poured, not placed: `pile_drop_poses` spreads the parts over a gri
 the bin, each cell wide enough for the part in any orientation, stacked in layers, in a random
 cell order with a random jitter and a random orientation, so nothing overlaps at the start and
 the settled pile is a heap with no trace of the grid. A tray scene is placed: `flat_pose` lays a
-part in its most probable resting pose at a given (x, y, yaw). Both are pure geometry from a seeded generator;
-`SimWorld` sets the poses and settles them.
+part in its most probable resting pose at a given (x, y, yaw). Both are pure geometry from a
+seeded generator; `SimWorld` sets the poses and settles them.
 """
 
 from __future__ import annotations
