@@ -516,19 +516,30 @@ def _split_by_library(
     return None
 
 
+_TILT_MIN_PX = 12
+_TILT_MIN_SPREAD_PX = 2.0
+
+
 def _tilt_rad(sub: np.ndarray, h_sub: np.ndarray, m_per_px: float, top_m: float) -> float:
     """Tilt of the least-squares plane through the heights of the mask's interior (sums from
     image moments: the plane's slopes solve the 2×2 normal equations of the centred pixels).
 
-    Only pixels above half the part's top `top_m` count, and only those away from the edge of
-    that region: the floor seen through a nut's or a washer's bore is no part of its top face,
-    and the bore's rim reads between the two. A part leaning on another keeps its whole top face
-    above half its highest point; a fitted bore would tilt a flat nut by several degrees."""
+    Only pixels above half the part's top `top_m` count, and only those off the edge of that
+    region: the floor seen through a nut's or a washer's bore is no part of its top face, and the
+    bore's rim reads between the two. A part leaning on another keeps its whole top face above
+    half its highest point; a fitted bore would tilt a flat nut by several degrees. A top face
+    too small to fit (fewer than `_TILT_MIN_PX` pixels, or spread less than `_TILT_MIN_SPREAD_PX`
+    across its narrowest direction: the few pixels left of a small nut's ring) reads level, not
+    as the slope of its noise (45° on a lone flat M5 nut)."""
     solid = sub & (h_sub > 0.5 * top_m)
-    inner = cv2.erode(solid.view(np.uint8), np.ones((5, 5), np.uint8))
+    inner = cv2.erode(solid.view(np.uint8), np.ones((3, 3), np.uint8))
     shape_m = cv2.moments(inner, binaryImage=True)
     n = shape_m["m00"]
-    if n < 6:
+    if n < _TILT_MIN_PX:
+        return 0.0
+    cov_uu, cov_vv, cov_uv = shape_m["mu20"] / n, shape_m["mu02"] / n, shape_m["mu11"] / n
+    narrowest_var_px2 = (cov_uu + cov_vv) / 2 - math.hypot((cov_uu - cov_vv) / 2, cov_uv)
+    if narrowest_var_px2 < _TILT_MIN_SPREAD_PX**2:
         return 0.0
     # The heights on the interior, 0 elsewhere (`np.where(inner > 0, h_sub, 0)`, bit for bit).
     height_m = cv2.moments(cv2.copyTo(np.ascontiguousarray(h_sub, dtype=np.float32), inner))

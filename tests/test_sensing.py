@@ -365,3 +365,33 @@ def test_the_fast_segmentation_paths_give_the_plain_paths_labels_on_a_d415_frame
         return inst.part_type, inst.bbox_px, inst.descriptor, inst.occluded, inst.match_distance2
 
     assert [summary(i) for i in fast.instances] == [summary(i) for i in plain.instances]
+
+
+def test_a_lone_flat_nut_reads_level_through_the_d415(loaded) -> None:
+    """A small nut lying flat leaves few pixels of its top ring once its bore and edges are left
+    out; fitted anyway, their noise read as a 45° lean on a lone M5 nut and the cell pushed the
+    part instead of picking it. At every yaw it reads below the lean the grasp refuses (12°; the
+    M3's ring, the smallest, reads up to about 8°) and is graspable."""
+    from perception.grasps import GraspParams, detect_grasps
+    from perception.segmentation import segment
+
+    cfg = loaded.config
+    cell = build_cell(loaded, seed=0, bin_count=0)
+    cell.connect()
+    world = cell.sim.world
+    cam = cfg.cameras["tray_camera"]
+    view = view_of(cam.intrinsics.to_intrinsics(), cam.t_base_cam, cfg.geometry.manipulation_tray)
+    cx, cy, _ = cfg.geometry.manipulation_tray.floor_center_m
+    read = []
+    for part in ("m3_nut", "m5_nut"):
+        for yaw in (0.0, 0.3, 0.7, 1.1, 1.5, 2.0):
+            world.place_on_tray([(part, cx, cy + 0.002, yaw)])
+            frame = cell.cameras["tray_camera"].capture()
+            seen = registered(view, frame.depth_m)
+            seg = segment(frame, seen, cell.library)
+            (grasp,) = detect_grasps(frame, seen, seg, cell.gripper, cfg.gripper, cell.library)
+            (inst,) = seg.instances
+            read.append((part, yaw, round(math.degrees(inst.tilt_rad), 1), grasp.reason))
+    cell.close()
+    refused_deg = GraspParams().max_tilt_deg
+    assert all(tilt < refused_deg and reason == "ok" for _, _, tilt, reason in read), read
