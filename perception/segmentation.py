@@ -579,12 +579,9 @@ def _measure(
     heights_top: tuple[np.ndarray, float] | None = None,
 ) -> _Measure:
     """The descriptor of the piece `sub` (a mask in the box `sl` of `h_crop`); `heights_top`: its
-    pixels' heights (`h_crop[sl][sub]`) and their `_top_m`, when already read."""
-    if heights_top is None:
-        heights = h_crop[sl][sub]
-        height = _top_m(heights)
-    else:
-        heights, height = heights_top
+    pixels' heights (`h_crop[sl][sub]`) and their `_top_m`, when already read (only the top is
+    used here)."""
+    height = _top_m(h_crop[sl][sub]) if heights_top is None else heights_top[1]
     contours, _ = cv2.findContours(sub.view(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     contour = max(contours, key=len).reshape(-1, 2)
     (_, _), (rw, rh), rect_angle_deg = cv2.minAreaRect(contour)
