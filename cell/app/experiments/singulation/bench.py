@@ -127,6 +127,8 @@ class SingulationBench:
         self.gripper = GripperGeom.from_config(self.cell.config.gripper)
         self.speeds = Speeds.from_cell(self.cell, 1.0)
         self.footprints = {name: footprint_m(spec) for name, spec in self.cell.library.items()}
+        # How each part lies as the world lays it (its most probable resting pose), read once.
+        self.rest_poses = {name: spec.resting_poses[0] for name, spec in self.cell.library.items()}
         self.eyes = TrayEyes(self.cell)
         self._clean = world.save_state()
 
@@ -134,16 +136,14 @@ class SingulationBench:
 
     def sense(self) -> list[TrayPart]:
         floor_z = self.tray.floor_center_m[2]
-        from sim_backend.scene import flat_rotation, rest_pose
-
         out = []
         for s in self.world.part_states():
             if s.container != "tray":
                 continue
-            spec = self.cell.library[s.part]
-            rot = self.world.data.xmat[s.body_id].reshape(3, 3) @ flat_rotation(spec).T
+            rest = self.rest_poses[s.part]
+            rot = self.world.data.xmat[s.body_id].reshape(3, 3) @ np.array(rest.rotation).T
             length, width = self.footprints[s.part]
-            low = s.position_m[2] < floor_z + rest_pose(spec).origin_height_m + 0.0015
+            low = s.position_m[2] < floor_z + rest.origin_height_m + 0.0015
             if length > 1.3 * width:
                 # Long parts (pins, screws, bolts) roll about their axis and still lie flat: the
                 # axis must be level (within 25°), whatever the roll.
