@@ -16,7 +16,7 @@ import numpy as np
 
 from cell.base.config import Container
 from cell.base.parts import PartSpec
-from sim_backend.scene import flat_rotation, part_frame_extents_m, quat_from_matrix, rest_pose
+from sim_backend.scene import flat_rotation, part_frame_extents_m, quat_from_matrix
 
 
 def pile_drop_poses(
@@ -54,5 +54,5 @@ def flat_pose(
     `floor_z`, its origin at (x, y), its footprint's length turned `yaw` from +x."""
     c, s = math.cos(yaw), math.sin(yaw)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ flat_rotation(spec)
-    origin_height_m = rest_pose(spec).origin_height_m
+    origin_height_m = spec.resting_poses[0].origin_height_m
     return np.array([x, y, floor_z + origin_height_m + 3e-4]), np.array(quat_from_matrix(rot))

@@ -31,7 +31,6 @@ from cell.base.errors import ConfigError
 from cell.base.geometry import pose_matrix, rot_z, rotvec_to_matrix
 from cell.base.hal import Pose
 from cell.base.parts import PartSpec
-from cell.base.resting_poses import RestingPose, poses_of
 from sim_backend.calibration_board import TEXTURE_FILE, board_assets_xml, board_geom_xml, board_texture_png
 from sim_backend.mjcf_parts import _fmt, part_assets, part_body
 
@@ -77,16 +76,10 @@ class SceneLayout:
     assets: dict[str, bytes] = field(default_factory=dict)
 
 
-def rest_pose(spec: PartSpec) -> RestingPose:
-    """The most probable resting pose of a part (or a random training shape) on a flat floor,
-    computed from its collision primitives (`cell.base.resting_poses`)."""
-    return poses_of(tuple(spec.primitives()))[0]
-
-
 def flat_rotation(spec: PartSpec) -> np.ndarray:
     """Rotation (part → world) that lays a part in its most probable resting pose, its
     footprint's length along world x, so a yaw about z turns the part's long footprint axis."""
-    return np.array(rest_pose(spec).rotation)
+    return np.array(spec.resting_poses[0].rotation)
 
 
 def part_frame_extents_m(spec: PartSpec) -> np.ndarray:
@@ -312,7 +305,7 @@ def _parked_pool_bodies(
         spec = library[name]
         rot = flat_rotation(spec)
         quat = quat_from_matrix(rot)
-        half_h = rest_pose(spec).origin_height_m
+        half_h = spec.resting_poses[0].origin_height_m
         for _ in range(pool[name]):
             row, col = divmod(k, per_row)
             pos = (col * PARK_SPACING_M, row * PARK_SPACING_M, PARK_Z_M + half_h + 1e-4)
